@@ -1,0 +1,1 @@
+"""GTSAM factors and measurement models used by fgo_nav (graph and EKF share them)."""
