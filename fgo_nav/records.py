@@ -303,3 +303,45 @@ class GnssEpoch:
     @property
     def has_base(self) -> bool:
         return self.base_code_m is not None
+
+
+# --------------------------------------------------------------------------------------------------
+# Estimator output
+@dataclass
+class Solution:
+    """What an estimator returns: one row per GNSS epoch it solved.
+
+    Attributes:
+        t_gps_s: (n,) epoch times [s].
+        pos_ecef_m: (n, 3) antenna position [m].
+        vel_enu_mps: (n, 3) antenna velocity in the local ENU frame [m/s] (NaN when not estimated).
+        rpy_rad: (n, 3) body roll/pitch/yaw w.r.t. ENU [rad] (NaN without IMU).
+        clock_m: (n,) receiver clock bias (standalone) or rover-base clock difference [m].
+        std_enu_m: (n, 3) one-sigma position uncertainty [m] (NaN when unknown).
+        n_sats: (n,) satellites used.
+        quality: (n,) RTKLIB Q: 1 fix, 2 float, 4 DGPS, 5 single, 6 dead reckoning (IMU only).
+        mode, solver: as on the command line.
+        runtime_s: wall time of the estimation.
+        epoch_latency_s: (n,) wall time spent on each epoch by online solvers, else None.
+        stats: counters for metrics.json (``outliers_rejected``, ``cycle_slips``, ``cs_free_rate``, ...).
+    """
+
+    t_gps_s: np.ndarray
+    pos_ecef_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    rpy_rad: np.ndarray
+    clock_m: np.ndarray
+    std_enu_m: np.ndarray
+    n_sats: np.ndarray
+    quality: np.ndarray
+    mode: str = ""
+    solver: str = ""
+    runtime_s: float = 0.0
+    epoch_latency_s: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, n: int, mode: str = "", solver: str = "") -> "Solution":
+        nan3 = np.full((n, 3), np.nan)
+        return cls(np.full(n, np.nan), nan3.copy(), nan3.copy(), nan3.copy(), np.full(n, np.nan), nan3.copy(),
+                   np.zeros(n, int), np.zeros(n, int), mode, solver)
