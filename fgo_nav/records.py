@@ -345,3 +345,53 @@ class Solution:
         nan3 = np.full((n, 3), np.nan)
         return cls(np.full(n, np.nan), nan3.copy(), nan3.copy(), nan3.copy(), np.full(n, np.nan), nan3.copy(),
                    np.zeros(n, int), np.zeros(n, int), mode, solver)
+
+
+# --------------------------------------------------------------------------------------------------
+# Cycle-slip decisions: the interface between the slip detector and the ambiguity factors / EKF states
+ARC_CONTINUE = "continue"              # slip-free or integer-repaired: tie to the previous arc with a tiny sigma
+ARC_CONTINUE_FLOAT = "continue_float"  # only a float slip estimate: tie with an inflated sigma (30^2 cycle^2)
+ARC_NEW = "new_arc"                    # no usable link: a new ambiguity variable
+
+
+@dataclass(frozen=True)
+class SlipDecision:
+    """What the ambiguity of one channel (satellite, band) does at this epoch.
+
+    The decision applies to the rover-base single-difference ambiguity, so it combines both receivers:
+    ``slip_cycles`` = rover slip - base slip (the amount by which this epoch's SD phase jumped), and the tie
+    between the previous and the new ambiguity value is ``N_new - N_old = slip_cycles`` with variance
+    ``sigma2_cyc2``. Estimators subtract nothing from the phase themselves; they use this tie.
+
+    Attributes:
+        action: ``ARC_CONTINUE``, ``ARC_CONTINUE_FLOAT`` or ``ARC_NEW``.
+        slip_cycles: estimated SD slip [cycles] (integer when repaired).
+        sigma2_cyc2: variance of the tie [cycle^2] (1e-8 tight, 900 float by default).
+        detected: the detector saw a slip (on either receiver).
+        repaired_integer: the slip was fixed to an integer and validated.
+        lli: the receiver flagged loss of lock.
+    """
+
+    action: str = ARC_CONTINUE
+    slip_cycles: float = 0.0
+    sigma2_cyc2: float = 1e-8
+    detected: bool = False
+    repaired_integer: bool = False
+    lli: bool = False
+
+
+@dataclass(frozen=True)
+class MotionPrediction:
+    """Inertial (or filter) prediction between two GNSS epochs, the paper's supplementary constraints.
+
+    Attributes:
+        delta_pos_ecef_m: predicted antenna displacement since the previous epoch (3,) [m].
+        cov_delta_pos_m2: its covariance (3, 3) [m^2].
+        delta_clock_m: predicted rover clock change [m], or None.
+        var_delta_clock_m2: its variance [m^2], or None.
+    """
+
+    delta_pos_ecef_m: np.ndarray
+    cov_delta_pos_m2: np.ndarray
+    delta_clock_m: float | None = None
+    var_delta_clock_m2: float | None = None
