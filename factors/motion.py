@@ -1,0 +1,244 @@
+"""Motion and process models as NATIVE GTSAM factors (no Python callbacks inside optimisers).
+
+Everything linear (receiver clock, constant-acceleration kinematics, ambiguity ties) is written as an exact,
+whitened ``JacobianFactor`` wrapped in a ``LinearContainerFactor``: for vector-space variables the error of
+such a factor is exactly ``|A x - b|^2`` at every point (the linearisation point only shifts ``b``), so it is
+as exact as a nonlinear factor and costs nothing in Python during optimisation (GTSAM_NOTES.md: a Python
+``CustomFactor`` per epoch costs quadratically in long graphs).
+
+Models
+------
+* Receiver clock, two-state (bias [s], drift [s/s]) with the process noise of the paper, section 4.1
+  (h-parameters of Table 2, fractional-frequency units, so Q comes out in s^2, s^2/s, s^2/s^2).
+* Constant-acceleration model (paper section 2.3): states position, velocity, acceleration; the acceleration
+  is driven by white jerk of power spectral density ``q`` per axis [m^2/s^5] (we read the paper's
+  "[0.7, 0.7, 0.2] (m/s^2)^2 along ENU" as the acceleration variance added per second, i.e. this PSD). The
+  model is written in whatever frame the position variables live in (ECEF for the no-IMU graph), with the
+  ENU PSD rotated into it.
+* IMU: ``PreintegrationCombinedParams`` from the Table 1 Allan-variance figures. The first-order Gauss-Markov
+  bias (correlation time tau, bias instability B) is represented as a random walk with the GM driving noise
+  PSD ``2 B^2 / tau`` (paper Eq. 16), which has the same short-term variance growth; over times longer than
+  tau/2 the random walk is more permissive than the GM (conservative). Earth rotation: the gyro measures
+  ``omega_ib = omega_nb + omega_ie``; with a fixed ENU nav frame we set ``omegaCoriolis = omega_ie^n`` so that
+  GTSAM removes the Earth rate from the attitude increments and applies the Coriolis acceleration.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fgo_nav.gnss.constants import OMEGA_E_RADPS
+from fgo_nav.gnss.geodesy import ecef_to_geodetic
+
+# Paper Table 2 (TCXO rover, OCXO reference receiver).
+TCXO_H = (2e-19, 7e-21, 2e-20)
+OCXO_H = (2e-25, 7e-25, 6e-25)
+
+
+# ------------------------------------------------------------------------------------------------
+# Generic exact linear factor
+def linear_factor(terms, b, lin_point: gtsam.Values | None = None) -> gtsam.LinearContainerFactor:
+    """A whitened linear factor ``|sum_j A_j x_j - b|^2`` as a native nonlinear factor.
+
+    Args:
+        terms: sequence of ``(key, A_j)``, ``A_j`` of shape (m, dim_j), already whitened.
+        b: right-hand side (m,), same units as ``A x``.
+        lin_point: values of the keys near which the factor is evaluated (numerical nicety only: the
+            factor is exact for vector-space variables). Defaults to zeros.
+
+    Returns:
+        ``gtsam.LinearContainerFactor`` whose error is exactly ``0.5 |A x - b|^2``.
+    """
+    b = np.atleast_1d(np.asarray(b, float))
+    m = b.shape[0]
+    lp = gtsam.Values()
+    b_shift = b.copy()
+    for key, a in terms:
+        a = np.asarray(a, float).reshape(m, -1)
+        if lin_point is not None and lin_point.exists(key):
+            x0 = _vector_value(lin_point, key, a.shape[1])
+        else:
+            x0 = np.zeros(a.shape[1])
+        _insert_vector(lp, key, x0)
+        b_shift = b_shift - a @ x0
+    cond = gtsam.GaussianConditional([(k, np.asarray(a, float).reshape(m, -1)) for k, a in terms], 1, b_shift,
+                                     gtsam.noiseModel.Unit.Create(m))
+    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(cond), lp)
+
+
+def _vector_value(values: gtsam.Values, key: int, dim: int) -> np.ndarray:
+    if dim == 1:
+        return np.array([values.atDouble(key)])
+    return np.asarray(values.atVector(key) if dim != 3 else values.atPoint3(key), float)
+
+
+def _insert_vector(values: gtsam.Values, key: int, x: np.ndarray) -> None:
+    if x.shape[0] == 1:
+        values.insert(key, float(x[0]))
+    elif x.shape[0] == 3:
+        values.insert(key, np.asarray(x, float))  # Point3 and Vector3 are the same type in the wrapper
+    else:
+        values.insert(key, np.asarray(x, float))
+
+
+def whitening(cov: np.ndarray) -> np.ndarray:
+    """W with W cov W^T = I (inverse of the lower Cholesky factor)."""
+    cov = np.atleast_2d(np.asarray(cov, float))
+    return np.linalg.inv(np.linalg.cholesky(cov))
+
+
+# ------------------------------------------------------------------------------------------------
+# Receiver clock
+def clock_process_noise(dt_s: float, h=TCXO_H) -> np.ndarray:
+    """Two-state clock process-noise covariance (paper section 4.1).
+
+    Args:
+        dt_s: propagation interval [s].
+        h: (h0, h_-1, h_-2) Allan-variance coefficients [fractional frequency].
+
+    Returns:
+        2x2 covariance of (bias [s], drift [s/s]).
+    """
+    h0, hm1, hm2 = h
+    t = float(dt_s)
+    pi2 = math.pi ** 2
+    q11 = h0 / 2 * t + 2 * hm1 * t ** 2 + 2.0 / 3.0 * pi2 * hm2 * t ** 3
+    q12 = hm1 * t + pi2 * hm2 * t ** 2
+    q22 = h0 / (2 * t) + 4 * hm1 + 8.0 / 3.0 * pi2 * hm2 * t
+    return np.array([[q11, q12], [q12, q22]])
+
+
+def clock_factor(bias0_key: int, drift0_key: int, bias1_key: int, drift1_key: int, dt_s: float,
+                 cov: np.ndarray, lin_point: gtsam.Values | None = None) -> gtsam.LinearContainerFactor:
+    """Exact two-state clock transition ``[b1 - b0 - d0 dt, d1 - d0] ~ N(0, cov)``, variables in s and s/s."""
+    w = whitening(cov)
+    # rows of e = [b1 - b0 - dt d0, d1 - d0] as coefficients of (b0, d0, b1, d1)
+    e = np.array([[-1.0, -dt_s, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0]])
+    a = w @ e
+    terms = [(bias0_key, a[:, [0]]), (drift0_key, a[:, [1]]), (bias1_key, a[:, [2]]), (drift1_key, a[:, [3]])]
+    return linear_factor(terms, np.zeros(2), lin_point)
+
+
+# ------------------------------------------------------------------------------------------------
+# Constant-acceleration kinematics
+def ca_transition(dt_s: float) -> np.ndarray:
+    """9x9 state transition of (p, v, a) for one axis block layout [p(3), v(3), a(3)]."""
+    i3 = np.eye(3)
+    return np.block([[i3, dt_s * i3, 0.5 * dt_s ** 2 * i3], [0 * i3, i3, dt_s * i3], [0 * i3, 0 * i3, i3]])
+
+
+def ca_process_noise(dt_s: float, jerk_psd: np.ndarray, frame_R_enu: np.ndarray | None = None) -> np.ndarray:
+    """9x9 process noise of the constant-acceleration model with white jerk.
+
+    Args:
+        dt_s: interval [s].
+        jerk_psd: per-axis PSD in ENU (3,) [m^2/s^5] (paper: [0.7, 0.7, 0.2]).
+        frame_R_enu: rotation ENU -> frame of the state (e.g. ECEF); identity when None.
+    """
+    t = float(dt_s)
+    s = np.diag(np.asarray(jerk_psd, float))
+    if frame_R_enu is not None:
+        s = frame_R_enu @ s @ frame_R_enu.T
+    k = np.array([[t ** 5 / 20, t ** 4 / 8, t ** 3 / 6], [t ** 4 / 8, t ** 3 / 3, t ** 2 / 2],
+                  [t ** 3 / 6, t ** 2 / 2, t]])
+    return np.kron(k, s)
+
+
+def ca_factor(keys0, keys1, dt_s: float, cov: np.ndarray,
+              lin_point: gtsam.Values | None = None) -> gtsam.LinearContainerFactor:
+    """Exact CA transition between (p0, v0, a0) and (p1, v1, a1) (Point3/Vector3 keys)."""
+    w = whitening(cov)
+    phi = ca_transition(dt_s)
+    a0 = -w @ phi
+    a1 = w
+    terms = [(keys0[j], a0[:, 3 * j:3 * j + 3]) for j in range(3)] + \
+            [(keys1[j], a1[:, 3 * j:3 * j + 3]) for j in range(3)]
+    return linear_factor(terms, np.zeros(9), lin_point)
+
+
+# ------------------------------------------------------------------------------------------------
+# Ambiguities
+def ambiguity_tie(prev_key: int, new_key: int, slip: float, sigma: float) -> gtsam.BetweenFactorDouble:
+    """``N_new - N_prev = slip`` with standard deviation ``sigma`` (units of the ambiguity variables)."""
+    return gtsam.BetweenFactorDouble(prev_key, new_key, float(slip),
+                                     gtsam.noiseModel.Isotropic.Sigma(1, max(float(sigma), 1e-9)))
+
+
+# ------------------------------------------------------------------------------------------------
+# IMU
+@dataclass(frozen=True)
+class ImuNoise:
+    """IMU noise (paper Table 1, XSENS MTi; per-axis values averaged to isotropic where GTSAM wants 3x3).
+
+    Attributes:
+        accel_n: accelerometer white noise density N [m/s^2/sqrt(Hz)] per axis.
+        gyro_n: gyro white noise density N [rad/s/sqrt(Hz)] per axis.
+        accel_b: accelerometer bias instability B [m/s^2].
+        gyro_b: gyro bias instability B [rad/s].
+        tau_s: bias correlation time [s].
+        integration_sigma: preintegration integration uncertainty [m/s^2 equivalent].
+    """
+
+    accel_n: tuple = (8e-4, 7.8e-4, 1e-3)
+    gyro_n: tuple = (9.5e-4, 9e-4, 1e-3)
+    accel_b: tuple = (4.5181e-4, 3.012e-4, 3.012e-4)
+    gyro_b: tuple = (2.259e-4, 2.259e-4, 3.012e-4)
+    tau_s: float = 300.0
+    integration_sigma: float = 1e-5
+
+
+def local_gravity_mps2(origin_ecef_m) -> float:
+    """Normal gravity (Somigliana + free-air) at the origin [m/s^2]."""
+    lat, _, h = ecef_to_geodetic(np.asarray(origin_ecef_m, float))
+    s2 = math.sin(lat) ** 2
+    g0 = 9.7803253359 * (1 + 0.00193185265241 * s2) / math.sqrt(1 - 0.00669437999013 * s2)
+    return g0 - 3.086e-6 * h
+
+
+def earth_rate_enu(origin_ecef_m) -> np.ndarray:
+    """Earth rotation rate in the ENU frame at the origin [rad/s]."""
+    lat, _, _ = ecef_to_geodetic(np.asarray(origin_ecef_m, float))
+    return OMEGA_E_RADPS * np.array([0.0, math.cos(lat), math.sin(lat)])
+
+
+def imu_params(noise: ImuNoise, origin_ecef_m, earth_rotation: bool = True) -> gtsam.PreintegrationCombinedParams:
+    """``PreintegrationCombinedParams`` for an ENU nav frame (gravity along -Up).
+
+    Covariances are continuous-time PSDs as GTSAM expects: N^2 for the white noises, 2 B^2 / tau for the
+    bias random walks (module docstring).
+    """
+    p = gtsam.PreintegrationCombinedParams.MakeSharedU(local_gravity_mps2(origin_ecef_m))
+    p.setAccelerometerCovariance(np.diag(np.square(noise.accel_n)))
+    p.setGyroscopeCovariance(np.diag(np.square(noise.gyro_n)))
+    p.setIntegrationCovariance(np.eye(3) * noise.integration_sigma ** 2)
+    p.setBiasAccCovariance(np.diag(2.0 * np.square(noise.accel_b) / noise.tau_s))
+    p.setBiasOmegaCovariance(np.diag(2.0 * np.square(noise.gyro_b) / noise.tau_s))
+    p.setBiasAccOmegaInit(np.zeros((6, 6)))
+    if earth_rotation:
+        p.setOmegaCoriolis(earth_rate_enu(origin_ecef_m))
+    return p
+
+
+def preintegrate(pim: gtsam.PreintegratedCombinedMeasurements, t_s: np.ndarray, accel: np.ndarray,
+                 gyro: np.ndarray, t0_s: float, t1_s: float) -> int:
+    """Integrate IMU samples covering [t0, t1] (zero-order hold of each sample until the next one).
+
+    Samples are piecewise constant: sample j holds on [t_j, t_{j+1}); the interval is cut exactly at t0 and
+    t1. Returns the number of integration steps.
+    """
+    j0 = max(int(np.searchsorted(t_s, t0_s, side="right")) - 1, 0)
+    j1 = int(np.searchsorted(t_s, t1_s, side="left"))
+    n = 0
+    for j in range(j0, min(j1, len(t_s))):
+        ta = max(t_s[j], t0_s)
+        tb = min(t_s[j + 1] if j + 1 < len(t_s) else t1_s, t1_s)
+        dt = tb - ta
+        if dt <= 1e-9:
+            continue
+        pim.integrateMeasurement(accel[j], gyro[j], dt)
+        n += 1
+    return n

@@ -1,0 +1,192 @@
+"""From a configuration to results on disk: load the campaign, run one mode/solver, write outputs and metrics.
+
+Data flow::
+
+    config.toml --load_config--> Config
+    RINEX obs (rover, base) --read_rinex_obs--> ObsData ┐
+    RINEX nav --read_rinex_nav--> NavData ──────────────┼─ pairing.build_epochs --> [GnssEpoch]
+    IMU csv --read_imu--> ImuData                       │                              │
+    reference --read_reference--> Trajectory            │     estimators (spp, graph, ekf) <┘
+                                                         └──> Solution --> output (pos, csv), evaluate (metrics.json), plots
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import MODES_WITH_BASE, MODES_WITH_IMU, Config
+from .errors import ConfigError, DataMismatchError, FgoNavError
+from .gnss.pairing import PairingParams, build_epochs
+from .records import GnssEpoch, ImuData, NavData, ObsData, Solution, Trajectory
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Campaign:
+    """Everything read from the files of one campaign."""
+
+    cfg: Config
+    rover: ObsData
+    nav: NavData
+    base: ObsData | None
+    epochs: list[GnssEpoch]
+    imu: ImuData | None = None
+    reference: Trajectory | None = None
+    load_s: dict = field(default_factory=dict)
+
+
+def spp_params(cfg: Config):
+    from .estimators.spp import SppParams
+
+    g = cfg.gnss
+    return SppParams(code_sigma_m=g.code_sigma_m, doppler_sigma_mps=g.doppler_sigma_mps,
+                     elevation_mask_deg=g.elevation_mask_deg, cn0_mask_dbhz=g.cn0_mask_dbhz,
+                     t_elev_deg=g.elevation_weight_threshold_deg)
+
+
+def load_campaign(cfg: Config, need_base: bool = True, need_imu: bool = False) -> Campaign:
+    """Read the campaign's files and pair rover and base epochs."""
+    from .io.rinex_nav import read_rinex_nav
+    from .io.rinex_obs import read_rinex_obs
+
+    inp = cfg.inputs
+    if inp.rover_obs is None:
+        raise ConfigError("missing: the rover observation file is required", cfg.path, "inputs", "rover_obs")
+    if not inp.nav:
+        raise ConfigError("missing: at least one broadcast navigation file is required", cfg.path, "inputs", "nav")
+    t = {}
+    t0 = time.perf_counter()
+    bands = tuple(cfg.gnss.frequencies)
+    prio = cfg.gnss.signal_priority
+    rover = read_rinex_obs(inp.rover_obs, bands=bands, systems=cfg.gnss.systems, signal_priority=prio)
+    t["rover_s"] = time.perf_counter() - t0
+    base = None
+    if inp.base_obs is not None and need_base:
+        t1 = time.perf_counter()
+        base = read_rinex_obs(inp.base_obs, bands=bands, systems=cfg.gnss.systems, signal_priority=prio)
+        t["base_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    nav = read_rinex_nav(list(inp.nav))
+    t["nav_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    base_pos = None if inp.base_position_ecef_m is None else np.asarray(inp.base_position_ecef_m, float)
+    pp = PairingParams(systems=tuple(cfg.gnss.systems), max_base_age_s=cfg.gnss.max_base_age_s)
+    epochs = build_epochs(rover, nav, base, base_pos, pp)
+    t["pairing_s"] = time.perf_counter() - t1
+    imu = None
+    if inp.imu is not None and need_imu:
+        from .io.imu import read_imu
+
+        imu = read_imu(inp.imu, cfg.imu_format, t_ref_gps_s=epochs[0].t_gps_s)
+        if imu.t_gps_s[-1] < epochs[0].t_gps_s or imu.t_gps_s[0] > epochs[-1].t_gps_s:
+            raise DataMismatchError(
+                f"{inp.imu}: IMU data ({imu.t_gps_s[0]:.1f}-{imu.t_gps_s[-1]:.1f} s GPST) do not overlap the "
+                f"observations ({epochs[0].t_gps_s:.1f}-{epochs[-1].t_gps_s:.1f} s)")
+    ref = None
+    if inp.reference is not None:
+        from .io.reference import read_reference
+
+        ref = read_reference(inp.reference, cfg.reference_format, t_ref_gps_s=epochs[0].t_gps_s)
+    return Campaign(cfg, rover, nav, base, epochs, imu, ref, t)
+
+
+def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
+    """Run one mode with one solver on a loaded campaign."""
+    from .estimators import spp
+
+    cfg = camp.cfg
+    sp = spp_params(cfg)
+    if mode in MODES_WITH_BASE and not any(g.has_base for g in camp.epochs):
+        raise ConfigError(f"mode {mode} needs a base station: no rover epoch could be paired with a base epoch "
+                          f"(check [inputs] base_obs and [gnss] max_base_age_s)", cfg.path, "inputs", "base_obs")
+    if mode in MODES_WITH_IMU and camp.imu is None:
+        raise ConfigError(f"mode {mode} needs an IMU file", cfg.path, "inputs", "imu")
+    if mode == "standalone" and (camp.imu is None or solver == "wls"):
+        return spp.solve_standalone(camp.epochs, sp)
+    if mode == "dgnss" and (camp.imu is None or solver == "wls"):
+        return spp.solve_dgnss(camp.epochs, sp)
+    if solver == "ekf":
+        from .estimators import ekf  # noqa: F401  (raises ImportError until the EKF lands)
+
+        return ekf.solve_ekf(camp, mode, on_epoch=on_epoch)
+    from .estimators import graph
+
+    init = spp.solve_dgnss(camp.epochs, sp) if cfg.solver.initializer == "dgnss" else spp.solve_standalone(
+        camp.epochs, sp)
+    return graph.solve_campaign(camp, mode, solver, init=init, on_epoch=on_epoch)
+
+
+def available_modes() -> dict[str, bool]:
+    """Which estimators are installed in this build (the factor graph and EKF land in stages)."""
+    import importlib.util
+
+    have_graph = importlib.util.find_spec("fgo_nav.estimators.graph") is not None
+    have_ekf = importlib.util.find_spec("fgo_nav.estimators.ekf") is not None
+    return {"graph": have_graph, "ekf": have_ekf}
+
+
+@dataclass
+class RunResult:
+    solution: Solution
+    metrics: dict | None
+    out_dir: Path
+    files: list[Path]
+
+
+def write_results(camp: Campaign, sol: Solution, out_dir: Path, plots: bool | None = None) -> RunResult:
+    """solution.pos, solution.csv, metrics.json (with a reference) and plots."""
+    from . import evaluate, output
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    cfg = camp.cfg
+    if cfg.output.write_pos:
+        output.write_pos(out_dir / "solution.pos", sol)
+        files.append(out_dir / "solution.pos")
+    if cfg.output.write_csv:
+        output.write_csv(out_dir / "solution.csv", sol)
+        files.append(out_dir / "solution.csv")
+    metrics = None
+    if camp.reference is not None:
+        off = cfg.reference_format.offset_enu_m
+        metrics = evaluate.evaluate(sol, camp.reference, max_dt_s=cfg.evaluation.max_dt_s,
+                                    offset_enu_m=None if off is None else np.asarray(off, float))
+        metrics["mode"] = sol.mode
+        metrics["solver"] = sol.solver
+        metrics["runtime_s"] = sol.runtime_s
+        dur = float(sol.t_gps_s[-1] - sol.t_gps_s[0]) if sol.t_gps_s.size > 1 else 0.0
+        metrics["realtime_factor"] = dur / sol.runtime_s if sol.runtime_s > 0 else None
+        if sol.epoch_latency_s is not None and len(sol.epoch_latency_s):
+            lat_ms = np.asarray(sol.epoch_latency_s) * 1e3
+            metrics["epoch_latency_ms"] = {k: float(np.percentile(lat_ms, q)) for k, q in
+                                           (("p50", 50), ("p95", 95), ("p99", 99))} | {"max": float(lat_ms.max())}
+        for k in ("outliers_rejected", "cycle_slips", "cs_free_rate", "fde"):
+            if k in sol.stats:
+                metrics[k] = sol.stats[k]
+        evaluate.write_metrics(out_dir / "metrics.json", metrics)
+        files.append(out_dir / "metrics.json")
+    if plots if plots is not None else cfg.output.plots:
+        from . import plots as plotting
+
+        files += [Path(p) for p in plotting.plot_solution(out_dir, sol, camp.reference, label=f"{sol.mode}:{sol.solver}") or []]
+    return RunResult(sol, metrics, out_dir, files)
+
+
+def run(cfg: Config, out_dir: Path, mode: str | None = None, solver: str | None = None) -> RunResult:
+    mode = mode or cfg.solver.mode
+    solver = solver or cfg.solver.kind
+    camp = load_campaign(cfg, need_base=mode in MODES_WITH_BASE or cfg.inputs.base_obs is not None,
+                         need_imu=mode in MODES_WITH_IMU or mode in ("standalone", "dgnss"))
+    sol = solve(camp, mode, solver)
+    return write_results(camp, sol, Path(out_dir))
+
+
+def json_dump(obj) -> str:
+    return json.dumps(obj, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
