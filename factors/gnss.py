@@ -77,12 +77,12 @@ def sagnac_m(sat_pos_ecef_m, rx_pos_ecef_m) -> np.ndarray:
 
 
 def sagnac_rate_mps(sat_pos_ecef_m, sat_vel_ecef_mps, rx_pos_ecef_m, rx_vel_ecef_mps) -> np.ndarray:
-    """Sagnac range-rate term the native Doppler factors add [m/s]."""
+    """Sagnac range-rate term the native Doppler factors add [m/s]: the time derivative of :func:`sagnac_m`."""
     s = np.asarray(sat_pos_ecef_m, float)
     vs = np.asarray(sat_vel_ecef_mps, float)
     r = np.asarray(rx_pos_ecef_m, float)
     vr = np.asarray(rx_vel_ecef_mps, float)
-    return _K_SAGNAC * (vs[..., 1] * r[..., 0] + s[..., 1] * vr[..., 0] - vs[..., 0] * r[..., 1] - s[..., 0] * vr[..., 1])
+    return _K_SAGNAC * (vs[..., 0] * r[..., 1] + s[..., 0] * vr[..., 1] - vs[..., 1] * r[..., 0] - s[..., 1] * vr[..., 0])
 
 
 @dataclass(frozen=True)

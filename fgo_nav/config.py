@@ -729,6 +729,9 @@ def _build_section(cls, table: dict, name: str, path, base_dir: Path, check_file
         if key not in fields:
             raise ConfigError(_unknown_msg("key", key, fields), path=path, section=name, key=key)
         f = fields[key]
+        if value is None:  # only from with_overrides (TOML has no null): an unset optional key
+            kwargs[key] = None
+            continue
         kwargs[key] = _convert(value, hints[key], f.metadata, _Where(path, name, key), base_dir, check_files)
     return cls(**kwargs)
 
@@ -862,7 +865,8 @@ def config_to_toml(cfg: Config, relative_to=None, only_changed: bool = False) ->
         for key, v in values.items():
             if v is None:
                 continue
-            if only_changed and name != "inputs" and v == default[key]:
+            if only_changed and name != "inputs" and v == default[key] and not (
+                    name == "imu_format" and key == "preset"):
                 continue
             body.append(f"{key} = {_toml_value(v, rel)}")
         if body:

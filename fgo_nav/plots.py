@@ -71,23 +71,28 @@ def plot_solution(out_dir, sol: Solution | Trajectory, ref: Trajectory | None = 
     m = horizontal_errors(sol, ref, max_dt_s, offset_enu_m) if ref is not None else None
 
     if m is not None and len(m.t_gps_s):
-        fig, ax = plt.subplots(figsize=(10, 4.5))
+        fig, (ax, axv) = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True, height_ratios=(2, 1))
         tt = _rel_time(m.t_gps_s, t0)
-        ax.plot(tt, m.horizontal_m, "-", lw=0.8, color="tab:blue", label=f"{label}: horizontal")
-        ax.plot(tt, m.vertical_m, "-", lw=0.6, color="tab:gray", alpha=0.7, label=f"{label}: vertical |up|")
+        ax.plot(tt, np.maximum(m.horizontal_m, 1e-4), "-", lw=0.6, color="0.55", label=f"{label}")
         if m.quality is not None:
             for q in np.unique(m.quality):
                 sel = m.quality == q
-                ax.plot(tt[sel], m.horizontal_m[sel], ".", ms=2.5, color=QUALITY_COLOURS.get(int(q), "black"),
-                        label=f"Q={int(q)} {QUALITY_NAMES.get(int(q), '')}")
+                ax.plot(tt[sel], np.maximum(m.horizontal_m[sel], 1e-4), ".", ms=2.5,
+                        color=QUALITY_COLOURS.get(int(q), "black"),
+                        label=f"Q={int(q)} {QUALITY_NAMES.get(int(q), '')} ({sel.sum()} epochs)")
         p95 = float(np.percentile(m.horizontal_m, 95))
-        ax.axhline(p95, color="tab:red", ls="--", lw=0.8, label=f"horizontal p95 = {p95:.3f} m")
+        ax.axhline(p95, color="tab:red", ls="--", lw=0.8, label=f"p95 = {p95:.3f} m")
         ax.set_yscale("log")
-        ax.set_xlabel("time since the first reference epoch [s]")
-        ax.set_ylabel("position error [m]")
+        ax.set_ylabel("horizontal error [m]")
         ax.set_title(f"Position error against the reference: {label}")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
+        axv.plot(tt, m.err_enu_m[:, 2], "-", lw=0.7, color="tab:blue", label="up error (solution - reference)")
+        axv.axhline(0.0, color="k", lw=0.6)
+        axv.set_xlabel("time since the first reference epoch [s]")
+        axv.set_ylabel("up error [m]")
+        axv.grid(True, alpha=0.3)
+        axv.legend(loc="upper right", fontsize=8)
         written.append(_save(fig, out / "horizontal_error.png"))
 
         fig, ax = plt.subplots(figsize=(7, 4.5))

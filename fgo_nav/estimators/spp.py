@@ -46,6 +46,7 @@ class SppParams:
     pfa_global: float = 0.01
     max_rejections: int = 8
     max_iterations: int = 10
+    glonass_icb_slope: bool = True
 
 
 @dataclass
@@ -72,22 +73,31 @@ def _wls(h, y, sigma):
     return cov @ (hw.T @ yw), cov
 
 
-def _solve_position(sat_pos, meas, sigma, systems, x0, p: SppParams):
+def _solve_position(sat_pos, meas, sigma, systems, x0, p: SppParams, glo_k=None):
     """Iterated WLS for position + per-system clocks with residual-based outlier rejection.
 
-    ``meas`` is the corrected range measurement (what |sat - r| + c dt_sys should equal).
+    ``meas`` is the corrected range measurement (what |sat - r| + c dt_sys should equal). With GLONASS frequency
+    numbers ``glo_k`` and at least three distinct ones in use, a GLONASS code inter-channel-bias slope b_ICB [m per
+    frequency number] is estimated as well (the paper's Eq. 7: b_r + k b_ICB, b_r riding on the GLONASS clock):
+    low-cost receivers show metres of GLONASS code ICBs that otherwise bias the position.
     """
     keep = np.isfinite(meas) & np.all(np.isfinite(sat_pos), axis=1) & np.isfinite(sigma)
     rejected = 0
     while True:
         idx = np.flatnonzero(keep)
         usys = sorted(set(systems[idx].tolist()))
-        m = 3 + len(usys)
+        kcol = None
+        if glo_k is not None and p.glonass_icb_slope:
+            glo = systems[idx] == "R"
+            if len(set(glo_k[idx][glo].tolist())) >= 3:
+                kcol = np.where(glo, glo_k[idx], 0).astype(float)
+        m = 3 + len(usys) + (kcol is not None)
         if idx.size < m:
             return None, rejected
         sidx = np.array([usys.index(s) for s in systems[idx]])
         x = np.array(x0, float)
         clk = np.zeros(len(usys))
+        icb = 0.0
         # initial clocks from the mean residual
         rho0 = np.linalg.norm(sat_pos[idx] - x, axis=1)
         for k in range(len(usys)):
@@ -97,27 +107,33 @@ def _solve_position(sat_pos, meas, sigma, systems, x0, p: SppParams):
             d = sat_pos[idx] - x
             rho = np.linalg.norm(d, axis=1)
             e = d / rho[:, None]
-            res = meas[idx] - (rho + clk[sidx])
+            res = meas[idx] - (rho + clk[sidx] + (icb * kcol if kcol is not None else 0.0))
             h = np.zeros((idx.size, m))
             h[:, :3] = -e
             h[np.arange(idx.size), 3 + sidx] = 1.0
+            if kcol is not None:
+                h[:, -1] = kcol
             dx, cov = _wls(h, res, sigma[idx])
             if dx is None:
                 return None, rejected
             x = x + dx[:3]
-            clk = clk + dx[3:]
+            clk = clk + dx[3:3 + len(usys)]
+            if kcol is not None:
+                icb += dx[-1]
             if np.linalg.norm(dx[:3]) < 1e-4:
                 break
         d = sat_pos[idx] - x
         rho = np.linalg.norm(d, axis=1)
         e = d / rho[:, None]
-        res = meas[idx] - (rho + clk[sidx])
+        res = meas[idx] - (rho + clk[sidx] + (icb * kcol if kcol is not None else 0.0))
         dof = idx.size - m
         if dof <= 0 or rejected >= p.max_rejections:
             break
         h = np.zeros((idx.size, m))
         h[:, :3] = -e
         h[np.arange(idx.size), 3 + sidx] = 1.0
+        if kcol is not None:
+            h[:, -1] = kcol
         sq = np.sum((res / sigma[idx]) ** 2)
         if sq <= stats.chi2.ppf(1.0 - p.pfa_global, dof):
             break
@@ -179,7 +195,7 @@ def standalone_epoch(g: GnssEpoch, x0, p: SppParams) -> EpochFix | None:
     meas = g.code_m + C_MPS * g.sat_clk_s - g.iono_m - g.tropo_m
     meas = np.where(use, meas, np.nan)
     sigma = measurement_sigma(p.code_sigma_m, g.el_rad, g.cn0_dbhz, p.t_elev_deg, p.cn0_ref_dbhz)
-    res, rej = _solve_position(g.sat_pos_ecef_m, meas, sigma, g.systems, x0, p)
+    res, rej = _solve_position(g.sat_pos_ecef_m, meas, sigma, g.systems, x0, p, g.glo_freq_num)
     if res is None:
         return None
     x, clocks, cov, idx = res
@@ -195,7 +211,7 @@ def dgnss_epoch(g: GnssEpoch, x0, p: SppParams) -> EpochFix | None:
     sd = (g.code_m + C_MPS * g.sat_clk_s) - (g.base_code_m + C_MPS * g.base_sat_clk_s) + rho_b
     meas = np.where(use, sd, np.nan)
     sigma = np.sqrt(2.0) * measurement_sigma(p.code_sigma_m, g.el_rad, g.cn0_dbhz, p.t_elev_deg, p.cn0_ref_dbhz)
-    res, rej = _solve_position(g.sat_pos_ecef_m, meas, sigma, g.systems, x0, p)
+    res, rej = _solve_position(g.sat_pos_ecef_m, meas, sigma, g.systems, x0, p, g.glo_freq_num)
     if res is None:
         return None
     x, clocks, cov, idx = res

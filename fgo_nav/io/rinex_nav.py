@@ -84,11 +84,9 @@ def _fields(line: str, starts: Iterable[int], width: int = 19) -> list[float]:
 
 
 def _resolve_week(t_gps_s: float, t_ref_gps_s: float) -> float:
-    if t_gps_s - t_ref_gps_s > _HALF_WEEK_S:
-        return t_gps_s - timesys.SECONDS_PER_WEEK
-    if t_ref_gps_s - t_gps_s > _HALF_WEEK_S:
-        return t_gps_s + timesys.SECONDS_PER_WEEK
-    return t_gps_s
+    """Shift ``t_gps_s`` by whole weeks to within half a week of ``t_ref_gps_s``."""
+    n_weeks = round((t_ref_gps_s - t_gps_s) / timesys.SECONDS_PER_WEEK)
+    return t_gps_s + n_weeks * timesys.SECONDS_PER_WEEK
 
 
 class _Header:
@@ -214,10 +212,14 @@ def _kepler_record(sat: str, ep, head: list[float], orb: list[list[float]]) -> K
     o7 = orb[6] if len(orb) > 6 else [0.0, 0.0]
     week = int(round(o5[2]))
     toes = o3[0]
+    if not 0.0 <= toes <= timesys.SECONDS_PER_WEEK:
+        raise _Malformed(f"toe {toes!r} s is not a time of week")
     if sys_ == "C":
         toe = (week + BDT_WEEK0_GPS_WEEK) * timesys.SECONDS_PER_WEEK + toes + _BDT_TO_GPST_S
     else:
         toe = week * timesys.SECONDS_PER_WEEK + toes
+    # Trust the seconds of week, not the week number (writers truncate it modulo 1024 or get the
+    # handover wrong): the toe is the one nearest to toc.
     toe = _resolve_week(toe, toc)
     sqrt_a = o2[3]
     if not sqrt_a > 1000.0:

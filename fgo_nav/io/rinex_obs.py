@@ -20,6 +20,7 @@ import gzip
 import logging
 import math
 import re
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,6 +109,26 @@ class _Warnings:
         return out
 
 
+def _gunzip(raw: bytes, path: Path) -> tuple[bytes, bool]:
+    """Decompress (multi-member) gzip; a truncated stream yields what was written before the cut."""
+    out = []
+    data = raw
+    while data:
+        d = zlib.decompressobj(16 + zlib.MAX_WBITS)
+        try:
+            out.append(d.decompress(data))
+        except zlib.error as err:
+            if not out:
+                raise InputFileError(path, f"corrupt gzip file: {err}") from None
+            return b"".join(out), False
+        if not d.eof:
+            return b"".join(out), False
+        data = d.unused_data.lstrip(b"\x00")
+        if data[:2] != b"\x1f\x8b":
+            break
+    return b"".join(out), True
+
+
 def _open_bytes(path: Path) -> bytes:
     try:
         raw = path.read_bytes()
@@ -116,27 +137,9 @@ def _open_bytes(path: Path) -> bytes:
     except OSError as err:
         raise InputFileError(path, f"cannot read file: {err}") from None
     if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError, gzip.BadGzipFile) as err:
-            # A truncated gzip stream still yields what was written before the cut.
-            try:
-                with gzip.GzipFile(fileobj=__import__("io").BytesIO(raw)) as g:
-                    chunks = []
-                    while True:
-                        try:
-                            c = g.read(1 << 20)
-                        except (OSError, EOFError):
-                            break
-                        if not c:
-                            break
-                        chunks.append(c)
-                raw = b"".join(chunks)
-            except Exception:  # noqa: BLE001 - any decompression failure is the same user error
-                raw = b""
-            if not raw:
-                raise InputFileError(path, f"corrupt gzip file: {err}") from None
-            logger.warning("%s: gzip stream damaged (%s); reading the %d bytes recovered", path, err, len(raw))
+        raw, complete = _gunzip(raw, path)
+        if not complete:
+            logger.warning("%s: gzip stream truncated or damaged; reading the %d bytes recovered", path, len(raw))
     return raw
 
 
@@ -162,7 +165,7 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
     if not lines or not any(l.strip() for l in lines):
         raise InputFileError(path, "empty file", 1)
     first = lines[0].decode("latin-1")
-    if first.startswith("     1.0") and "COMPACT RINEX" in first or "CRINEX" in first[60:]:
+    if "COMPACT RINEX" in first or "CRINEX" in first[60:]:
         raise InputFileError(path, "Hatanaka-compressed RINEX (CRINEX); decompress it with crx2rnx first", 1)
     if first[60:80].strip() != "RINEX VERSION / TYPE":
         raise InputFileError(path, "not a RINEX file: line 1 must carry the label 'RINEX VERSION / TYPE', "
@@ -316,6 +319,13 @@ def _epoch_time(y: int, mo: int, d: int, h: int, mi: int, sec_txt: str, time_sys
     return t_int + frac
 
 
+_SAT_RE = re.compile(rb"^[A-Z][ \d]\d")
+
+
+def _looks_like_sat(line: bytes) -> bool:
+    return _SAT_RE.match(line) is not None
+
+
 def _scan_v3(lines, start, path, time_system, warn: _Warnings) -> list[_Epoch]:
     epochs: list[_Epoch] = []
     n = len(lines)
@@ -372,6 +382,10 @@ def _scan_v3(lines, start, path, time_system, warn: _Warnings) -> list[_Epoch]:
             if lines[j].startswith(b">"):
                 bad = f"epoch line announces {nrec} satellites, found {len(ep.rec_lines)}"
                 break
+            if not _looks_like_sat(lines[j]):
+                bad = f"line {j + 1} is not a satellite record"
+                j += 1
+                break
             ep.rec_lines.append(j)
             j += 1
         if bad is None and len(ep.rec_lines) < nrec:
@@ -380,7 +394,7 @@ def _scan_v3(lines, start, path, time_system, warn: _Warnings) -> list[_Epoch]:
             k = j
             while k < n and not lines[k].strip():
                 k += 1
-            if k < n and not lines[k].startswith(b">"):
+            if k < n and _looks_like_sat(lines[k]):
                 bad = f"more satellite records than the {nrec} announced"
         if bad is not None:
             warn.malformed(i + 1, bad)
@@ -572,6 +586,8 @@ def read_rinex_obs(path, bands=("L1",), systems=None, signal_priority=None) -> O
     if not raw.strip():
         raise InputFileError(path, "empty file", 1)
     lines = raw.replace(b"\r", b"").split(b"\n")
+    if lines and not lines[-1]:
+        lines.pop()         # the final newline does not start another line
     hdr, data_start = _parse_header(lines, path)
     version = hdr["version"]
     v3 = version >= 3.0
@@ -867,17 +883,6 @@ def _calendar(t_gps_s: float) -> tuple[int, int, int, int, int, str]:
     return dt.year, dt.month, dt.day, dt.hour, dt.minute, f"{dt.second:3d}.{digits}"
 
 
-def _fmt_value(v: float, lli: int = 0) -> str:
-    if v != v:   # NaN
-        body = " " * 14
-    elif abs(v) >= 1e10 - 0.0005 or (v < 0 and abs(v) >= 1e9 - 0.0005):
-        logger.warning("value %r does not fit RINEX F14.3; written blank", v)
-        body = " " * 14
-    else:
-        body = f"{v:14.3f}"
-    return body + (str(int(lli)) if lli else " ") + " "
-
-
 def write_rinex_obs(path, obs: ObsData, program="fgo_nav") -> None:
     """Write a RINEX 3.04 mixed observation file (gzip when the name ends in ``.gz``).
 
@@ -953,29 +958,52 @@ def write_rinex_obs(path, obs: ObsData, program="fgo_nav") -> None:
         out.append(_hline("", "GLONASS COD/PHS/BIS"))
     out.append(_hline("", "END OF HEADER"))
 
-    band_idx = {s: [(bi, c) for bi, c in enumerate(codes) if c is not None] for s, codes in sys_codes.items()}
-    for e in obs.epochs:
-        rows = []
-        code = np.asarray(e.code_m, float).reshape(len(e.sats), -1)
-        phase = np.asarray(e.phase_cyc, float).reshape(len(e.sats), -1)
-        dopp = np.asarray(e.doppler_hz, float).reshape(len(e.sats), -1)
-        cn0 = np.asarray(e.cn0_dbhz, float).reshape(len(e.sats), -1)
-        lli = np.asarray(e.lli).reshape(len(e.sats), -1)
-        for k, sat in enumerate(e.sats):
-            bl = band_idx.get(sat[0])
-            if not bl:
-                continue
-            cols = [bi for bi, _ in bl]
-            if np.all(np.isnan(code[k, cols])) and np.all(np.isnan(phase[k, cols])) and np.all(
-                    np.isnan(dopp[k, cols])):
-                continue
-            parts = [f"{sat[0]}{int(sat[1:]):02d}"]
-            for bi, _ in bl:
-                parts.append(_fmt_value(code[k, bi]))
-                parts.append(_fmt_value(phase[k, bi], int(lli[k, bi])))
-                parts.append(_fmt_value(dopp[k, bi]))
-                parts.append(_fmt_value(cn0[k, bi]))
-            rows.append("".join(parts).rstrip() + "\n")
+    band_idx = {s: tuple(bi for bi, c in enumerate(codes) if c is not None) for s, codes in sys_codes.items()}
+    nb = len(bands)
+    n_rows = [len(e.sats) for e in obs.epochs]
+    if sum(n_rows):
+        def stack(name, dtype):
+            return np.concatenate([np.asarray(getattr(e, name), dtype).reshape(len(e.sats), nb)
+                                   for e in obs.epochs])
+        code, phase, dopp, cn0 = (stack(nm, float) for nm in ("code_m", "phase_cyc", "doppler_hz", "cn0_dbhz"))
+        lli = stack("lli", np.int64)
+    else:
+        code = phase = dopp = cn0 = np.zeros((0, nb))
+        lli = np.zeros((0, nb), np.int64)
+    sats = [s for e in obs.epochs for s in e.sats]
+    # F14.3 holds -999999999.999 .. 9999999999.999: anything else is written blank.
+    n_over = 0
+    for arr in (code, phase, dopp, cn0):
+        over = ~np.isnan(arr) & ((arr >= 1e10 - 0.0005) | (arr <= -1e9 + 0.0005))
+        n_over += int(np.count_nonzero(over))
+        arr[over] = np.nan
+    if n_over:
+        logger.warning("%s: %d value(s) do not fit RINEX F14.3 and were written blank", path, n_over)
+    lli_chr = np.where((lli > 0) & (lli <= 9), lli.astype(str), " ")
+    row_txt: list[str | None] = [None] * len(sats)
+    sys_arr = np.array([s[:1] for s in sats], dtype="U1")
+    nan14 = "%14.3f" % float("nan")
+    for sys_, cols in band_idx.items():
+        if not cols:
+            continue
+        rows = np.flatnonzero(sys_arr == sys_)
+        if rows.size == 0:
+            continue
+        c = list(cols)
+        useful = (~np.isnan(code[np.ix_(rows, c)]) | ~np.isnan(phase[np.ix_(rows, c)])
+                  | ~np.isnan(dopp[np.ix_(rows, c)])).any(axis=1)
+        rows = rows[useful]
+        fmt = "%s" + "%14.3f  %14.3f%s %14.3f  %14.3f  " * len(c)
+        per_band = [(code[rows, bi], phase[rows, bi], lli_chr[rows, bi], dopp[rows, bi], cn0[rows, bi]) for bi in c]
+        columns = [[f"{sats[r][0]}{int(sats[r][1:]):02d}" for r in rows]]
+        for cb in per_band:
+            columns.extend([cb[0].tolist(), cb[1].tolist(), cb[2].tolist(), cb[3].tolist(), cb[4].tolist()])
+        for r, vals in zip(rows.tolist(), zip(*columns)):
+            row_txt[r] = (fmt % vals).replace(nan14, "              ").rstrip() + "\n"
+    pos = 0
+    for e, n in zip(obs.epochs, n_rows):
+        rows = [t for t in row_txt[pos:pos + n] if t is not None]
+        pos += n
         y, mo, d, hh, mi, sec = _calendar(float(e.t_gps_s))
         flag = int(e.flag) if int(e.flag) in (0, 1) else 0
         line = f"> {y:4d} {mo:02d} {d:02d} {hh:02d} {mi:02d}{sec:>11s}  {flag:1d}{len(rows):3d}"

@@ -1,0 +1,864 @@
+"""Cycle-slip detection and repair with inertial aiding (Wang & Julien 2017, section 4.4).
+
+The detector works epoch by epoch on time-differenced carrier phase. For the ROVER (moving, unknown
+displacement) each channel i linked to its previous observation gives two between-epoch rows [m]::
+
+    dPhi_i = lambda_i (Phi_i(k) - Phi_i(k-1))            = drho_i + ddt + lambda_i CS_i + noise
+    dP_i   = -lambda_i (D_i(k) + D_i(k-1)) / 2 * dt_s     = drho_i + ddt + noise            (RINEX Doppler sign)
+
+Both are corrected by the paper's delta-rho_corr: the between-epoch range change computed at the
+previous rover position (linearised at the predicted position), the satellite clock change and the
+modelled troposphere/ionosphere change, so that what remains is ``-e_i(k) . dX + ddt (+ lambda_i CS_i)``
+with the rover displacement ``dX`` [m] and the receiver clock change ``ddt`` [m] as common unknowns.
+
+The four steps, per epoch:
+
+1. Doppler-predicted phase test: ``|dPhi_i - dP_i - c|`` against ``T(pfa_step1) sigma_i + margin_cycles
+   lambda_i``; ``c`` is the common receiver clock jump that a Doppler cannot see (ms clock steering),
+   estimated jointly as the median over the channels. LLI-flagged (loss of lock or half cycle) and
+   below-mask channels go to F whatever their test value.
+2. S = channels that passed (augmented to ``min_s_size`` with the smallest test values among the
+   non-flagged ones). Weighted least squares on the S phases (unknowns dX, ddt), plus the inertial
+   prediction rows (predicted displacement with its covariance and, if given, the predicted clock
+   change) when ``inertial_aiding``. A chi-square test (``pfa_step2``) confirms S. Beyond the paper:
+   when it fails and the redundancy allows identification (>= 2), the most inconsistent row (w-test,
+   or the prediction block as a whole) is removed and the test repeated (data snooping as in the
+   paper's innovation test of section 4.3), instead of giving up on S at once.
+3. S confirmed (case a): the slips of F are estimated with the S phases as precise constraints,
+   ``CS_i = (dPhi_i - H_i theta) / lambda_i`` with the full covariance ``(R_F + H_F C_theta H_F^T) /
+   lambda lambda^T``. Otherwise (case b): theta comes from the Dopplers of all channels (and the
+   prediction) and the slips of ALL channels are estimated. With the inertial prediction, S needs only
+   ``5 - n_prediction_rows`` phases (e.g. 2 with a position prediction, 1 with position and clock) - the
+   paper's future work for fewer than 4-5 slip-free satellites.
+4. Output per channel: ``ARC_CONTINUE`` (slip-free, or integer-repaired), ``ARC_CONTINUE_FLOAT`` (float
+   estimate, variance ``float_sigma2_cyc2``) or ``ARC_NEW`` (no usable link: first epoch, gap, method
+   ``reset``/``lli-only`` rules, estimate less precise than the float tie).
+
+Integer repair: the float slips whose standard deviation is below ``repair_max_sigma_cyc`` are fixed by
+integer bootstrapping (sequential conditional rounding, most precise first) on their full covariance.
+The largest prefix whose bootstrapping success rate (Teunissen's lower bound of the integer
+least-squares success rate) is at least ``repair_min_success_rate`` is kept, and it is accepted only when
+the fixed residual ``(a - z)^T Q^-1 (a - z)`` passes a chi-square test at ``repair_pfa``. Half-cycle
+flagged channels are searched on a half-integer grid (``allow_half_cycle``); all others on integers.
+
+The BASE (static, known position ``epoch.base_pos_ecef_m``) has exactly known between-epoch geometry and
+no Doppler in :class:`GnssEpoch`: its only common unknown is its clock change, estimated robustly (median,
+then WLS with chi-square and data snooping), so its slips are found from the phases alone. The
+single-difference decision combines both: ``slip = rover - base``, the worse action, summed variances.
+
+A channel whose previous observation is not at the previous epoch (a short outage, up to ``max_gap_s``)
+is still linked: the phase-derived displacements and clock changes of the intermediate epochs are
+chained (their covariance added to the row), so short blockages need not open new arcs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from scipy import stats as _st
+from scipy.special import ndtr as _ndtr
+
+from fgo_nav.errors import ConfigError
+from fgo_nav.gnss.constants import C_MPS
+from fgo_nav.records import (ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW, LLI_HALF_CYCLE, LLI_SLIP, GnssEpoch,
+                             MotionPrediction, SlipDecision)
+
+log = logging.getLogger(__name__)
+
+METHODS = ("csdr", "lli-only", "reset")
+_CONT, _FLOAT, _NEW = 0, 1, 2
+_ACTION = (ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW)
+
+
+@dataclass(frozen=True)
+class CycleSlipParams:
+    """Parameters of the cycle-slip detector (paper defaults where it gives them).
+
+    Attributes:
+        method: ``"csdr"`` (the four steps), ``"lli-only"`` (new arc at each LLI, else continue) or
+            ``"reset"`` (new arc at each LLI or step-1 failure, no repair).
+        pfa_step1: false-alarm rate of the Doppler-predicted phase test (paper: 0.003).
+        margin_cycles: absolute margin added to the step-1 threshold [cycles] (paper: 1).
+        pfa_step2: false-alarm rate of the chi-square confirmation of S (paper: 0.2).
+        min_s_size: S is augmented to this size before the confirmation (paper: 5).
+        tight_sigma2_cyc2: tie variance of a slip-free or repaired channel [cycle^2] (paper: 1e-8).
+        float_sigma2_cyc2: tie variance of a float slip estimate [cycle^2] (paper: 30^2).
+        inertial_aiding: use the :class:`MotionPrediction` rows in steps 2-3 when one is given.
+        integer_repair: fix precise float slips to integers (else they stay float).
+        phase_sigma_m: zenith standard deviation of one undifferenced phase [m]; with
+            ``elevation_weighting`` sigma(el) = phase_sigma_m * sqrt((1 + 1/sin^2 el) / 2).
+        doppler_sigma_mps: standard deviation of one Doppler, as a range rate [m/s].
+        los_jerk_sigma_mps3: unmodelled line-of-sight jerk [m/s^3]: the trapezoidal integration of the
+            Doppler misses ``dt^3/12 * jerk`` (vehicle manoeuvres).
+        elevation_weighting: scale the phase sigma with elevation.
+        elevation_mask_deg: channels below are not used to estimate the displacement (they go to F).
+        max_gap_s: a channel (or the whole receiver) unseen for longer starts a new arc [s].
+        repair_max_sigma_cyc: float slips less precise than this are not fixed [cycles].
+        repair_min_success_rate: required bootstrapping success rate of the fixed set.
+        repair_pfa: false-alarm rate of the residual test after fixing.
+        allow_half_cycle: search half-cycle slips on channels with the half-cycle LLI bit.
+        max_exclusions: data-snooping iterations of step 2.
+    """
+
+    method: str = "csdr"
+    pfa_step1: float = 0.003
+    margin_cycles: float = 1.0
+    pfa_step2: float = 0.2
+    min_s_size: int = 5
+    tight_sigma2_cyc2: float = 1e-8
+    float_sigma2_cyc2: float = 900.0
+    inertial_aiding: bool = True
+    integer_repair: bool = True
+    phase_sigma_m: float = 0.005
+    doppler_sigma_mps: float = 0.1
+    los_jerk_sigma_mps3: float = 1.0
+    elevation_weighting: bool = True
+    elevation_mask_deg: float = 0.0
+    max_gap_s: float = 5.0
+    repair_max_sigma_cyc: float = 0.15
+    repair_min_success_rate: float = 0.999
+    repair_pfa: float = 0.001
+    allow_half_cycle: bool = True
+    max_exclusions: int = 12
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ConfigError(f"unknown method {self.method!r}, expected one of {METHODS}",
+                              section="cycle_slip", key="method")
+        for key in ("pfa_step1", "pfa_step2", "repair_pfa"):
+            v = getattr(self, key)
+            if not 0.0 < v < 1.0:
+                raise ConfigError(f"must be in (0, 1), got {v}", section="cycle_slip", key=key)
+        if not 0.0 < self.repair_min_success_rate < 1.0:
+            raise ConfigError(f"must be in (0, 1), got {self.repair_min_success_rate}",
+                              section="cycle_slip", key="repair_min_success_rate")
+        for key in ("phase_sigma_m", "doppler_sigma_mps", "max_gap_s", "tight_sigma2_cyc2",
+                    "float_sigma2_cyc2", "repair_max_sigma_cyc"):
+            v = getattr(self, key)
+            if not v > 0.0:
+                raise ConfigError(f"must be > 0, got {v}", section="cycle_slip", key=key)
+        if self.margin_cycles < 0 or self.los_jerk_sigma_mps3 < 0:
+            raise ConfigError("margins must be >= 0", section="cycle_slip")
+        if self.min_s_size < 1:
+            raise ConfigError(f"must be >= 1, got {self.min_s_size}", section="cycle_slip", key="min_s_size")
+
+
+@lru_cache(maxsize=256)
+def _chi2_thr(dof: int, pfa: float) -> float:
+    return float(_st.chi2.isf(pfa, dof))
+
+
+@lru_cache(maxsize=16)
+def _norm_thr(pfa: float) -> float:
+    return float(_st.norm.isf(pfa / 2.0))
+
+
+def _phi(x: np.ndarray) -> np.ndarray:
+    return _ndtr(x)
+
+
+def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: float, min_success: float,
+                  pfa: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Integer bootstrapping of float values with a success-rate bound and a residual test.
+
+    Args:
+        a: float estimates (m,) [cycles].
+        q: their covariance (m, m) [cycle^2].
+        grid: step of each value's grid (1 for integers, 0.5 for half cycles) (m,).
+        max_sigma: values with a larger standard deviation are never fixed [cycles].
+        min_success: required success rate of the fixed subset.
+        pfa: false-alarm rate of the chi-square test on the fixed residual.
+
+    Returns:
+        ``(fixed, z, success_rate)``: boolean mask of the fixed values, the fixed values (meaningful
+        where ``fixed``), and the bootstrapping success rate of the fixed subset (1 when none).
+    """
+    m = a.size
+    fixed = np.zeros(m, bool)
+    z = np.zeros(m)
+    sd = np.sqrt(np.maximum(np.diag(q), 0.0)) / grid
+    cand = np.flatnonzero(sd < max_sigma)
+    if cand.size == 0:
+        return fixed, z, 1.0
+    cand = cand[np.argsort(sd[cand], kind="stable")]
+    u = a[cand] / grid[cand]
+    qu = q[np.ix_(cand, cand)] / np.outer(grid[cand], grid[cand])
+    try:
+        lo = np.linalg.cholesky(qu)
+    except np.linalg.LinAlgError:
+        return fixed, z, 1.0
+    n = cand.size
+    zu = np.zeros(n)
+    w = np.zeros(n)
+    cond_sd = np.diag(lo)
+    p_each = 2.0 * _phi(0.5 / cond_sd) - 1.0
+    p_cum = np.cumprod(p_each)
+    n_fix = int(np.searchsorted(-p_cum, -min_success, side="right"))
+    if n_fix == 0:
+        return fixed, z, 1.0
+    for j in range(n_fix):
+        cond_mean = u[j] - lo[j, :j] @ w[:j]
+        zu[j] = np.round(cond_mean)
+        w[j] = (cond_mean - zu[j]) / lo[j, j]
+    q_fix = float(w[:n_fix] @ w[:n_fix])
+    if q_fix > _chi2_thr(n_fix, pfa):
+        return fixed, z, 1.0
+    idx = cand[:n_fix]
+    fixed[idx] = True
+    z[idx] = zu[:n_fix] * grid[idx]
+    return fixed, z, float(p_cum[n_fix - 1])
+
+
+def _wls(a: np.ndarray, y: np.ndarray):
+    """Whitened least squares: estimate, covariance, whitened residuals, leverages (or None if singular)."""
+    n_ = a.T @ a
+    try:
+        c = np.linalg.inv(n_)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(c)) or np.linalg.cond(n_) > 1e12:
+        return None
+    x = c @ (a.T @ y)
+    v = y - a @ x
+    lev = np.einsum("ij,jk,ik->i", a, c, a)
+    return x, c, v, lev
+
+
+@dataclass
+class _Chan:
+    """The last observation of one channel on one receiver."""
+    idx: int
+    t: float
+    phase: float
+    doppler: float
+    sat_pos: np.ndarray
+    sat_clk: float
+    atmo: float
+    lam: float
+
+
+@dataclass
+class _Side:
+    """Per-receiver result arrays for one epoch (aligned with the epoch's channels)."""
+    action: np.ndarray
+    slip: np.ndarray
+    var: np.ndarray
+    detected: np.ndarray
+    repaired: np.ndarray
+    lli: np.ndarray
+
+    @classmethod
+    def new(cls, n: int) -> "_Side":
+        return cls(np.full(n, _NEW), np.zeros(n), np.full(n, np.inf), np.zeros(n, bool), np.zeros(n, bool),
+                   np.zeros(n, bool))
+
+
+@dataclass
+class _Chain:
+    """Prefix sums of the per-epoch estimated (dX, ddt) and covariance, to link across short outages."""
+    cum: dict = field(default_factory=dict)        # epoch idx -> (sum theta (4,), sum cov (4,4), n_broken)
+
+    def add(self, idx: int, theta, cov) -> None:
+        prev = self.cum.get(idx - 1, (np.zeros(4), np.zeros((4, 4)), 0))
+        if theta is None:
+            self.cum[idx] = (prev[0], prev[1], prev[2] + 1)
+        else:
+            self.cum[idx] = (prev[0] + theta, prev[1] + cov, prev[2])
+        for k in [k for k in self.cum if k < idx - 200]:
+            del self.cum[k]
+
+    def between(self, m: int, k_prev: int):
+        """Sum of theta over epochs m+1..k_prev, its covariance, or None when broken/unknown."""
+        if m == k_prev:
+            return np.zeros(4), np.zeros((4, 4))
+        a, b = self.cum.get(m), self.cum.get(k_prev)
+        if a is None or b is None or b[2] != a[2]:
+            return None
+        return b[0] - a[0], b[1] - a[1]
+
+
+class CycleSlipDetector:
+    """Stateful cycle-slip detector and repairer; one instance per rover(-base) pair, fed epoch by epoch.
+
+    Attributes:
+        params: the :class:`CycleSlipParams`.
+        stats: running counters: ``epochs``, ``epochs_with_slips``, ``slip_free_sats_per_epoch`` (list),
+            ``sat_epochs`` / ``sat_slip_free`` (per satellite), ``case_a``, ``case_b``, ``aided_epochs``,
+            ``repair_attempted`` / ``repair_accepted`` (channels), ``base_slips_detected``.
+    """
+
+    def __init__(self, params: CycleSlipParams | None = None):
+        self.params = params or CycleSlipParams()
+        self.stats: dict = {"epochs": 0, "epochs_with_slips": 0, "slip_free_sats_per_epoch": [],
+                            "sat_epochs": {}, "sat_slip_free": {}, "case_a": 0, "case_b": 0,
+                            "aided_epochs": 0, "repair_attempted": 0, "repair_accepted": 0,
+                            "base_slips_detected": 0, "rover_slips_detected": 0}
+        self._idx = -1
+        self._t_prev: float | None = None
+        self._x_prev: np.ndarray | None = None
+        self._rover: dict[tuple[str, str], _Chan] = {}
+        self._base: dict[tuple[str, str], _Chan] = {}
+        self._chain = _Chain()
+        self._base_chain = _Chain()
+        self._t1 = _norm_thr(self.params.pfa_step1)
+
+    # ------------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget all arcs (the next epoch starts new arcs everywhere)."""
+        self._t_prev = None
+        self._x_prev = None
+        self._rover.clear()
+        self._base.clear()
+        self._chain = _Chain()
+        self._base_chain = _Chain()
+
+    def cs_free_rate(self) -> dict[str, float]:
+        """Share of each satellite's epochs on which it was slip-free (the paper's Tables 4-5)."""
+        n = self.stats["sat_epochs"]
+        return {s: self.stats["sat_slip_free"].get(s, 0) / n[s] for s in sorted(n) if n[s] > 0}
+
+    def process(self, epoch: GnssEpoch, prediction: MotionPrediction | None = None,
+                rover_pos_ecef_m: np.ndarray | None = None) -> dict[tuple[str, str], SlipDecision]:
+        """Decide, for each channel, how its single-difference ambiguity continues at this epoch.
+
+        Args:
+            epoch: the paired epoch (rover, and base when ``epoch.has_base``).
+            prediction: inertial/filter prediction of the rover displacement (and clock change) since the
+                previous epoch given to this detector; used when ``params.inertial_aiding``.
+            rover_pos_ecef_m: best current rover antenna position [m]; when None a code solution is used.
+
+        Returns:
+            ``{(sat, band): SlipDecision}`` for every channel with rover phase (and base phase when the
+            epoch has a base).
+        """
+        p = self.params
+        t = float(epoch.t_gps_s)
+        n = epoch.n
+        if (self._t_prev is not None and not (0.0 < t - self._t_prev <= p.max_gap_s)) or epoch.flag == 1:
+            self.reset()
+        self._idx += 1
+        k = self._idx
+        keys = list(zip(epoch.sats, [str(b) for b in epoch.bands]))
+        phase = np.asarray(epoch.phase_cyc, float)
+        lli = np.asarray(epoch.lli, int) if epoch.lli is not None else np.zeros(n, int)
+        lam = np.asarray(epoch.wavelength_m, float)
+        out_mask = np.isfinite(phase) & np.isfinite(lam)
+        has_base = epoch.has_base and epoch.base_phase_cyc is not None
+        if has_base:
+            out_mask &= np.isfinite(np.asarray(epoch.base_phase_cyc, float))
+
+        x_now = self._rover_position(epoch, rover_pos_ecef_m)
+        rover = self._process_rover(epoch, k, t, phase, lli, lam, prediction, x_now)
+        if has_base:
+            base = self._process_base(epoch, k, lam)
+        else:
+            base = None
+        decisions = self._combine(keys, out_mask, rover, base)
+        self._update_state(epoch, k, t, phase, lam, x_now, has_base)
+        self._update_stats(keys, decisions)
+        self._t_prev = t
+        return decisions
+
+    # ------------------------------------------------------------------------------------------------
+    def _rover_position(self, epoch: GnssEpoch, given) -> np.ndarray | None:
+        if given is not None:
+            x = np.asarray(given, float).reshape(3)
+            if np.all(np.isfinite(x)):
+                return x
+        return code_position(epoch, self._x_prev)
+
+    def _sigma_phase(self, el: np.ndarray) -> np.ndarray:
+        p = self.params
+        if not p.elevation_weighting:
+            return np.full(el.shape, p.phase_sigma_m)
+        s = np.sin(np.clip(np.where(np.isfinite(el), el, 0.5), math.radians(5.0), None))
+        return p.phase_sigma_m * np.sqrt(0.5 + 0.5 / s**2)
+
+    def _links(self, store: dict, keys_idx: np.ndarray, keys, t: float, lam: np.ndarray, sat_pos: np.ndarray):
+        """Channels linkable to a previous observation: mask and the list of previous records."""
+        p = self.params
+        n = len(keys)
+        ok = np.zeros(n, bool)
+        prev: list[_Chan | None] = [None] * n
+        for i in keys_idx:
+            c = store.get(keys[i])
+            if c is None or not (0.0 < t - c.t <= p.max_gap_s) or abs(c.lam - lam[i]) > 1e-9 * lam[i]:
+                continue
+            if not np.all(np.isfinite(sat_pos[i])):
+                continue
+            ok[i] = True
+            prev[i] = c
+        return ok, prev
+
+    def _process_rover(self, epoch, k, t, phase, lli, lam, prediction, x_now) -> _Side:
+        p = self.params
+        n = epoch.n
+        side = _Side.new(n)
+        keys = list(zip(epoch.sats, [str(b) for b in epoch.bands]))
+        lli_slip = (lli & LLI_SLIP) != 0
+        lli_half = (lli & LLI_HALF_CYCLE) != 0
+        side.lli = lli_slip | lli_half
+        sat_pos = np.asarray(epoch.sat_pos_ecef_m, float)
+        have = np.flatnonzero(np.isfinite(phase) & np.isfinite(lam))
+        link, prev = self._links(self._rover, have, keys, t, lam, sat_pos)
+
+        if p.method == "lli-only":
+            side.action[link & ~side.lli] = _CONT
+            side.var[link & ~side.lli] = p.tight_sigma2_cyc2
+            side.slip[:] = 0.0
+            side.detected[link & side.lli] = True
+            self._chain.add(k, None, None)
+            return side
+
+        idx_prev = k - 1
+        geo_ok = self._x_prev is not None
+        chain = []
+        for i in np.flatnonzero(link):
+            ch = self._chain.between(prev[i].idx, idx_prev) if geo_ok else None
+            if ch is None:
+                link[i] = False
+            chain.append(ch)
+        chain = [c for c in chain if c is not None]
+        L = np.flatnonzero(link)
+        theta_store = None
+        if L.size == 0:
+            self._chain.add(k, None, None)
+            return side
+
+        # ---- between-epoch rows, geometry-corrected (delta-rho_corr)
+        x_prev = self._x_prev
+        if prediction is not None and p.inertial_aiding:
+            dx0 = np.asarray(prediction.delta_pos_ecef_m, float).reshape(3)
+        elif x_now is not None:
+            dx0 = x_now - x_prev
+        else:
+            dx0 = np.zeros(3)
+        if not np.all(np.isfinite(dx0)) or np.linalg.norm(dx0) > 500.0 * (t - self._t_prev):
+            dx0 = np.zeros(3)
+        x_lin = x_prev + dx0
+        pr = [prev[i] for i in L]
+        s_k = sat_pos[L]
+        s_r = np.array([c.sat_pos for c in pr])
+        chain_th = np.array([c[0] for c in chain])
+        chain_cov = np.array([c[1] for c in chain])
+        d = s_k - x_lin
+        rho_lin = np.linalg.norm(d, axis=1)
+        e = d / rho_lin[:, None]
+        x_ref = x_prev - chain_th[:, :3]
+        rho_ref = np.linalg.norm(s_r - x_ref, axis=1)
+        geo = rho_lin + e @ dx0 - rho_ref
+        sat_clk = _nz(epoch.sat_clk_s)[L]
+        atmo = _atmo(epoch)[L]
+        corr = geo - C_MPS * (sat_clk - np.array([c.sat_clk for c in pr])) + (atmo - np.array([c.atmo for c in pr]))
+        corr = corr + chain_th[:, 3]
+        lam_l = lam[L]
+        dt_i = t - np.array([c.t for c in pr])
+        h = np.hstack([-e, np.ones((L.size, 1))])
+        h_ref = np.hstack([-(s_r - x_ref) / rho_ref[:, None], np.ones((L.size, 1))])
+        chain_var = np.einsum("ij,ijk,ik->i", h_ref, chain_cov, h_ref)
+        y_phi = lam_l * (phase[L] - np.array([c.phase for c in pr])) - corr
+        el = np.asarray(epoch.el_rad, float)[L]
+        sig_phi = self._sigma_phase(el)
+        var_phi = 2.0 * sig_phi**2 + chain_var
+        dop_k = np.asarray(epoch.doppler_hz, float)[L]
+        dop_r = np.array([c.doppler for c in pr])
+        y_dop = -lam_l * 0.5 * (dop_k + dop_r) * dt_i - corr
+        var_dop = 0.5 * (p.doppler_sigma_mps * dt_i) ** 2 + (p.los_jerk_sigma_mps3 * dt_i**3 / 12.0) ** 2 + chain_var
+        has_dop = np.isfinite(y_dop)
+
+        # ---- step 1: Doppler-predicted phase test, common clock jump estimated jointly
+        forced = side.lli[L].copy()
+        diff = y_phi - y_dop
+        var_t = 2.0 * sig_phi**2 + var_dop - chain_var
+        use = has_dop & ~forced
+        c_jump = float(np.median(diff[use])) if use.sum() >= 3 else 0.0
+        stat1 = np.where(has_dop, np.abs(diff - c_jump) / np.sqrt(var_t), 0.0)
+        pass1 = ~has_dop | (np.abs(diff - c_jump) <= self._t1 * np.sqrt(var_t) + p.margin_cycles * lam_l)
+
+        if p.method == "reset":
+            ok = pass1 & ~forced
+            side.action[L[ok]] = _CONT
+            side.var[L[ok]] = p.tight_sigma2_cyc2
+            side.detected[L[~ok]] = True
+            self._chain.add(k, None, None)
+            return side
+
+        masked = el < math.radians(p.elevation_mask_deg)
+        eligible = ~forced & ~masked
+        in_s = pass1 & eligible
+        if in_s.sum() < p.min_s_size:
+            extra = np.flatnonzero(eligible & ~in_s)
+            extra = extra[np.argsort(stat1[extra], kind="stable")][: p.min_s_size - int(in_s.sum())]
+            in_s[extra] = True
+
+        # ---- inertial prediction rows (whitened)
+        pri_a, pri_y = _prior_rows(prediction) if (prediction is not None and p.inertial_aiding) else (None, None)
+        if pri_a is not None:
+            self.stats["aided_epochs"] += 1
+
+        # ---- step 2: WLS on S and chi-square confirmation with data snooping
+        w_phi = 1.0 / np.sqrt(var_phi)
+        confirmed = False
+        sol = None
+        use_prior = pri_a is not None
+        for _ in range(p.max_exclusions + 1):
+            si = np.flatnonzero(in_s)
+            a_rows = h[si] * w_phi[si, None]
+            y_rows = y_phi[si] * w_phi[si]
+            n_pri = pri_a.shape[0] if use_prior else 0
+            if use_prior:
+                a_rows = np.vstack([a_rows, pri_a])
+                y_rows = np.concatenate([y_rows, pri_y])
+            dof = a_rows.shape[0] - 4
+            if dof < 1 or si.size == 0:
+                break
+            sol = _wls(a_rows, y_rows)
+            if sol is None:
+                break
+            _, _, v, lev = sol
+            chi = float(v @ v)
+            if chi <= _chi2_thr(dof, p.pfa_step2):
+                confirmed = True
+                break
+            if dof < 2:
+                break
+            r = np.maximum(1.0 - lev, 1e-9)
+            w2 = v[: si.size] ** 2 / r[: si.size]
+            worst = int(np.argmax(w2))
+            if use_prior and n_pri:
+                # block test of the prediction: chi-square decrease when its rows are removed
+                a_s = a_rows[: si.size]
+                sol_np = _wls(a_s, y_rows[: si.size]) if si.size >= 4 else None
+                if sol_np is not None:
+                    d_chi = chi - float(sol_np[2] @ sol_np[2])
+                    p_blk = float(_st.chi2.sf(max(d_chi, 0.0), n_pri))
+                    p_row = math.erfc(math.sqrt(0.5 * float(w2[worst])))
+                    if p_blk < p_row and si.size - 4 >= 1:
+                        use_prior = False
+                        continue
+            in_s[si[worst]] = False
+
+        # ---- step 3: slip estimation
+        if confirmed:
+            self.stats["case_a"] += 1
+            theta, c_theta = sol[0], sol[1]
+            est = np.flatnonzero(~in_s)
+            side.action[L[in_s]] = _CONT
+            side.var[L[in_s]] = p.tight_sigma2_cyc2
+        else:
+            self.stats["case_b"] += 1
+            in_s[:] = False
+            rows_a, rows_y = [], []
+            di = np.flatnonzero(has_dop)
+            if di.size:
+                wd = 1.0 / np.sqrt(var_dop[di])
+                rows_a.append(h[di] * wd[:, None])
+                rows_y.append(y_dop[di] * wd)
+            if use_prior:
+                rows_a.append(pri_a)
+                rows_y.append(pri_y)
+            sol = _wls(np.vstack(rows_a), np.concatenate(rows_y)) if rows_a and sum(
+                r.shape[0] for r in rows_a) >= 4 else None
+            if sol is None:
+                self._chain.add(k, None, None)
+                side.detected[L] = forced
+                return side
+            theta, c_theta = sol[0], sol[1]
+            est = np.arange(L.size)
+        theta_store = (theta, c_theta)
+        if est.size:
+            self._estimate_slips(side, L, est, y_phi, var_phi, h, theta, c_theta, lam_l, lli_half[L])
+        side.detected[L[est]] |= forced[est]
+        self._chain.add(k, *theta_store)
+        return side
+
+    def _estimate_slips(self, side: _Side, L, est, y, var, h, theta, c_theta, lam_l, half) -> None:
+        p = self.params
+        he = h[est]
+        a = (y[est] - he @ theta) / lam_l[est]
+        q = (np.diag(var[est]) + he @ c_theta @ he.T) / np.outer(lam_l[est], lam_l[est])
+        self._decide_estimates(side, L[est], a, q, half[est])
+
+    def _decide_estimates(self, side: _Side, chans, a, q, half) -> None:
+        p = self.params
+        grid = np.where(half & p.allow_half_cycle, 0.5, 1.0)
+        if p.integer_repair:
+            sd = np.sqrt(np.diag(q)) / grid
+            self.stats["repair_attempted"] += int(np.sum(sd < p.repair_max_sigma_cyc))
+            fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa)
+            self.stats["repair_accepted"] += int(fixed.sum())
+        else:
+            fixed, z = np.zeros(a.size, bool), np.zeros(a.size)
+        sd_all = np.sqrt(np.diag(q))
+        for j, ch in enumerate(chans):
+            if fixed[j]:
+                side.action[ch] = _CONT
+                side.slip[ch] = z[j]
+                side.var[ch] = p.tight_sigma2_cyc2
+                side.repaired[ch] = True
+                side.detected[ch] = z[j] != 0.0
+            elif sd_all[j] ** 2 <= p.float_sigma2_cyc2:
+                side.action[ch] = _FLOAT
+                side.slip[ch] = a[j]
+                side.var[ch] = p.float_sigma2_cyc2
+                side.detected[ch] = True
+            else:
+                side.action[ch] = _NEW
+                side.detected[ch] = True
+
+    # ------------------------------------------------------------------------------------------------
+    def _process_base(self, epoch: GnssEpoch, k: int, lam: np.ndarray) -> _Side:
+        p = self.params
+        n = epoch.n
+        side = _Side.new(n)
+        keys = list(zip(epoch.sats, [str(b) for b in epoch.bands]))
+        phase = np.asarray(epoch.base_phase_cyc, float)
+        lli = np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(n, int)
+        side.lli = (lli & (LLI_SLIP | LLI_HALF_CYCLE)) != 0
+        half = (lli & LLI_HALF_CYCLE) != 0
+        t_b = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else epoch.t_gps_s)
+        sat_pos = np.asarray(epoch.base_sat_pos_ecef_m if epoch.base_sat_pos_ecef_m is not None
+                             else epoch.sat_pos_ecef_m, float)
+        have = np.flatnonzero(np.isfinite(phase) & np.isfinite(lam))
+        # the base epoch may repeat (lower base rate): a zero interval is a valid link
+        link, prev = self._links(self._base, have, keys, t_b + 1e-9, lam, sat_pos)
+        if p.method == "lli-only" or epoch.base_pos_ecef_m is None:
+            ok = link & ~side.lli
+            side.action[ok] = _CONT
+            side.var[ok] = p.tight_sigma2_cyc2
+            side.detected[link & side.lli] = True
+            self._base_chain.add(k, None, None)
+            return side
+        chain = []
+        for i in np.flatnonzero(link):
+            ch = self._base_chain.between(prev[i].idx, k - 1)
+            if ch is None:
+                link[i] = False
+            else:
+                chain.append(ch)
+        L = np.flatnonzero(link)
+        if L.size == 0:
+            self._base_chain.add(k, None, None)
+            return side
+        xb = np.asarray(epoch.base_pos_ecef_m, float)
+        pr = [prev[i] for i in L]
+        s_r = np.array([c.sat_pos for c in pr])
+        rho = np.linalg.norm(sat_pos[L] - xb, axis=1) - np.linalg.norm(s_r - xb, axis=1)
+        clk = _nz(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else epoch.sat_clk_s)[L]
+        atmo = _atmo(epoch)[L]
+        chain_dt = np.array([c[0][3] for c in chain])
+        chain_var = np.array([c[1][3, 3] for c in chain])
+        y = (lam[L] * (phase[L] - np.array([c.phase for c in pr])) - rho
+             + C_MPS * (clk - np.array([c.sat_clk for c in pr])) - (atmo - np.array([c.atmo for c in pr])) - chain_dt)
+        var = 2.0 * self._sigma_phase(np.asarray(epoch.el_rad, float)[L]) ** 2 + chain_var
+        forced = side.lli[L].copy()
+        use = ~forced
+        if use.sum() < 3:
+            # too few channels to separate the base clock from a slip: trust the non-flagged channels
+            ok = ~forced
+            side.action[L[ok]] = _CONT
+            side.var[L[ok]] = p.tight_sigma2_cyc2
+            side.detected[L[~ok]] = True
+            self._base_chain.add(k, None, None)
+            return side
+        med = float(np.median(y[use]))
+        sd = np.sqrt(var)
+        in_s = use & (np.abs(y - med) <= self._t1 * sd * 1.5 + (p.margin_cycles * lam[L] if p.method == "reset" else 0.0))
+        if p.method == "reset":
+            side.action[L[in_s]] = _CONT
+            side.var[L[in_s]] = p.tight_sigma2_cyc2
+            side.detected[L[~in_s]] = True
+            self._base_chain.add(k, None, None)
+            return side
+        confirmed = False
+        for _ in range(p.max_exclusions + 1):
+            si = np.flatnonzero(in_s)
+            if si.size < 2:
+                break
+            w = 1.0 / var[si]
+            dt_hat = float(np.sum(w * y[si]) / np.sum(w))
+            v = (y[si] - dt_hat) / sd[si]
+            chi = float(v @ v)
+            if chi <= _chi2_thr(si.size - 1, p.pfa_step2):
+                confirmed = True
+                break
+            if si.size < 3:
+                break
+            lev = w / np.sum(w)
+            in_s[si[int(np.argmax(v**2 / (1.0 - lev)))]] = False
+        if not confirmed:
+            self.stats["base_case_b"] = self.stats.get("base_case_b", 0) + 1
+            side.detected[L] = True
+            self._base_chain.add(k, None, None)
+            return side
+        var_dt = 1.0 / float(np.sum(1.0 / var[in_s]))
+        side.action[L[in_s]] = _CONT
+        side.var[L[in_s]] = p.tight_sigma2_cyc2
+        est = np.flatnonzero(~in_s)
+        if est.size:
+            lam_e = lam[L][est]
+            a = (y[est] - dt_hat) / lam_e
+            q = (np.diag(var[est]) + var_dt) / np.outer(lam_e, lam_e)
+            self._decide_estimates(side, L[est], a, q, half[L][est])
+            side.detected[L[est]] |= forced[est]
+        self._base_chain.add(k, np.array([0.0, 0.0, 0.0, dt_hat]), np.diag([0.0, 0.0, 0.0, var_dt]))
+        return side
+
+    # ------------------------------------------------------------------------------------------------
+    def _combine(self, keys, out_mask, rover: _Side, base: _Side | None) -> dict:
+        p = self.params
+        out: dict[tuple[str, str], SlipDecision] = {}
+        for i in np.flatnonzero(out_mask):
+            act = int(rover.action[i])
+            slip = float(rover.slip[i])
+            var = float(rover.var[i])
+            det = bool(rover.detected[i])
+            rep = bool(rover.repaired[i])
+            lli_f = bool(rover.lli[i])
+            if base is not None:
+                act = max(act, int(base.action[i]))
+                slip -= float(base.slip[i])
+                var += float(base.var[i])
+                det |= bool(base.detected[i])
+                rep |= bool(base.repaired[i])
+                lli_f |= bool(base.lli[i])
+                if base.detected[i]:
+                    self.stats["base_slips_detected"] += 1
+            if rover.detected[i]:
+                self.stats["rover_slips_detected"] += 1
+            if act == _NEW:
+                slip, var = 0.0, math.inf
+            elif act == _FLOAT:
+                var = max(var, p.float_sigma2_cyc2)
+            out[keys[i]] = SlipDecision(action=_ACTION[act], slip_cycles=slip, sigma2_cyc2=var, detected=det,
+                                        repaired_integer=rep and act == _CONT, lli=lli_f)
+        return out
+
+    def _update_state(self, epoch: GnssEpoch, k: int, t: float, phase, lam, x_now, has_base: bool) -> None:
+        sat_pos = np.asarray(epoch.sat_pos_ecef_m, float)
+        dop = np.asarray(epoch.doppler_hz, float)
+        clk = _nz(epoch.sat_clk_s)
+        atmo = _atmo(epoch)
+        for i in np.flatnonzero(np.isfinite(phase) & np.isfinite(lam)):
+            key = (epoch.sats[i], str(epoch.bands[i]))
+            self._rover[key] = _Chan(k, t, float(phase[i]), float(dop[i]), sat_pos[i].copy(), float(clk[i]),
+                                     float(atmo[i]), float(lam[i]))
+        if has_base:
+            bp = np.asarray(epoch.base_phase_cyc, float)
+            bpos = np.asarray(epoch.base_sat_pos_ecef_m if epoch.base_sat_pos_ecef_m is not None
+                              else epoch.sat_pos_ecef_m, float)
+            bclk = _nz(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else epoch.sat_clk_s)
+            tb = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else t)
+            for i in np.flatnonzero(np.isfinite(bp) & np.isfinite(lam)):
+                key = (epoch.sats[i], str(epoch.bands[i]))
+                self._base[key] = _Chan(k, tb, float(bp[i]), math.nan, bpos[i].copy(), float(bclk[i]),
+                                        float(atmo[i]), float(lam[i]))
+        else:
+            self._base_chain.add(k, None, None)
+        # a position the next epoch can linearise at; without any, the rover geometry cannot be corrected
+        if x_now is None and self._x_prev is not None:
+            got = self._chain.cum.get(k)
+            prev = self._chain.cum.get(k - 1)
+            if got is not None and prev is not None and got[2] == prev[2]:
+                x_now = self._x_prev + (got[0][:3] - prev[0][:3])
+        self._x_prev = x_now
+        drop = [key for key, c in self._rover.items() if t - c.t > self.params.max_gap_s]
+        for key in drop:
+            del self._rover[key]
+        drop = [key for key, c in self._base.items() if t - c.t > self.params.max_gap_s + 60.0]
+        for key in drop:
+            del self._base[key]
+
+    def _update_stats(self, keys, decisions: dict) -> None:
+        st = self.stats
+        st["epochs"] += 1
+        per_sat: dict[str, bool] = {}
+        any_slip = False
+        for (sat, _band), d in decisions.items():
+            clean = d.action == ARC_CONTINUE and d.slip_cycles == 0.0 and not d.detected
+            per_sat[sat] = per_sat.get(sat, True) and clean
+            any_slip |= d.detected
+        for sat, clean in per_sat.items():
+            st["sat_epochs"][sat] = st["sat_epochs"].get(sat, 0) + 1
+            if clean:
+                st["sat_slip_free"][sat] = st["sat_slip_free"].get(sat, 0) + 1
+        st["epochs_with_slips"] += int(any_slip)
+        st["slip_free_sats_per_epoch"].append(int(sum(per_sat.values())))
+
+
+# ----------------------------------------------------------------------------------------------------
+def _nz(x) -> np.ndarray:
+    a = np.asarray(x, float)
+    return np.where(np.isfinite(a), a, 0.0)
+
+
+def _atmo(epoch: GnssEpoch) -> np.ndarray:
+    """Modelled troposphere minus ionosphere on the PHASE (the ionosphere advances the phase) [m]."""
+    return _nz(epoch.tropo_m) - _nz(epoch.iono_m)
+
+
+def _prior_rows(pred: MotionPrediction):
+    """Whitened rows of the predicted displacement (and clock change) for the unknowns (dX, ddt)."""
+    dx = np.asarray(pred.delta_pos_ecef_m, float).reshape(3)
+    cov = np.asarray(pred.cov_delta_pos_m2, float).reshape(3, 3)
+    if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(cov))):
+        return None, None
+    try:
+        lo = np.linalg.cholesky(0.5 * (cov + cov.T))
+    except np.linalg.LinAlgError:
+        return None, None
+    wi = np.linalg.inv(lo)
+    a = np.zeros((3, 4))
+    a[:, :3] = wi
+    y = wi @ dx
+    if pred.delta_clock_m is not None and pred.var_delta_clock_m2 is not None and pred.var_delta_clock_m2 > 0 \
+            and math.isfinite(pred.delta_clock_m):
+        s = math.sqrt(pred.var_delta_clock_m2)
+        a = np.vstack([a, [0.0, 0.0, 0.0, 1.0 / s]])
+        y = np.concatenate([y, [pred.delta_clock_m / s]])
+    return a, y
+
+
+def code_position(epoch: GnssEpoch, x0=None, n_iter: int = 8) -> np.ndarray | None:
+    """Rough code-only rover position (one clock per system) for the geometry correction, or None [m].
+
+    Its error enters the between-epoch geometry only through the change of the line of sight
+    (about 2e-4 per second), so metre-level accuracy is plenty.
+    """
+    code = np.asarray(epoch.code_m, float)
+    ok = np.isfinite(code) & np.all(np.isfinite(epoch.sat_pos_ecef_m), axis=1) & np.asarray(epoch.sat_ok, bool)
+    # one row per satellite: take the first band's code
+    seen = set()
+    rows = []
+    for i in np.flatnonzero(ok):
+        if epoch.sats[i] not in seen:
+            seen.add(epoch.sats[i])
+            rows.append(i)
+    rows = np.array(rows, int)
+    systems = sorted(set(str(epoch.systems[i]) for i in rows))
+    if rows.size < 3 + len(systems):
+        return None
+    s = np.asarray(epoch.sat_pos_ecef_m, float)[rows]
+    pr = code[rows] + C_MPS * _nz(epoch.sat_clk_s)[rows] - _nz(epoch.tropo_m)[rows] - _nz(epoch.iono_m)[rows]
+    sys_col = np.array([systems.index(str(epoch.systems[i])) for i in rows])
+    x = np.zeros(3) if x0 is None else np.asarray(x0, float).copy()
+    clk = np.zeros(len(systems))
+    for _ in range(n_iter):
+        d = s - x
+        r = np.linalg.norm(d, axis=1)
+        a = np.zeros((rows.size, 3 + len(systems)))
+        a[:, :3] = -d / r[:, None]
+        a[np.arange(rows.size), 3 + sys_col] = 1.0
+        v = pr - (r + clk[sys_col])
+        dx, *_ = np.linalg.lstsq(a, v, rcond=None)
+        x += dx[:3]
+        clk += dx[3:]
+        if np.linalg.norm(dx[:3]) < 1e-3:
+            break
+    if not np.all(np.isfinite(x)) or np.linalg.norm(x) < 6.0e6:
+        return None
+    return x

@@ -1,0 +1,187 @@
+"""Immobility (stop) detection for ZUPT/ZARU, paper section 4.5.1 a).
+
+The vehicle is declared stationary at a GNSS epoch when, over the window ``T_imm`` ending at that epoch,
+every velocity estimate is below 0.5 m/s AND the standard deviation of the measured specific force is below
+``3 sigma_acc0`` (``sigma_acc0`` learned on a known-static stretch), optionally confirmed by a Doppler
+speed below 0.2 m/s.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .records import ImuData
+
+log = logging.getLogger(__name__)
+
+ACC_STD_MODES = ("norm", "axis")
+
+
+@dataclass(frozen=True)
+class ImmobilityParams:
+    """Immobility detector settings.
+
+    Attributes:
+        window_s: ``T_imm``, the window ending at the epoch over which both tests must hold [s].
+        speed_threshold_mps: every velocity estimate in the window must be below this [m/s] (paper 0.5).
+        acc_std_factor: the specific-force std must be below ``acc_std_factor * sigma_acc0`` (paper 3).
+        sigma_acc0_mps2: static specific-force std (from :func:`learn_sigma_acc0`); None uses
+            ``default_sigma_acc0_mps2``.
+        default_sigma_acc0_mps2: fallback for ``sigma_acc0`` [m/s^2] (a MEMS IMU in a car with the engine on).
+        acc_std_mode: ``"norm"`` (std of |f|) or ``"axis"`` (std of each axis, all must pass).
+        use_doppler: require the Doppler speed (when given and finite) to be below the next threshold.
+        doppler_speed_threshold_mps: Doppler confirmation threshold [m/s].
+        min_samples_fraction: a window with fewer IMU samples than this fraction of the expected number
+            (from the median sample interval) is not declared stationary.
+    """
+
+    window_s: float = 1.0
+    speed_threshold_mps: float = 0.5
+    acc_std_factor: float = 3.0
+    sigma_acc0_mps2: float | None = None
+    default_sigma_acc0_mps2: float = 0.02
+    acc_std_mode: str = "norm"
+    use_doppler: bool = True
+    doppler_speed_threshold_mps: float = 0.2
+    min_samples_fraction: float = 0.5
+
+    def __post_init__(self):
+        if self.acc_std_mode not in ACC_STD_MODES:
+            raise ValueError(f"acc_std_mode must be one of {ACC_STD_MODES}, got {self.acc_std_mode!r}")
+        if self.window_s <= 0:
+            raise ValueError(f"window_s must be positive, got {self.window_s}")
+
+
+def _signal(imu: ImuData, mode: str) -> np.ndarray:
+    """(n, m) signal whose std is tested: |f| (m=1) or the three axes; centred to keep sums accurate."""
+    f = np.asarray(imu.accel_mps2, float)
+    x = np.linalg.norm(f, axis=1)[:, None] if mode == "norm" else f
+    return x - np.median(x, axis=0)
+
+
+def learn_sigma_acc0(imu: ImuData, t0: float, t1: float, mode: str = "norm") -> float:
+    """Static specific-force std ``sigma_acc0`` [m/s^2] from a stretch [t0, t1] known to be static.
+
+    Args:
+        imu: IMU samples.
+        t0, t1: the static stretch [s, GPST].
+        mode: ``"norm"`` (std of |f|) or ``"axis"`` (largest per-axis std).
+
+    Raises:
+        ValueError: fewer than 10 samples in the stretch.
+    """
+    if mode not in ACC_STD_MODES:
+        raise ValueError(f"mode must be one of {ACC_STD_MODES}, got {mode!r}")
+    t = np.asarray(imu.t_gps_s, float)
+    sel = (t >= t0) & (t <= t1)
+    if sel.sum() < 10:
+        raise ValueError(f"need at least 10 IMU samples in [{t0}, {t1}], got {int(sel.sum())}")
+    x = _signal(ImuData(t[sel], imu.accel_mps2[sel], imu.gyro_radps[sel]), mode)
+    return float(np.max(np.std(x, axis=0, ddof=1)))
+
+
+def window_acc_std(imu: ImuData, epoch_times_gps_s, window_s: float, mode: str = "norm"):
+    """Std of the specific force over (t - window, t] for each epoch time, vectorised with cumulative sums.
+
+    Returns:
+        (std (n_epochs, m) [m/s^2], number of samples (n_epochs,)); std NaN with fewer than 2 samples.
+    """
+    t = np.asarray(imu.t_gps_s, float)
+    te = np.asarray(epoch_times_gps_s, float)
+    x = _signal(imu, mode)
+    c1 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    c2 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x * x, axis=0)])
+    i1 = np.searchsorted(t, te, side="right")
+    i0 = np.searchsorted(t, te - window_s, side="right")
+    n = (i1 - i0).astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s1 = c1[i1] - c1[i0]
+        s2 = c2[i1] - c2[i0]
+        var = (s2 - s1 * s1 / n[:, None]) / (n[:, None] - 1.0)
+        std = np.sqrt(np.maximum(var, 0.0))
+    std[n < 2] = np.nan
+    return std, i1 - i0
+
+
+def _window_all_below(times: np.ndarray, values: np.ndarray, threshold: float, window_s: float) -> np.ndarray:
+    """Per epoch: every finite value at epochs in (t - window, t] is below threshold (NaN = no estimate)."""
+    bad = np.isfinite(values) & (np.abs(values) >= threshold)
+    cb = np.concatenate([[0], np.cumsum(bad)])
+    i1 = np.searchsorted(times, times, side="right")
+    i0 = np.searchsorted(times, times - window_s, side="right")
+    # the epoch itself is always in its window, even when the window is shorter than the epoch interval
+    i0 = np.minimum(i0, i1 - 1)
+    return (cb[i1] - cb[i0]) == 0
+
+
+def detect_stationary(imu: ImuData, epoch_times_gps_s, speeds_mps=None, params: ImmobilityParams | None = None,
+                      doppler_speeds_mps=None) -> np.ndarray:
+    """Per-epoch stationary flags.
+
+    Args:
+        imu: IMU samples (body frame; the std test does not depend on the frame in ``"norm"`` mode).
+        epoch_times_gps_s: GNSS epoch times (n,) [s], increasing.
+        speeds_mps: velocity estimates (n,) [m/s] at the epochs (INS, GNSS, filter); NaN = no estimate,
+            None = velocity test skipped.
+        params: :class:`ImmobilityParams`.
+        doppler_speeds_mps: Doppler-derived speeds (n,) [m/s] for the optional confirmation; NaN = none.
+
+    Returns:
+        bool array (n,).
+    """
+    p = params or ImmobilityParams()
+    te = np.asarray(epoch_times_gps_s, float)
+    if te.ndim != 1 or (te.size > 1 and np.any(np.diff(te) <= 0)):
+        raise ValueError("epoch_times_gps_s must be a strictly increasing 1-D array")
+    sigma0 = p.sigma_acc0_mps2 if p.sigma_acc0_mps2 is not None else p.default_sigma_acc0_mps2
+    std, n = window_acc_std(imu, te, p.window_s, p.acc_std_mode)
+    t_imu = np.asarray(imu.t_gps_s, float)
+    dt_imu = float(np.median(np.diff(t_imu))) if t_imu.size > 1 else np.inf
+    enough = n >= max(2, p.min_samples_fraction * p.window_s / dt_imu)
+    with np.errstate(invalid="ignore"):
+        flags = enough & np.all(std < p.acc_std_factor * sigma0, axis=1)
+    if speeds_mps is not None:
+        s = np.asarray(speeds_mps, float)
+        if s.shape != te.shape:
+            raise ValueError(f"speeds_mps has shape {s.shape}, expected {te.shape}")
+        flags &= _window_all_below(te, s, p.speed_threshold_mps, p.window_s)
+    if p.use_doppler and doppler_speeds_mps is not None:
+        d = np.asarray(doppler_speeds_mps, float)
+        if d.shape != te.shape:
+            raise ValueError(f"doppler_speeds_mps has shape {d.shape}, expected {te.shape}")
+        with np.errstate(invalid="ignore"):
+            flags &= ~(np.isfinite(d) & (np.abs(d) >= p.doppler_speed_threshold_mps))
+    return flags
+
+
+def stops_from_flags(times_gps_s, flags, min_duration_s: float = 0.0) -> list[tuple[float, float]]:
+    """Runs of stationary epochs as (t_start, t_end) [s] (first and last flagged epoch of each run)."""
+    t = np.asarray(times_gps_s, float)
+    f = np.asarray(flags, bool)
+    if f.size == 0:
+        return []
+    d = np.diff(np.concatenate([[0], f.astype(int), [0]]))
+    starts = np.flatnonzero(d == 1)
+    ends = np.flatnonzero(d == -1) - 1
+    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends) if t[b] - t[a] >= min_duration_s]
+
+
+def mean_gyro_radps(imu: ImuData, t0: float, t1: float) -> np.ndarray:
+    """Mean gyro output over [t0, t1] (3,) [rad/s] (the ZARU measurement of a stop); NaN if no samples."""
+    t = np.asarray(imu.t_gps_s, float)
+    i0, i1 = np.searchsorted(t, t0, side="left"), np.searchsorted(t, t1, side="right")
+    if i1 <= i0:
+        return np.full(3, np.nan)
+    return np.mean(np.asarray(imu.gyro_radps, float)[i0:i1], axis=0)
+
+
+def mean_accel_mps2(imu: ImuData, t0: float, t1: float) -> np.ndarray:
+    """Mean specific force over [t0, t1] (3,) [m/s^2]; NaN if no samples."""
+    t = np.asarray(imu.t_gps_s, float)
+    i0, i1 = np.searchsorted(t, t0, side="left"), np.searchsorted(t, t1, side="right")
+    if i1 <= i0:
+        return np.full(3, np.nan)
+    return np.mean(np.asarray(imu.accel_mps2, float)[i0:i1], axis=0)
