@@ -28,10 +28,11 @@ def _add_run_args(p):
     p.add_argument("--out", type=Path, default=None, help="output folder (default: ./out_<config name>)")
 
 
-def _print_result(res, stream=sys.stdout):
+def _print_result(res, stream=None):
+    stream = stream or sys.stdout
     print(f"mode {res.solution.mode}, solver {res.solution.solver}: {len(res.solution.t_gps_s)} epochs in "
           f"{res.solution.runtime_s:.2f} s", file=stream)
-    if res.metrics:
+    if res.metrics and res.metrics.get("horizontal_error_m", {}).get("p50") is not None:
         h = res.metrics["horizontal_error_m"]
         v = res.metrics["vertical_error_m"]
         print(f"horizontal error p50/p68/p95/p99: {h['p50']:.3f} / {h['p68']:.3f} / {h['p95']:.3f} / {h['p99']:.3f} m;"
@@ -70,6 +71,9 @@ def cmd_evaluate(args) -> int:
     out = args.out or Path("metrics.json")
     write_metrics(out, m)
     h = m["horizontal_error_m"]
+    if h.get("p50") is None:
+        print(f"no solution epoch matches a reference epoch within {args.max_dt} s -> {out}")
+        return 1
     print(f"{m['n_epochs']} epochs, availability {m['availability']:.3f}; horizontal p50/p68/p95/p99 "
           f"{h['p50']:.3f} / {h['p68']:.3f} / {h['p95']:.3f} / {h['p99']:.3f} m -> {out}")
     return 0

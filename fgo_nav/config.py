@@ -271,7 +271,8 @@ class ImuFormat:
     Attributes:
         preset: ``fgo`` (default), ``rtklib_raw`` or ``rtklib_sf``: sets the other keys, which may still be
             given to override single ones.
-        columns: role (time, ax, ay, az, gx, gy, gz) -> column name (with a header) or 0-based index.
+        columns: role (time, ax, ay, az, gx, gy, gz) -> column name (with a header) or 0-based index;
+            roles not given keep the preset's column.
         delimiter: field separator; ``" "`` means any whitespace.
         header: the first (non-skipped) line holds column names.
         accel_unit: ``mps2`` or ``g`` (1 g = 9.80665 m/s^2).
@@ -716,12 +717,17 @@ def _resolve_path(value: str, meta, where: _Where, base_dir: Path, check_files: 
 def _build_section(cls, table: dict, name: str, path, base_dir: Path, check_files: bool):
     if not isinstance(table, dict):
         raise ConfigError(f"expected a table [{name}]", path=path, section=name)
-    if cls is ImuFormat and "preset" in table:
-        preset = table["preset"]
+    if cls is ImuFormat:
+        # A preset sets every key; the file's keys override single ones, and a partial ``columns`` table
+        # overrides single roles of the preset's columns.
+        preset = table.get("preset", "fgo")
         if preset not in _IMU_FORMAT_PRESETS:
             _Where(path, name, "preset").fail(
                 f"expected one of {', '.join(repr(p) for p in _IMU_FORMAT_PRESETS)}", preset)
-        table = {**_IMU_FORMAT_PRESETS[preset], **table}
+        merged = {**_IMU_FORMAT_PRESETS[preset], **table}
+        if isinstance(table.get("columns"), dict):
+            merged["columns"] = {**_IMU_FORMAT_PRESETS[preset]["columns"], **table["columns"]}
+        table = merged
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = typing.get_type_hints(cls)
     kwargs = {}

@@ -165,12 +165,16 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
                   pfa: float) -> tuple[np.ndarray, np.ndarray, float]:
     """Integer bootstrapping of float values with a success-rate bound and a residual test.
 
+    Sequential conditional rounding, always fixing next the value with the smallest CONDITIONAL
+    standard deviation (given the values already fixed): a slip poorly known on its own becomes precise
+    once the others are fixed, because they share the displacement/clock estimate.
+
     Args:
         a: float estimates (m,) [cycles].
         q: their covariance (m, m) [cycle^2].
         grid: step of each value's grid (1 for integers, 0.5 for half cycles) (m,).
-        max_sigma: values with a larger standard deviation are never fixed [cycles].
-        min_success: required success rate of the fixed subset.
+        max_sigma: a value whose conditional standard deviation is larger is not fixed [grid steps].
+        min_success: required bootstrapping success rate of the fixed subset.
         pfa: false-alarm rate of the chi-square test on the fixed residual.
 
     Returns:
@@ -180,37 +184,39 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
     m = a.size
     fixed = np.zeros(m, bool)
     z = np.zeros(m)
-    sd = np.sqrt(np.maximum(np.diag(q), 0.0)) / grid
-    cand = np.flatnonzero(sd < max_sigma)
-    if cand.size == 0:
+    if m == 0:
         return fixed, z, 1.0
-    cand = cand[np.argsort(sd[cand], kind="stable")]
-    u = a[cand] / grid[cand]
-    qu = q[np.ix_(cand, cand)] / np.outer(grid[cand], grid[cand])
-    try:
-        lo = np.linalg.cholesky(qu)
-    except np.linalg.LinAlgError:
+    cu = a / grid
+    cq = q / np.outer(grid, grid)
+    rem = np.ones(m, bool)
+    p_cum = 1.0
+    q_fix = 0.0
+    zu = np.zeros(m)
+    order = []
+    for _ in range(m):
+        dq = np.where(rem, np.diag(cq), np.inf)
+        j = int(np.argmin(dq))
+        var_j = dq[j]
+        if not var_j > 0.0 or var_j >= max_sigma**2:
+            break
+        sd_j = math.sqrt(var_j)
+        p_next = p_cum * (2.0 * float(_ndtr(0.5 / sd_j)) - 1.0)
+        if p_next < min_success:
+            break
+        p_cum = p_next
+        zu[j] = np.round(cu[j])
+        q_fix += (cu[j] - zu[j]) ** 2 / var_j
+        g = cq[:, j] / var_j
+        cu = cu - g * (cu[j] - zu[j])
+        cq = cq - np.outer(g, cq[j, :])
+        rem[j] = False
+        order.append(j)
+    if not order or q_fix > _chi2_thr(len(order), pfa):
         return fixed, z, 1.0
-    n = cand.size
-    zu = np.zeros(n)
-    w = np.zeros(n)
-    cond_sd = np.diag(lo)
-    p_each = 2.0 * _phi(0.5 / cond_sd) - 1.0
-    p_cum = np.cumprod(p_each)
-    n_fix = int(np.searchsorted(-p_cum, -min_success, side="right"))
-    if n_fix == 0:
-        return fixed, z, 1.0
-    for j in range(n_fix):
-        cond_mean = u[j] - lo[j, :j] @ w[:j]
-        zu[j] = np.round(cond_mean)
-        w[j] = (cond_mean - zu[j]) / lo[j, j]
-    q_fix = float(w[:n_fix] @ w[:n_fix])
-    if q_fix > _chi2_thr(n_fix, pfa):
-        return fixed, z, 1.0
-    idx = cand[:n_fix]
+    idx = np.array(order)
     fixed[idx] = True
-    z[idx] = zu[:n_fix] * grid[idx]
-    return fixed, z, float(p_cum[n_fix - 1])
+    z[idx] = zu[idx] * grid[idx]
+    return fixed, z, p_cum
 
 
 def _wls(a: np.ndarray, y: np.ndarray):
@@ -475,9 +481,10 @@ class CycleSlipDetector:
         diff = y_phi - y_dop
         var_t = 2.0 * sig_phi**2 + var_dop - chain_var
         use = has_dop & ~forced
-        c_jump = float(np.median(diff[use])) if use.sum() >= 3 else 0.0
+        thr1 = self._t1 * np.sqrt(var_t) + p.margin_cycles * lam_l
+        c_jump = _consensus_offset(diff[use], thr1[use])
         stat1 = np.where(has_dop, np.abs(diff - c_jump) / np.sqrt(var_t), 0.0)
-        pass1 = ~has_dop | (np.abs(diff - c_jump) <= self._t1 * np.sqrt(var_t) + p.margin_cycles * lam_l)
+        pass1 = ~has_dop | (np.abs(diff - c_jump) <= thr1)
 
         if p.method == "reset":
             ok = pass1 & ~forced
@@ -487,18 +494,22 @@ class CycleSlipDetector:
             self._chain.add(k, None, None)
             return side
 
-        masked = el < math.radians(p.elevation_mask_deg)
-        eligible = ~forced & ~masked
-        in_s = pass1 & eligible
-        if in_s.sum() < p.min_s_size:
-            extra = np.flatnonzero(eligible & ~in_s)
-            extra = extra[np.argsort(stat1[extra], kind="stable")][: p.min_s_size - int(in_s.sum())]
-            in_s[extra] = True
-
         # ---- inertial prediction rows (whitened)
         pri_a, pri_y = _prior_rows(prediction) if (prediction is not None and p.inertial_aiding) else (None, None)
         if pri_a is not None:
             self.stats["aided_epochs"] += 1
+        n_pri = 0 if pri_a is None else pri_a.shape[0]
+
+        masked = el < math.radians(p.elevation_mask_deg)
+        eligible = ~forced & ~masked
+        in_s = pass1 & eligible
+        # the paper's 5 = 4 unknowns + 1 redundancy; prediction rows supply part of it, and augmenting with
+        # step-1 failures (likely slipped) only makes the confirmation harder
+        s_target = max(1, p.min_s_size - n_pri)
+        if in_s.sum() < s_target:
+            extra = np.flatnonzero(eligible & ~in_s)
+            extra = extra[np.argsort(stat1[extra], kind="stable")][: s_target - int(in_s.sum())]
+            in_s[extra] = True
 
         # ---- step 2: WLS on S and chi-square confirmation with data snooping
         w_phi = 1.0 / np.sqrt(var_phi)
@@ -509,7 +520,6 @@ class CycleSlipDetector:
             si = np.flatnonzero(in_s)
             a_rows = h[si] * w_phi[si, None]
             y_rows = y_phi[si] * w_phi[si]
-            n_pri = pri_a.shape[0] if use_prior else 0
             if use_prior:
                 a_rows = np.vstack([a_rows, pri_a])
                 y_rows = np.concatenate([y_rows, pri_y])
@@ -521,6 +531,8 @@ class CycleSlipDetector:
                 break
             _, _, v, lev = sol
             chi = float(v @ v)
+            log.debug("step2 |S|=%d prior=%s dof=%d chi2=%.2f thr=%.2f", si.size, use_prior, dof, chi,
+                      _chi2_thr(dof, p.pfa_step2))
             if chi <= _chi2_thr(dof, p.pfa_step2):
                 confirmed = True
                 break
@@ -529,7 +541,9 @@ class CycleSlipDetector:
             r = np.maximum(1.0 - lev, 1e-9)
             w2 = v[: si.size] ** 2 / r[: si.size]
             worst = int(np.argmax(w2))
-            if use_prior and n_pri:
+            log.debug("  S=%s w=%s stat1=%s v_pri=%s", L[si], np.sqrt(w2).round(1), stat1[si].round(1),
+                      v[si.size:].round(1))
+            if use_prior:
                 # block test of the prediction: chi-square decrease when its rows are removed
                 a_s = a_rows[: si.size]
                 sol_np = _wls(a_s, y_rows[: si.size]) if si.size >= 4 else None
@@ -572,7 +586,6 @@ class CycleSlipDetector:
         theta_store = (theta, c_theta)
         if est.size:
             self._estimate_slips(side, L, est, y_phi, var_phi, h, theta, c_theta, lam_l, lli_half[L])
-        side.detected[L[est]] |= forced[est]
         self._chain.add(k, *theta_store)
         return side
 
@@ -587,8 +600,7 @@ class CycleSlipDetector:
         p = self.params
         grid = np.where(half & p.allow_half_cycle, 0.5, 1.0)
         if p.integer_repair:
-            sd = np.sqrt(np.diag(q)) / grid
-            self.stats["repair_attempted"] += int(np.sum(sd < p.repair_max_sigma_cyc))
+            self.stats["repair_attempted"] += int(a.size)
             fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa)
             self.stats["repair_accepted"] += int(fixed.sum())
         else:
@@ -704,7 +716,6 @@ class CycleSlipDetector:
             a = (y[est] - dt_hat) / lam_e
             q = (np.diag(var[est]) + var_dt) / np.outer(lam_e, lam_e)
             self._decide_estimates(side, L[est], a, q, half[L][est])
-            side.detected[L[est]] |= forced[est]
         self._base_chain.add(k, np.array([0.0, 0.0, 0.0, dt_hat]), np.diag([0.0, 0.0, 0.0, var_dt]))
         return side
 
@@ -791,6 +802,25 @@ class CycleSlipDetector:
 
 
 # ----------------------------------------------------------------------------------------------------
+def _consensus_offset(r: np.ndarray, thr: np.ndarray) -> float:
+    """Common offset of residuals that most of them agree with (0 preferred on ties) [m].
+
+    A median breaks down when more than half of the channels slipped at once (urban canyons); the
+    offset with the largest consensus set does not, as long as the slip-free channels outnumber each
+    group of equal slips.
+    """
+    if r.size == 0:
+        return 0.0
+    cand = np.concatenate([[0.0], r])
+    inl = np.abs(r[:, None] - cand[None, :]) <= thr[:, None]
+    cnt = inl.sum(axis=0)
+    best = np.flatnonzero(cnt == cnt.max())
+    j = best[np.argmin(np.abs(cand[best]))]
+    if j == 0 and cnt[0] == 0:
+        return 0.0
+    return float(np.median(r[inl[:, j]]))
+
+
 def _nz(x) -> np.ndarray:
     a = np.asarray(x, float)
     return np.where(np.isfinite(a), a, 0.0)

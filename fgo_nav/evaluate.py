@@ -100,7 +100,8 @@ def horizontal_errors(sol: Solution | Trajectory, ref: Trajectory, max_dt_s: flo
     return MatchedErrors(
         t_gps_s=ref.t_gps_s[ref_index], err_enu_m=err, horizontal_m=np.hypot(err[:, 0], err[:, 1]),
         vertical_m=np.abs(err[:, 2]), sol_index=sol_index, ref_index=ref_index,
-        quality=None if q is None else np.asarray(q)[sol_index], n_sats=None if ns is None else np.asarray(ns)[sol_index],
+        quality=None if q is None else np.asarray(q)[sol_index],
+        n_sats=None if ns is None else np.asarray(ns)[sol_index],
         n_reference=len(ref_ok), origin_ecef_m=origin)
 
 
@@ -171,6 +172,7 @@ def evaluate(sol: Solution | Trajectory, ref: Trajectory, max_dt_s: float = 0.05
     out["duration_s"] = duration
     out["realtime_factor"] = duration / runtime if runtime > 0 else None
     lat_s = getattr(sol, "epoch_latency_s", None)
+    out["epoch_latency_ms"] = None
     if lat_s is not None and len(lat_s):
         ms = np.asarray(lat_s, float)
         ms = ms[np.isfinite(ms)] * 1e3

@@ -84,7 +84,7 @@ def learn_sigma_acc0(imu: ImuData, t0: float, t1: float, mode: str = "norm") -> 
 
 
 def window_acc_std(imu: ImuData, epoch_times_gps_s, window_s: float, mode: str = "norm"):
-    """Std of the specific force over (t - window, t] for each epoch time, vectorised with cumulative sums.
+    """Std of the specific force of the samples in [t - window, t) for each epoch time, vectorised with cumulative sums.
 
     Returns:
         (std (n_epochs, m) [m/s^2], number of samples (n_epochs,)); std NaN with fewer than 2 samples.
@@ -94,8 +94,9 @@ def window_acc_std(imu: ImuData, epoch_times_gps_s, window_s: float, mode: str =
     x = _signal(imu, mode)
     c1 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
     c2 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x * x, axis=0)])
-    i1 = np.searchsorted(t, te, side="right")
-    i0 = np.searchsorted(t, te - window_s, side="right")
+    # sample i holds over [t_i, t_i+1): the window [t - T, t) takes the samples measured before the epoch
+    i1 = np.searchsorted(t, te, side="left")
+    i0 = np.searchsorted(t, te - window_s, side="left")
     n = (i1 - i0).astype(float)
     with np.errstate(invalid="ignore", divide="ignore"):
         s1 = c1[i1] - c1[i0]

@@ -192,3 +192,36 @@ def write_csv(path, sol: Solution) -> Path:
                              sol.std_enu_m[i], sol.n_sats[i], sol.quality[i], llh[i]) + "\n")
     path.write_text("".join(rows), encoding="ascii")
     return path
+
+
+_KML_COLOURS = {1: "ff00ff00", 2: "ff00aaff", 4: "ffff0000", 5: "ff0000ff", 6: "ff888888"}  # aabbggrr
+
+
+def write_kml(path, sol: Solution, name: str = "fgo_nav solution") -> Path:
+    """Write a Google Earth KML: the track as a line and one point per epoch coloured by Q
+    (green fix, orange float, blue DGNSS, red single, grey dead reckoning). Heights are ellipsoidal and
+    written clamped to the ground, as RTKLIB's pos2kml does by default."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok = np.isfinite(sol.t_gps_s) & np.all(np.isfinite(sol.pos_ecef_m), axis=1)
+    llh = ecef_to_geodetic(sol.pos_ecef_m[ok])
+    lat, lon = np.degrees(llh[:, 0]), np.degrees(llh[:, 1])
+    q = np.asarray(sol.quality)[ok]
+    t = sol.t_gps_s[ok]
+    out = ['<?xml version="1.0" encoding="UTF-8"?>', '<kml xmlns="http://www.opengis.net/kml/2.2">', "<Document>",
+           f"<name>{name}</name>"]
+    for qq, col in _KML_COLOURS.items():
+        out.append(f'<Style id="q{qq}"><IconStyle><color>{col}</color><scale>0.4</scale><Icon><href>'
+                   "http://maps.google.com/mapfiles/kml/shapes/placemark_circle.png</href></Icon></IconStyle></Style>")
+    out.append('<Placemark><name>track</name><Style><LineStyle><color>ffffffff</color><width>1.5</width>'
+               "</LineStyle></Style><LineString><coordinates>")
+    out.extend(f"{a:.9f},{b:.9f},0" for a, b in zip(lon, lat))
+    out.append("</coordinates></LineString></Placemark>")
+    for i in range(len(t)):
+        style = f"#q{int(q[i])}" if int(q[i]) in _KML_COLOURS else "#q5"
+        out.append(f"<Placemark><name></name><description>{format_gpst(t[i])} GPST Q={int(q[i])}</description>"
+                   f"<styleUrl>{style}</styleUrl><Point><coordinates>{lon[i]:.9f},{lat[i]:.9f},0</coordinates>"
+                   "</Point></Placemark>")
+    out += ["</Document>", "</kml>"]
+    path.write_text("\n".join(out) + "\n", encoding="utf-8")
+    return path

@@ -198,6 +198,9 @@ def test_imu_format_preset_and_override(tmp_path, campaign):
     assert f.accel_unit == "g" and f.gyro_unit == "degps" and f.time_base == "ms_since_start"
     assert f.columns["time"] == 6 and f.skip_first_rows == 1 and f.skip_last_rows == 2
     assert f == ImuFormat.from_preset("rtklib_raw", skip_last_rows=2)
+    p = _write(tmp_path, campaign, '[imu_format]\ncolumns = {time = "gps_time"}\n')
+    cols = load_config(p).imu_format.columns
+    assert cols["time"] == "gps_time" and cols["gz"] == "gz_radps"  # other roles keep the preset's names
     p = _write(tmp_path, campaign, '[imu_format]\ncolumns = {time = 0, acx = 1}\n')
     with pytest.raises(ConfigError, match=r"\[imu_format\] columns: unknown column role 'acx'; did you mean ax"):
         load_config(p)

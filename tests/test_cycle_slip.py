@@ -173,7 +173,8 @@ def random_slips(rng, n: int, p_slip: float, p_burst: float, p_small: float = 0.
 
 
 def run_campaign(seed: int, n_epochs: int, aiding: bool, *, n_sats: int = 12, dt_choices=(1.0,),
-                 p_slip: float = 0.02, p_burst: float = 0.05, p_base: float = 0.3, pred_sigma_m: float = 0.03,
+                 p_slip: float = 0.02, p_burst: float = 0.05, p_base: float = 0.3, p_slip_base: float = 0.03,
+                 pred_sigma_m: float = 0.03,
                  clock_pred: bool = True, pos_noise_m: float = 2.0, give_position: bool = True,
                  params: CycleSlipParams | None = None, force_slip_free: int | None = None,
                  doppler_noise_mps: float = 0.1):
@@ -197,7 +198,7 @@ def run_campaign(seed: int, n_epochs: int, aiding: bool, *, n_sats: int = 12, dt
             rs[bad] = rng.integers(1, 101, bad.size) * rng.choice([-1, 1], bad.size)
         bs = np.zeros(n)
         if rng.random() < p_base:
-            bs = random_slips(rng, n, p_slip, 0.0)
+            bs = random_slips(rng, n, p_slip_base, 0.0)
         lli_r = np.where((rs != 0) & (rng.random(n) < 0.7), LLI_SLIP, 0) | np.where(rng.random(n) < 0.003, LLI_SLIP, 0)
         lli_b = np.where((bs != 0) & (rng.random(n) < 0.7), LLI_SLIP, 0)
         ep = sim.observe(rs, bs, lli_r, lli_b)

@@ -191,7 +191,8 @@ def test_orbit_radii_and_beidou_geo_longitudes(matrtk_nav, hk_nav):
     np.testing.assert_allclose(np.degrees(lon[2:]), [110.5, 160.0], atol=0.5)
     assert np.all(np.abs(np.degrees(lat)) < 2.0)
     assert np.all(np.abs(h - 35.786e6) < 0.1e6)
-    assert np.all(np.linalg.norm(st.vel_ecef_mps, axis=1) < 10.0)   # geostationary: nearly still in ECEF
+    # geostationary: only the small inclination (~1 deg, z motion up to ~70 m/s) moves them in ECEF
+    assert np.all(np.linalg.norm(st.vel_ecef_mps, axis=1) < 100.0)
 
 
 def test_glonass_rk4_matches_high_accuracy_integration(hk_nav):

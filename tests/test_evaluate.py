@@ -77,7 +77,6 @@ def test_matching_availability_and_fix_rate():
     assert m["fix_rate"] == pytest.approx(40 / 190)
     assert m["wrong_fix_rate"] == 0.0
     e = horizontal_errors(sol, ref, 0.05)
-    assert set(e.ref_index.tolist()) == set(range(60, 200)) | set()  or len(e.ref_index) == 140
     np.testing.assert_array_equal(e.ref_index, np.arange(60, 200))
     m2 = evaluate(sol, ref, max_dt_s=0.25)
     assert m2["n_epochs"] == 190
@@ -103,7 +102,6 @@ def test_runtime_latency_stats_and_json(tmp_path):
     sol.stats = {"outliers_rejected": {"code": 3, "phase": 1, "doppler": 0}, "cs_free_rate": {"G12": 0.57},
                  "cycle_slips": {"detected": np.int64(4)}}
     sol.quality[:10] = 1
-    sol.pos_ecef_m[5] += [0.0, 0.0, 0.0]
     m = evaluate(sol, ref)
     assert m["realtime_factor"] == pytest.approx(99.0 / 9.9)
     assert m["epoch_latency_ms"]["p50"] == pytest.approx(np.percentile(sol.epoch_latency_s * 1e3, 50))

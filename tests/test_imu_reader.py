@@ -156,3 +156,18 @@ def test_errors_name_the_line(tmp_path):
     assert e.value.line == 1
     with pytest.raises(InputFileError, match="cannot read"):
         read_imu(tmp_path / "missing.csv")
+
+
+def test_load_imu_from_config(drive_dir, tmp_path):
+    from fgo_nav.config import load_config
+    from fgo_nav.io.imu import load_imu
+
+    d = drive_dir / "drive_0708"
+    (tmp_path / "rover.obs").write_text("x")
+    p = tmp_path / "c.toml"
+    p.write_text(f'[inputs]\nrover_obs = "rover.obs"\nimu = "{d / "imu_1934.csv.gz"}"\n'
+                 '[imu_format]\npreset = "rtklib_raw"\n[imu]\ntime_offset_s = -0.125\n')
+    imu = load_imu(load_config(p))  # the .tag file is found next to the log
+    assert imu.t_gps_s[0] == pytest.approx(datetime_to_gps_s(2025, 7, 8, 19, 34, 21.854) - 0.125, abs=1e-6)
+    (tmp_path / "c2.toml").write_text('[inputs]\nrover_obs = "rover.obs"\n')
+    assert load_imu(load_config(tmp_path / "c2.toml")) is None

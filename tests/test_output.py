@@ -5,7 +5,6 @@ from __future__ import annotations
 import gzip
 import shutil
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ import pytest
 from fgo_nav.gnss.geodesy import ecef_to_geodetic, enu_to_ecef, geodetic_to_ecef
 from fgo_nav.gnss.timesys import datetime_to_gps_s
 from fgo_nav.io.reference import read_reference
-from fgo_nav.output import CSV_COLUMNS, SolutionWriter, format_gpst, write_csv, write_pos
+from fgo_nav.output import CSV_COLUMNS, SolutionWriter, format_gpst, write_csv, write_kml, write_pos
 from fgo_nav.records import Solution
 
 
@@ -140,3 +139,18 @@ def test_layout_matches_rnx2rtkp(ucr_dir, tmp_path):
     their_hdr = [ln for ln in out.read_text().splitlines() if ln.startswith("%  GPST")][0]
     our_hdr = [ln for ln in ours_path.read_text().splitlines() if ln.startswith("%  GPST")][0]
     assert our_hdr == their_hdr
+
+
+def test_write_kml(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    sol = _solution(6)
+    sol.pos_ecef_m[2] = np.nan
+    p = write_kml(tmp_path / "solution.kml", sol)
+    root = ET.parse(p).getroot()  # well-formed XML
+    ns = {"k": "http://www.opengis.net/kml/2.2"}
+    points = root.findall(".//k:Point/k:coordinates", ns)
+    assert len(points) == 5
+    lon, lat, _ = (float(x) for x in points[0].text.split(","))
+    llh = ecef_to_geodetic(sol.pos_ecef_m[0])
+    assert lat == pytest.approx(np.degrees(llh[0]), abs=1e-9) and lon == pytest.approx(np.degrees(llh[1]), abs=1e-9)

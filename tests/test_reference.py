@@ -75,8 +75,10 @@ def test_rtklibexplorer_pos_as_is(drive_dir):
 
 def test_pos_week_tow_utc_and_ecef(tmp_path):
     lat, lon, h = 33.990272438, -117.336874177, 276.6488
-    body = f"{lat:14.9f} {lon:14.9f} {h:10.4f}   5  17   3.8347   3.2555   7.6900   0.5685   2.3415  -2.3484   0.00    0.0"
-    hdr = "%  GPST          latitude(deg) longitude(deg)  height(m)   Q  ns   sdn(m)   sde(m)   sdu(m)  sdne(m)  sdeu(m)  sdun(m) age(s)  ratio\n"
+    body = (f"{lat:14.9f} {lon:14.9f} {h:10.4f}   5  17   3.8347   3.2555   7.6900   0.5685   2.3415  -2.3484"
+            "   0.00    0.0")
+    hdr = ("%  GPST          latitude(deg) longitude(deg)  height(m)   Q  ns   sdn(m)   sde(m)   sdu(m)  sdne(m)"
+           "  sdeu(m)  sdun(m) age(s)  ratio\n")
     (tmp_path / "w.pos").write_text(hdr + f"2114   6000.000 {body}\n2114   6001.000 {body}\n")
     w = read_reference(tmp_path / "w.pos")
     np.testing.assert_allclose(w.t_gps_s, week_tow_to_gps_s(2114, 6000.0) + np.array([0.0, 1.0]))
@@ -86,7 +88,8 @@ def test_pos_week_tow_utc_and_ecef(tmp_path):
     (tmp_path / "u.pos").write_text(hdr.replace("GPST", "UTC ") + f"2020/07/12 01:39:42.000 {body}\n")
     u = read_reference(tmp_path / "u.pos")
     assert u.t_gps_s[0] == week_tow_to_gps_s(2114, 6000.0)  # GPST = UTC + 18 s
-    x = "%  GPST                      x-ecef(m)      y-ecef(m)      z-ecef(m)   Q  ns   sdx(m)   sdy(m)   sdz(m)  sdxy(m)  sdyz(m)  sdzx(m) age(s)  ratio\n"
+    x = ("%  GPST                      x-ecef(m)      y-ecef(m)      z-ecef(m)   Q  ns   sdx(m)   sdy(m)   sdz(m)"
+         "  sdxy(m)  sdyz(m)  sdzx(m) age(s)  ratio\n")
     (tmp_path / "x.pos").write_text(x + "2020/07/12 01:40:00.000  -2431159.6307  -4702856.8401   3545706.6392   5  17"
                                         "   2.0000   2.0000   2.0000   0.0000   0.0000   0.0000   0.00    0.0\n")
     e = read_reference(tmp_path / "x.pos")
@@ -110,7 +113,8 @@ def test_csv_standard_names(tmp_path):
     np.testing.assert_allclose(a.vel_enu_mps[0], [1.0, 2.0, 0.5])
     np.testing.assert_allclose(a.rpy_rad[0], [0.0, 0.0, np.pi / 2])
     # tow alone (week from the observations), geodetic columns
-    (tmp_path / "b.csv").write_text("tow_s,lat_deg,lon_deg,height_m\n1000.0,35.0,137.0,100.0\n1001.0,35.0,137.0,100.0\n")
+    (tmp_path / "b.csv").write_text("tow_s,lat_deg,lon_deg,height_m\n1000.0,35.0,137.0,100.0\n"
+                                    "1001.0,35.0,137.0,100.0\n")
     b = read_reference(tmp_path / "b.csv", t_ref_gps_s=t + 5000.0)
     assert b.t_gps_s[0] == t
     np.testing.assert_allclose(b.pos_ecef_m[0], p0, atol=1e-6)
@@ -146,3 +150,15 @@ def test_unsorted_and_duplicate_epochs(tmp_path):
     a = read_reference(tmp_path / "a.csv")
     np.testing.assert_array_equal(a.t_gps_s, [1000000001.0, 1000000002.0])
     assert ecef_to_geodetic(a.pos_ecef_m[0])[2] == pytest.approx(101.0)
+
+
+def test_load_reference_from_config(ucr_dir, tmp_path):
+    from fgo_nav.config import load_config
+    from fgo_nav.io.reference import load_reference
+
+    (tmp_path / "rover.obs").write_text("x")
+    p = tmp_path / "c.toml"
+    p.write_text(f'[inputs]\nrover_obs = "rover.obs"\nreference = "{ucr_dir / "groundtruth.csv.gz"}"\n'
+                 '[reference_format]\npreset = "ucr"\n')
+    ref = load_reference(load_config(p), t_ref_gps_s=datetime_to_gps_s(2020, 7, 12, 1, 36, 24))
+    assert len(ref.t_gps_s) == 3780

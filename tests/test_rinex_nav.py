@@ -273,3 +273,48 @@ def test_week_resolved_against_toc(tmp_path):
     r = nav.kepler["G01"][0]
     assert r.toe_gps_s == 2108 * 604800 + 266384.0
     assert math.isclose(r.toe_gps_s - r.toc_gps_s, 266384.0 - (3 * 86400 + 7184.0))
+
+
+def test_rtklib_convbin_rinex2_and_rinex3_agree(drive_dir, tmp_path):
+    """A real RINEX 2.11 GPS nav file (and a GEO 'H' nav file) written by RTKLIB's convbin from the
+    u-blox log, against the RINEX 3.04 file convbin writes from the same messages."""
+    import shutil
+    import subprocess
+    convbin = shutil.which("convbin")
+    if convbin is None:
+        pytest.skip("RTKLIB convbin not installed")
+    ubx = tmp_path / "walk.ubx"
+    ubx.write_bytes(gzip.decompress((drive_dir / "walk_0827" / "gnss_1730.ubx.gz").read_bytes()))
+    out = {}
+    for ver in ("2.11", "3.04"):
+        d = tmp_path / ver
+        d.mkdir()
+        subprocess.run([convbin, "-r", "ubx", "-v", ver, "-d", str(d), str(ubx)], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=120)
+        out[ver] = read_rinex_nav(d / "walk.nav")
+        assert not out[ver].warnings
+    v2, v3 = out["2.11"], out["3.04"]
+    assert len(v2.kepler) >= 4
+    for sat, recs in v2.kepler.items():
+        assert recs == v3.kepler[sat], sat
+    if (tmp_path / "2.11" / "walk.hnav").exists():       # SBAS GEO navigation: read, nothing kept
+        geo = read_rinex_nav(tmp_path / "2.11" / "walk.hnav")
+        assert not geo.kepler and not geo.glonass and not geo.warnings
+
+
+@pytest.mark.parametrize("fname, ftype, system", [
+    ("hksc155c.20l.gz", "N: GNSS NAV DATA", "E: GALILEO"),
+    ("hksc155c.20l.gz", "L: GALILEO NAV DATA", ""),
+    ("hksc155c.20b.gz", "N: GNSS NAV DATA", "C: BEIDOU"),
+    ("hksc155c.20b.gz", "B: BDS NAV DATA", ""),
+])
+def test_rinex2_layout_galileo_beidou(hk_dir, tmp_path, fname, ftype, system):
+    """RINEX 2-layout Galileo/BeiDou records (2-digit PRN and year, 3X indent) read like the 3.02 ones."""
+    text = gzip.decompress((hk_dir / fname).read_bytes()).decode("latin-1")
+    lines = text.splitlines()
+    body = lines[[i for i, ln in enumerate(lines) if "END OF HEADER" in ln][0] + 1:]
+    rec3 = "\n".join(body[:8]) + "\n"
+    sat = rec3[:3]
+    v3 = read_rinex_nav(_write(tmp_path, "r3.nav", _hdr("3.02", "N: GNSS NAV DATA", system[:1] or sat[0]) + rec3))
+    v2 = read_rinex_nav(_write(tmp_path, "r2.nav", _hdr("2.12", ftype, system) + _v2_from_v3(rec3)))
+    assert v2.kepler[sat] == v3.kepler[sat] and not v2.warnings

@@ -564,3 +564,52 @@ def test_round_trip_ucr_prefix(ucr_dir, tmp_path):
     out = tmp_path / "w.obs"
     write_rinex_obs(out, obs)
     assert_same_obs(obs, read_rinex_obs(out))
+
+
+def test_truncated_gzip_reads_what_was_written(tmp_path):
+    full = (v3_header() + GOOD_BODY * 1).encode()
+    gz = gzip.compress(full)
+    cut = gz[:-40]
+    import zlib
+    expect = zlib.decompressobj(31).decompress(cut)
+    assert 0 < len(expect) < len(full)
+    p = write(tmp_path, cut, "cut.obs.gz")
+    obs = read_rinex_obs(p)
+    n_complete = expect.decode().count(">") - 1
+    assert len(obs.epochs) >= n_complete
+    with pytest.raises(InputFileError, match="corrupt gzip"):
+        read_rinex_obs(write(tmp_path, b"\x1f\x8b" + b"\x00" * 50, "bad.gz"))
+
+
+def test_obs_types_redefined_in_event_block_is_reported(tmp_path):
+    body = (">                              4  1\n"
+            + h("G    2 C1C L1C", "SYS / # / OBS TYPES") + "\n" + GOOD_BODY)
+    obs = read_rinex_obs(write(tmp_path, v3_header() + body, "redef.obs"))
+    n_hdr = len(v3_header().splitlines())
+    assert any(f"redef.obs, line {n_hdr + 2}: SYS / # / OBS TYPES redefined" in w for w in obs.warnings)
+    assert len(obs.epochs) == 3
+
+
+def test_rtklib_reads_written_file_like_the_original(matrtk_dir, tmp_path):
+    """RTKLIB (an independent RINEX reader) gives the same single-point solution on both files."""
+    import shutil
+    import subprocess
+    exe = shutil.which("rnx2rtkp")
+    if exe is None:
+        pytest.skip("rnx2rtkp (RTKLIB) not installed")
+    orig = tmp_path / "rover.obs"
+    orig.write_bytes(gzip.decompress((matrtk_dir / "rover.obs.gz").read_bytes()))
+    nav = tmp_path / "base.nav"
+    nav.write_bytes(gzip.decompress((matrtk_dir / "base.nav.gz").read_bytes()))
+    written = tmp_path / "written.obs"
+    write_rinex_obs(written, read_rinex_obs(orig, bands=("L1", "L2", "L5")))
+
+    def spp(obs_path):
+        out = tmp_path / (obs_path.stem + ".pos")
+        subprocess.run([exe, "-p", "0", "-sys", "G,R,E,C,J", "-o", str(out), str(obs_path), str(nav)],
+                       check=True, capture_output=True, timeout=60)
+        return [l for l in out.read_text().splitlines() if not l.startswith("%")]
+
+    a, b = spp(orig), spp(written)
+    assert len(a) > 290
+    assert a == b

@@ -164,6 +164,7 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
     ion_a, ion_b = nav.ion_alpha, nav.ion_beta
     out: list[GnssEpoch] = []
     n_no_eph = 0
+    n_ok = 0
     for ep in rover.epochs:
         si, bi, lam, kk = _channel_table(ep, bands, systems, nav, slots, rover.signals)
         n = si.size
@@ -176,6 +177,7 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
         states, _t_tx = ephemeris.transmit_states_from_code(nav, sats, ep.t_gps_s, code)
         ok = np.asarray(states.ok, bool) & np.all(np.isfinite(states.pos_ecef_m), axis=1)
         n_no_eph += int(np.sum(~ok))
+        n_ok += int(np.sum(ok))
         clk = _band_clock(states, sys_arr, band_arr, lam)
         code_corr = np.where(ok, code + C_MPS * clk, np.nan)
         x, _ = rough_position(np.where(ok[:, None], states.pos_ecef_m, np.nan), code_corr, sys_arr,
@@ -207,6 +209,11 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
         if j is not None:
             _attach_base(g, base.epochs[j], base, nav, base_pos_ecef_m)
         out.append(g)
+    if n_ok == 0:
+        paths = ", ".join(nav.paths) or "the navigation files"
+        raise DataMismatchError(
+            f"{rover.header.path}: no observed satellite has a valid ephemeris in {paths} (wrong day or "
+            f"constellation?); check [inputs] nav")
     if not out:
         raise DataMismatchError(
             f"{rover.header.path}: no epoch could be positioned (no navigation data for its satellites "

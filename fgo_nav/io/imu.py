@@ -114,8 +114,7 @@ def _split(line: str, delimiter: str) -> list[str]:
 def _find_tag_file(path: Path) -> Path | None:
     candidates = [Path(str(path) + ".tag")]
     if path.suffix == ".gz":
-        candidates.append(path.with_suffix(".tag"))
-        candidates.append(path.with_suffix("").with_suffix(path.with_suffix("").suffix + ".tag"))
+        candidates.append(path.with_suffix(".tag"))  # imu.csv.gz -> imu.csv.tag
     for c in candidates:
         if c.exists():
             return c
@@ -281,3 +280,16 @@ def _to_gps_time(path: Path, t_raw: np.ndarray, fmt: ImuFormat, t_ref_gps_s: flo
                             "not stretching", path, sec[-1], tag.end_gps_s - tag.start_gps_s)
         return start + sec
     raise ConfigError(f"unknown time base {base!r}", section="imu_format", key="time_base")  # pragma: no cover
+
+
+def load_imu(cfg, t_ref_gps_s: float | None = None) -> ImuData | None:
+    """The campaign's IMU log (``[inputs] imu`` read with ``[imu_format]`` and ``[imu] time_offset_s``), or
+    None when the configuration has no IMU.
+
+    Args:
+        cfg: a :class:`fgo_nav.config.Config`.
+        t_ref_gps_s: a GPS time near the data (first observation epoch) [s], for time-of-week stamps.
+    """
+    if cfg.inputs.imu is None:
+        return None
+    return read_imu(cfg.inputs.imu, cfg.imu_format, t_ref_gps_s=t_ref_gps_s, time_offset_s=cfg.imu.time_offset_s)

@@ -95,6 +95,18 @@ def read_reference(path, fmt: ReferenceFormat | None = None, t_ref_gps_s: float 
     return _sorted_unique(traj)
 
 
+def load_reference(cfg, t_ref_gps_s: float | None = None) -> Trajectory | None:
+    """The campaign's reference trajectory (``[inputs] reference`` read with ``[reference_format]``), or None.
+
+    Args:
+        cfg: a :class:`fgo_nav.config.Config`.
+        t_ref_gps_s: a GPS time near the data (first observation epoch) [s], for time-of-week columns.
+    """
+    if cfg.inputs.reference is None:
+        return None
+    return read_reference(cfg.inputs.reference, cfg.reference_format, t_ref_gps_s=t_ref_gps_s)
+
+
 def _detect(path: Path, lines: list[str]) -> str:
     first_data = None
     for ln in lines:

@@ -32,7 +32,6 @@ BDT_WEEK0_GPS_WEEK = 1356
 _BDT_TO_GPST_S = -timesys.BDT_MINUS_GPST_S   # +14 s
 
 _NUM_RE = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[EeDd][+-]?\d+)?")
-_HALF_WEEK_S = timesys.SECONDS_PER_WEEK / 2.0
 
 # Broadcast-orbit lines after the epoch line, per system (RINEX 3; RINEX 3.05 GLONASS has a 4th line).
 _ORBIT_LINES = {"G": 7, "E": 7, "C": 7, "J": 7, "I": 7, "R": 3, "S": 3}

@@ -64,8 +64,8 @@ _V2_DEFAULT_ATTR = {
 _V2_SYSTEMS = ("G", "R", "E", "S", "C", "J")
 
 _V2_EPOCH_RE = re.compile(
-    rb"^ [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d[ \d]{2}\d\.\d{7}  [0-6][ \d]{2}\d")
-_V2_EVENT_RE = re.compile(rb"^ {28}[2-5][ \d]{2}\d")
+    rb"^ [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d[ \d]{2}\d\.\d{7}  [0-6](?:  \d| \d\d|\d\d\d)")
+_V2_EVENT_RE = re.compile(rb"^ {28}[2-5](?:  \d| \d\d|\d\d\d)")
 
 _TIME_SYSTEMS = {"GPS": "GPS", "GLO": "GLO", "GAL": "GAL", "BDT": "BDT", "QZS": "GPS", "IRN": "GPS"}
 
@@ -194,6 +194,8 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
     for i in range(1, n):
         s = lines[i].decode("latin-1").rstrip("\r\n")
         label = s[60:80].strip()
+        if not label and s.rstrip().endswith("END OF HEADER"):
+            label = "END OF HEADER"        # some writers misplace this one label
         if label == "END OF HEADER":
             if v3 and not hdr["obs_types"] or not v3 and not hdr["v2_types"]:
                 raise InputFileError(path, "header lists no observation types "
@@ -201,6 +203,8 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
             if not v3 and len(hdr["v2_types"]) < v2_count:
                 raise InputFileError(path, f"'# / TYPES OF OBSERV' announces {v2_count} types but lists "
                                      f"{len(hdr['v2_types'])}", i + 1)
+            if not v3:
+                del hdr["v2_types"][v2_count:]
             return hdr, i + 1
         if (v3 and s.startswith(">")) or (not v3 and _V2_EPOCH_RE.match(lines[i])):
             raise InputFileError(path, "END OF HEADER missing before the first epoch", i + 1)
@@ -319,6 +323,14 @@ def _epoch_time(y: int, mo: int, d: int, h: int, mi: int, sec_txt: str, time_sys
     return t_int + frac
 
 
+def _check_event_block(lines, start: int, n: int, warn: _Warnings) -> None:
+    for j in range(start, min(start + n, len(lines))):
+        label = lines[j][60:80].strip()
+        if label in (b"SYS / # / OBS TYPES", b"# / TYPES OF OBSERV", b"SYS / SCALE FACTOR"):
+            warn.add(j + 1, f"{label.decode()} redefined inside the file: not supported, the header's "
+                     "definition is kept")
+
+
 _SAT_RE = re.compile(rb"^[A-Z][ \d]\d")
 
 
@@ -360,6 +372,7 @@ def _scan_v3(lines, start, path, time_system, warn: _Warnings) -> list[_Epoch]:
                 n_events += 1
             elif flag != 6:
                 warn.add(i + 1, f"special record (epoch flag {flag}) with {nrec} header line(s) skipped")
+                _check_event_block(lines, i + 1, nrec, warn)
             i += 1 + nrec
             continue
         if flag > 6:
@@ -438,6 +451,7 @@ def _scan_v2(lines, start, path, n_types, time_system, warn: _Warnings) -> list[
                 n_events += 1
             else:
                 warn.add(i + 1, f"special record (epoch flag {flag}) with {nrec} header line(s) skipped")
+                _check_event_block(lines, i + 1, nrec, warn)
             i += 1 + nrec
             continue
         n_sat_lines = max(1, -(-nrec // 12))
@@ -717,7 +731,9 @@ def _decode(lines, epochs, obs_types, scale, version, bands, wanted, priority, w
         idb = mat[:, :3].copy()
         idb[:, 0] = ord(sys_)
         idb[:, 1:3][idb[:, 1:3] == 32] = 48
-        id_ok = ((idb[:, 1:3] >= 48) & (idb[:, 1:3] <= 57)).all(axis=1)
+        digit_ok = (idb[:, 1:3] >= 48) & (idb[:, 1:3] <= 57)
+        id_ok = digit_ok.all(axis=1)
+        idb[:, 1:3][~digit_ok] = 48      # keeps the ids ASCII; those records are rejected below
         sats = idb.view("S3").ravel().astype("U3")
         row_bad = ~id_ok
         # Columns needed: every C/L/D/S of every candidate signal of the kept bands.

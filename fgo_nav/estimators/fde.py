@@ -1,0 +1,64 @@
+"""Innovation-based fault detection and exclusion (paper section 4.3).
+
+Before an epoch's GNSS factors enter the graph, each factor is linearised at the predicted state: its
+whitened row ``a_i`` (Jacobian) and whitened innovation ``r_i`` (minus the whitened error, i.e. measured
+minus predicted in sigma units). With the predicted covariance ``P`` of the involved variables, the
+innovation covariance is ``C = A P A^T + I`` (whitened, so R = I). Then:
+
+1. global test: ``r^T C^-1 r`` against the chi-square quantile ``1 - pfa_global`` with p degrees of freedom;
+2. if it fails, local tests ``|r_i| / sqrt(C_ii)`` against the normal quantile ``1 - pfa_local / 2``; the
+   largest one is rejected (even when no local test fails, as in the paper), and the global test re-run on
+   the remaining measurements until it passes.
+
+Carrier phases are included, so a large slip on a reference satellite shows up as a common failure.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2, norm
+
+
+def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: float = 0.2, pfa_local: float = 0.03,
+                    min_keep: int = 0, max_reject: int | None = None) -> list[int]:
+    """Global/local innovation tests with iterative exclusion of the largest local statistic.
+
+    Args:
+        a: (m, n) whitened Jacobian rows of the m measurements w.r.t. the n predicted state coordinates.
+        r: (m,) whitened innovations.
+        p: (n, n) predicted state covariance (in the same tangent coordinates as ``a``).
+        pfa_global: false-alarm probability of the global chi-square test.
+        pfa_local: false-alarm probability of each local (normal) test.
+        min_keep: never reject below this many remaining measurements.
+        max_reject: upper bound on rejections (default: no bound other than ``min_keep``).
+
+    Returns:
+        Indices (into the m rows) of the rejected measurements, in rejection order.
+    """
+    a = np.asarray(a, float)
+    r = np.asarray(r, float)
+    m = r.shape[0]
+    if m == 0:
+        return []
+    c_full = a @ np.asarray(p, float) @ a.T + np.eye(m)
+    keep = np.ones(m, bool)
+    rejected: list[int] = []
+    local_thr = norm.ppf(1.0 - pfa_local / 2.0)
+    limit = m if max_reject is None else max_reject
+    while keep.sum() > max(min_keep, 0) and len(rejected) < limit:
+        idx = np.flatnonzero(keep)
+        c = c_full[np.ix_(idx, idx)]
+        ri = r[idx]
+        try:
+            sse = float(ri @ np.linalg.solve(c, ri))
+        except np.linalg.LinAlgError:
+            break
+        if sse <= chi2.ppf(1.0 - pfa_global, len(idx)):
+            break
+        w = np.abs(ri) / np.sqrt(np.diag(c))
+        j = int(np.argmax(w))
+        # the paper rejects the largest even when no local test fails; we do the same
+        _ = w[j] > local_thr
+        keep[idx[j]] = False
+        rejected.append(int(idx[j]))
+    return rejected
