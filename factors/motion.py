@@ -217,7 +217,6 @@ def imu_params(noise: ImuNoise, origin_ecef_m, earth_rotation: bool = True) -> g
     p.setIntegrationCovariance(np.eye(3) * noise.integration_sigma ** 2)
     p.setBiasAccCovariance(np.diag(2.0 * np.square(noise.accel_b) / noise.tau_s))
     p.setBiasOmegaCovariance(np.diag(2.0 * np.square(noise.gyro_b) / noise.tau_s))
-    p.setBiasAccOmegaInit(np.zeros((6, 6)))
     if earth_rotation:
         p.setOmegaCoriolis(earth_rate_enu(origin_ecef_m))
     return p

@@ -51,15 +51,17 @@ REFERENCE_COLUMNS = ("week", "tow", "time", "x", "y", "z", "lat", "lon", "height
 
 def _fld(default=None, *, choices: tuple | None = None, length: int | None = None, minimum: float | None = None,
          positive: bool = False, path: bool = False, must_exist: bool = True, items: tuple | None = None,
-         parse=None, unit: str = ""):
+         parse=None, unit: str = "", broadcast: bool = False):
     """A dataclass field with validation metadata.
 
     ``choices``: allowed values (str fields, or items of tuple fields). ``length``: exact list length
-    (a scalar is broadcast to it). ``path``: resolved against the config folder (``must_exist`` checked).
+    (with ``broadcast``, a scalar is accepted for all axes). ``path``: resolved against the config folder
+    (``must_exist`` checked).
     ``parse``: custom converter ``parse(value, where) -> value`` for table-valued keys.
     """
     meta = {"choices": choices, "length": length, "minimum": minimum, "positive": positive, "path": path,
-            "must_exist": must_exist, "items": items, "parse": parse, "unit": unit}
+            "must_exist": must_exist, "items": items, "parse": parse, "unit": unit,
+            "broadcast": broadcast}
     if isinstance(default, (dict, list)):
         d = default
         return field(default_factory=lambda: type(d)(d), metadata=meta)
@@ -227,14 +229,14 @@ class ImuConfig:
         time_offset_s: added to the IMU time stamps (logging delay) [s].
     """
 
-    accel_noise_density: tuple[float, ...] = _fld((8e-4, 7.8e-4, 1e-3), length=3, positive=True,
+    accel_noise_density: tuple[float, ...] = _fld((8e-4, 7.8e-4, 1e-3), length=3, positive=True, broadcast=True,
                                                   unit="m/s/sqrt(s)")
-    gyro_noise_density: tuple[float, ...] = _fld((9.5e-4, 9e-4, 1e-3), length=3, positive=True,
+    gyro_noise_density: tuple[float, ...] = _fld((9.5e-4, 9e-4, 1e-3), length=3, positive=True, broadcast=True,
                                                  unit="rad/s/sqrt(s)")
     accel_bias_instability: tuple[float, ...] = _fld((4.5181e-4, 3.012e-4, 3.012e-4), length=3, positive=True,
-                                                     unit="m/s^2")
+                                                     broadcast=True, unit="m/s^2")
     gyro_bias_instability: tuple[float, ...] = _fld((2.259e-4, 2.259e-4, 3.012e-4), length=3, positive=True,
-                                                    unit="rad/s")
+                                                    broadcast=True, unit="rad/s")
     bias_correlation_time_s: float = _fld(300.0, positive=True, unit="s")
     scale_factor_noise: float = _fld(1e-14, minimum=0.0, unit="1/s")
     scale_factor_correlation_time_s: float = _fld(10800.0, positive=True, unit="s")
@@ -366,7 +368,8 @@ class ConstraintsConfig:
     nhc_sigma_factor: tuple[float, ...] = _fld((0.04, 0.08), length=2, minimum=0.0)
     nhc_sigma_floor_mps: float = _fld(0.05, positive=True, unit="m/s")
     zupt_sigma_mps: float = _fld(0.01, positive=True, unit="m/s")
-    zaru_sigma_radps: tuple[float, ...] = _fld((0.01, 0.01, 0.002), length=3, positive=True, unit="rad/s")
+    zaru_sigma_radps: tuple[float, ...] = _fld((0.01, 0.01, 0.002), length=3, positive=True, unit="rad/s",
+                                               broadcast=True)
     immobility_window_s: float = _fld(1.0, positive=True, unit="s")
     immobility_speed_mps: float = _fld(0.5, positive=True, unit="m/s")
     immobility_acc_std_factor: float = _fld(3.0, positive=True)
@@ -670,7 +673,7 @@ def _convert(value, tp, meta, where: _Where, base_dir: Path, check_files: bool):
     if origin is tuple:
         item_tp = args[0]
         n = meta["length"]
-        if item_tp is float and _is_number(value) and n is not None:
+        if item_tp is float and _is_number(value) and n is not None and meta["broadcast"]:
             value = [value] * n
         if item_tp in (str, Path) and isinstance(value, str):
             value = [value]

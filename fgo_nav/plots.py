@@ -103,6 +103,9 @@ def plot_solution(out_dir, sol: Solution | Trajectory, ref: Trajectory | None = 
         for p in (68, 95):
             ax.axhline(p, color="k", ls=":", lw=0.7)
         ax.set_xscale("log")
+        lo = float(np.percentile(m.horizontal_m, 1)) / 3.0
+        if lo > 0:
+            ax.set_xlim(left=lo)  # the tiny vertical errors of a few epochs would squeeze the curves
         ax.set_xlabel("error [m]")
         ax.set_ylabel("share of matched epochs [%]")
         ax.set_title(f"Cumulative distribution of the error ({len(m.t_gps_s)} epochs)")
@@ -145,26 +148,31 @@ def plot_solution(out_dir, sol: Solution | Trajectory, ref: Trajectory | None = 
     ns = getattr(sol, "n_sats", None)
     if hdop is None:
         hdop = (getattr(sol, "stats", None) or {}).get("hdop")
+    if hdop is not None and len(np.asarray(hdop)) != len(sol.t_gps_s):
+        log.warning("HDOP has %d values for %d epochs: not plotted", len(np.asarray(hdop)), len(sol.t_gps_s))
+        hdop = None
     if ns is not None or hdop is not None:
-        fig, ax = plt.subplots(figsize=(10, 3.8))
+        n_panels = int(ns is not None) + int(hdop is not None)
+        fig, axes = plt.subplots(n_panels, 1, figsize=(10, 2.6 + 1.6 * n_panels), sharex=True, squeeze=False)
+        axes = axes[:, 0]
         tt = _rel_time(sol.t_gps_s[rows], t0)
-        handles = []
+        k = 0
         if ns is not None:
-            handles += ax.plot(tt, np.asarray(ns)[rows], "-", color="tab:blue", lw=0.9, label="satellites used")
-            ax.set_ylabel("satellites used")
+            axes[k].step(tt, np.asarray(ns)[rows], where="post", color="tab:blue", lw=0.9, label="satellites used")
+            axes[k].set_ylabel("satellites used")
+            axes[k].set_title(f"Satellites used per epoch: {label}")
+            k += 1
         if hdop is not None:
-            h = np.asarray(hdop, float)
-            if len(h) == len(sol.t_gps_s):
-                ax2 = ax.twinx() if ns is not None else ax
-                handles += ax2.plot(tt, h[rows], "-", color="tab:orange", lw=0.9, label="HDOP")
-                ax2.set_ylabel("HDOP")
-            else:
-                log.warning("HDOP has %d values for %d epochs: not plotted", len(h), len(sol.t_gps_s))
-        ax.set_xlabel("time since the first " + ("reference" if ref is not None else "solution") + " epoch [s]")
-        ax.set_title(f"Satellites used per epoch: {label}")
-        ax.grid(True, alpha=0.3)
-        if handles:
-            ax.legend(handles=handles, loc="lower right", fontsize=8)
+            h = np.asarray(hdop, float)[rows]
+            axes[k].plot(tt, h, "-", color="tab:orange", lw=0.9, label="HDOP")
+            axes[k].set_ylabel("HDOP")
+            if ns is None:
+                axes[k].set_title(f"HDOP per epoch: {label}")
+        for a in axes:
+            a.grid(True, alpha=0.3)
+            a.legend(loc="upper right", fontsize=8)
+        axes[-1].set_xlabel("time since the first " + ("reference" if ref is not None else "solution")
+                            + " epoch [s]")
         written.append(_save(fig, out / "satellites.png"))
     return written
 

@@ -262,6 +262,9 @@ class GnssEpoch:
             (Saastamoinen) delays [m] (used by standalone; cancel in short-baseline differences).
         base_*: the base station's measurements, satellite positions and models for the same channels;
             None when no base epoch could be paired. ``base_age_s`` = rover time - base time.
+            ``base_iono_m``/``base_tropo_m`` are the base-side models: differenced estimators subtract
+            ``(iono_m + tropo_m) - (base_iono_m + base_tropo_m)`` (for phase: ``-iono + tropo``), which removes
+            the modelled part of the differential atmosphere (height difference, baseline length).
         sat_ok: channel usable (ephemeris found and healthy).
     """
 
@@ -295,6 +298,8 @@ class GnssEpoch:
     base_sat_pos_ecef_m: np.ndarray | None = None
     base_sat_clk_s: np.ndarray | None = None
     base_pos_ecef_m: np.ndarray | None = None
+    base_iono_m: np.ndarray | None = None
+    base_tropo_m: np.ndarray | None = None
 
     @property
     def n(self) -> int:

@@ -59,6 +59,15 @@ def test_klobuchar_known_values():
     assert d[2] / d[0] == pytest.approx((1 + 16 * (0.53 - 5 / 180) ** 3) / slant_zenith, rel=1e-12)
 
 
+def test_klobuchar_broadcasts_over_receivers_and_times():
+    t = timesys.week_tow_to_gps_s(2100, 40000.0) + np.array([0.0, 3600.0, 7200.0])
+    lat, lon = np.array([0.1, 0.5, -0.7]), np.array([2.0, -1.0, 0.3])
+    vec = klobuchar_l1_m(t, lat, lon, 1.0, 0.6, ALPHA, BETA)
+    one = [klobuchar_l1_m(t[i], lat[i], lon[i], 1.0, 0.6, ALPHA, BETA) for i in range(3)]
+    np.testing.assert_array_equal(vec, one)
+    assert saastamoinen_m(lat[:, None], np.array([[0.0], [10.0], [500.0]]), np.full((3, 4), 0.5)).shape == (3, 4)
+
+
 def test_klobuchar_default_coefficients():
     t = timesys.week_tow_to_gps_s(2100, 50400.0)
     d_none = klobuchar_l1_m(t, 0.5, 2.0, 1.0, 0.7)

@@ -133,6 +133,9 @@ def test_list_of_wrong_length(tmp_path, campaign):
 def test_scalar_broadcast_to_axes(tmp_path, campaign):
     p = _write(tmp_path, campaign, "[imu]\naccel_noise_density = 2e-3\n")
     assert load_config(p).imu.accel_noise_density == (2e-3, 2e-3, 2e-3)
+    p = _write(tmp_path, campaign, "[imu]\nlever_arm_body_m = 0.5\n")  # a position is not broadcast
+    with pytest.raises(ConfigError, match=r"\[imu\] lever_arm_body_m: expected a list of numbers"):
+        load_config(p)
 
 
 def test_bad_enum(tmp_path, campaign):

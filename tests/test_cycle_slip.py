@@ -382,13 +382,16 @@ def test_lli_without_slip_is_repaired_to_zero_and_half_cycle():
     det = CycleSlipDetector(CycleSlipParams())
     det.process(sim.observe(z, z, zi, zi), None, sim.x)
     sim.advance(1.0)
+    # the half-cycle grid needs twice the precision: put it on the highest satellite
+    hi = int(np.argmax(elevation_azimuth(sim.sat_state(sim.t)[0], sim.x)[0]))
+    lo = (hi + 1) % n
     lli = zi.copy()
-    lli[1] = LLI_SLIP
-    lli[3] = LLI_HALF_CYCLE
+    lli[lo] = LLI_SLIP
+    lli[hi] = LLI_HALF_CYCLE
     rs = z.copy()
-    rs[3] = 0.5                          # a half-cycle slip on the half-cycle flagged channel
+    rs[hi] = 0.5                         # a half-cycle slip on the half-cycle flagged channel
     d = det.process(sim.observe(rs, z, lli, zi), None, sim.x)
-    d1, d3 = d[(sim.sats[1], "L1")], d[(sim.sats[3], "L1")]
+    d1, d3 = d[(sim.sats[lo], "L1")], d[(sim.sats[hi], "L1")]
     assert d1.action == ARC_CONTINUE and d1.slip_cycles == 0 and d1.lli and not d1.detected
     assert d3.action == ARC_CONTINUE and d3.slip_cycles == 0.5 and d3.repaired_integer
 

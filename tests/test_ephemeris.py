@@ -63,18 +63,18 @@ def _rtklib_satpos(pr, nav, sat, t_gps_s):
 
 
 CASES = {
-    "ucr": ("ucr_riverside_rtk", ("COM3_200712.nav.gz",), {"G", "E", "C"}),
-    "matrtklib": ("matrtklib_static_rtk", ("base.nav.gz",), {"G", "E", "C", "J", "R"}),
-    "hk": ("urbannav_hk_static", HK_C, {"G", "E", "C", "R"}),
+    "ucr": ("ucr_dir", ("COM3_200712.nav.gz",), {"G", "E", "C"}),
+    "matrtklib": ("matrtk_dir", ("base.nav.gz",), {"G", "E", "C", "J", "R"}),
+    "hk": ("hk_dir", HK_C, {"G", "E", "C", "R"}),
 }
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_against_rtklib(case, tmp_path, request):
     pr = pytest.importorskip("pyrtklib")
-    from conftest import shared_path
-    folder, files, systems = CASES[case]
-    paths = [shared_path(folder, f) for f in files]
+    fixture, files, systems = CASES[case]
+    folder = request.getfixturevalue(fixture)
+    paths = [folder / f for f in files]
     mine = read_rinex_nav(paths)
     rtk = _rtklib_nav(pr, paths, tmp_path)
     # This RTKLIB build's Galileo selection 0 keeps records with data-source bit 9 (I/NAV clock).

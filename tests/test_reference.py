@@ -162,3 +162,10 @@ def test_load_reference_from_config(ucr_dir, tmp_path):
                  '[reference_format]\npreset = "ucr"\n')
     ref = load_reference(load_config(p), t_ref_gps_s=datetime_to_gps_s(2020, 7, 12, 1, 36, 24))
     assert len(ref.t_gps_s) == 3780
+
+
+def test_csv_with_byte_order_mark(tmp_path):
+    text = "\ufefft_gps_s,lat_deg,lon_deg,height_m\n1000000001,35,137,101\n"
+    (tmp_path / "bom.csv").write_bytes(text.encode("utf-8"))
+    a = read_reference(tmp_path / "bom.csv")
+    assert a.t_gps_s[0] == 1000000001.0

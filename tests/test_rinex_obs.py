@@ -369,6 +369,10 @@ def test_out_of_order_and_duplicate_epochs(tmp_path):
     assert obs.epochs[1].code_m[0, 0] == 21711278.058     # first occurrence kept
     assert any("2 epoch(s) out of time order" in w for w in obs.warnings)
     assert any("1 epoch(s) with a duplicated time" in w for w in obs.warnings)
+    # An unreadable first occurrence does not take the good duplicate with it.
+    bad_first = e2.replace("21711278.058", "2171127x.058")
+    obs = read_rinex_obs(write(tmp_path, v3_header() + e1 + bad_first + e3 + e2))
+    assert len(obs.epochs) == 3 and obs.epochs[1].code_m[0, 0] == 21711278.058
 
 
 def test_flags_clock_offset_and_events_v3(tmp_path):
@@ -479,7 +483,7 @@ def test_broken_headers(tmp_path):
     with pytest.raises(InputFileError, match=r"notypes.obs, line 4: header lists no observation types"):
         read_rinex_obs(write(tmp_path, no_types + GOOD_BODY, "notypes.obs"))
     bad_count = v3_header(types=("G    5 C1C L1C D1C S1C",))
-    with pytest.raises(InputFileError, match=r"count.obs.*announces 5 types but lists 4"):
+    with pytest.raises(InputFileError, match=r"count.obs, line 3: .*announces 5 types but lists 4"):
         read_rinex_obs(write(tmp_path, bad_count + GOOD_BODY, "count.obs"))
     bad_pos = v3_header(extra=[h(" -2430649.99x6 -4703693.1521  3544979.9129", "APPROX POSITION XYZ")])
     with pytest.raises(InputFileError, match=r"pos.obs, line 4: bad APPROX POSITION XYZ"):
@@ -613,3 +617,38 @@ def test_rtklib_reads_written_file_like_the_original(matrtk_dir, tmp_path):
     a, b = spp(orig), spp(written)
     assert len(a) > 290
     assert a == b
+
+
+@pytest.mark.parametrize("base", ["v3", "v2"])
+def test_random_corruption_never_crashes(tmp_path, base):
+    """Seeded random edits and cuts: the reader returns consistent data or raises InputFileError."""
+    text = (v3_header(types=("G    4 C1C L1C D1C S1C", "R    4 C1C L1C D1C S1C")) + GOOD_BODY
+            if base == "v3" else RINEX211).encode()
+    rng = np.random.default_rng(7)
+    alphabet = np.frombuffer(b" 0123456789.-+>GREx\n\xff\x00ED", np.uint8)
+    p = tmp_path / "fuzz.obs"
+    n_ok = 0
+    for _ in range(200):
+        b = bytearray(text)
+        for _ in range(int(rng.integers(1, 6))):
+            op = int(rng.integers(0, 4))
+            pos = int(rng.integers(0, max(1, len(b))))
+            if op == 0 and b:
+                b[pos] = int(rng.choice(alphabet))
+            elif op == 1:
+                del b[pos:pos + int(rng.integers(1, 30))]
+            elif op == 2:
+                b[pos:pos] = bytes(rng.choice(alphabet, int(rng.integers(1, 10))))
+            else:
+                del b[pos:]
+        p.write_bytes(bytes(b))
+        try:
+            obs = read_rinex_obs(p, bands=("L1", "L2"))
+        except InputFileError as err:
+            assert "fuzz.obs" in str(err)
+            continue
+        n_ok += 1
+        for e in obs.epochs:
+            assert e.code_m.shape == e.phase_cyc.shape == e.lli.shape == (len(e.sats), 2)
+        assert np.all(np.diff(obs.times_gps_s) > 0)
+    assert n_ok > 50

@@ -377,3 +377,69 @@ def carve_gaps(t_gps_s: np.ndarray, fix_pos_nav_m: np.ndarray, gap_starts_s, gap
         fixes[idx] = np.nan
         gaps.append(idx)
     return fixes, gaps
+
+
+def initial_attitude(imu: ImuData, t0: float, course_rad: float, vehicle_R_body=None,
+                     level_window_s: float = 1.0) -> np.ndarray:
+    """nav_R_body at t0: roll/pitch by levelling the mean specific force over [t0, t0 + window] (vehicle at
+    rest or moving steadily), heading such that the vehicle's forward axis points along ``course_rad``
+    (clockwise from north) [rad].
+    """
+    from ..frames import rpy_to_nav_R_body
+
+    f = _segment_acc_mean(imu, t0, t0 + level_window_s)
+    # at rest, FRD: f_body = g (sin(pitch), -sin(roll) cos(pitch), -cos(roll) cos(pitch))
+    roll = np.arctan2(-f[1], -f[2])
+    pitch = np.arctan2(f[0], np.hypot(f[1], f[2]))
+    body_R_vehicle = np.eye(3) if vehicle_R_body is None else np.asarray(vehicle_R_body, float).T
+    R0 = rpy_to_nav_R_body(roll, pitch, 0.0)
+    fwd = R0 @ body_R_vehicle @ np.array([1.0, 0.0, 0.0])
+    c0 = np.arctan2(fwd[0], fwd[1])
+    return rpy_to_nav_R_body(roll, pitch, course_rad - c0)
+
+
+def problem_from_fixes(imu: ImuData, fixes, t_start_s: float, t_end_s: float, p: LooseParams,
+                       rate_hz: float | None = None, good_quality=(1,), min_course_speed_mps: float = 2.0):
+    """A :class:`LooseProblem` from a position-fix trajectory (e.g. an RTKLIB ``.pos``).
+
+    State epochs are the fix epochs in [t_start, t_end] (decimated to ``rate_hz`` if given); fixes whose
+    quality is not in ``good_quality`` become outages. The nav frame is ENU at the first fix.
+    The first state: levelled attitude, heading from the course of the first fix epoch faster than
+    ``min_course_speed_mps`` (the vehicle is assumed to leave its initial stop straight ahead), velocity from
+    the trajectory (zero if it has none).
+
+    Args:
+        imu: IMU samples in the body frame.
+        fixes: :class:`fgo_nav.records.Trajectory` of antenna positions (``vel_enu_mps`` optional).
+        t_start_s, t_end_s: interval [s].
+        p: parameters (``vehicle.vehicle_R_body`` and ``lever_arm_body_m`` are used).
+
+    Returns:
+        (problem, origin_ecef_m, all fixes of the chosen epochs in nav (n, 3) [m], indices into ``fixes``).
+    """
+    from ..gnss.geodesy import ecef_to_enu
+
+    t = np.asarray(fixes.t_gps_s, float)
+    sel = np.flatnonzero((t >= t_start_s) & (t <= t_end_s) & (t >= imu.t_gps_s[0]) & (t <= imu.t_gps_s[-1]))
+    if rate_hz is not None:
+        step = max(1, int(round(1.0 / (rate_hz * np.median(np.diff(t[sel]))))))
+        sel = sel[::step]
+    if sel.size < 2:
+        raise ValueError(f"fewer than 2 fix epochs in [{t_start_s}, {t_end_s}] covered by the IMU")
+    origin = np.asarray(fixes.pos_ecef_m[sel[0]], float)
+    enu = ecef_to_enu(fixes.pos_ecef_m[sel], origin)
+    good = np.ones(sel.size, bool) if fixes.quality is None else np.isin(fixes.quality[sel], good_quality)
+    fix_nav = np.where(good[:, None], enu, np.nan)
+    std = None if fixes.std_enu_m is None else np.asarray(fixes.std_enu_m, float)[sel]
+    if fixes.vel_enu_mps is not None:
+        vel = np.asarray(fixes.vel_enu_mps, float)[sel]
+    else:
+        vel = np.gradient(enu, t[sel], axis=0)
+    speed = np.linalg.norm(vel[:, :2], axis=1)
+    moving = np.flatnonzero(speed > min_course_speed_mps)
+    course = float(np.arctan2(vel[moving[0], 0], vel[moving[0], 1])) if moving.size else 0.0
+    R0 = initial_attitude(imu, t[sel[0]], course, p.vehicle.vehicle_R_body)
+    lever = np.asarray(p.lever_arm_body_m, float)
+    pos0 = enu[0] - R0 @ lever
+    prob = LooseProblem(t[sel], fix_nav, std, imu, gtsam.Pose3(gtsam.Rot3(R0), pos0), vel[0])
+    return prob, origin, enu, sel

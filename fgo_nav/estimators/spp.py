@@ -208,7 +208,9 @@ def dgnss_epoch(g: GnssEpoch, x0, p: SppParams) -> EpochFix | None:
         return None
     use = _mask(g, p) & np.isfinite(g.base_code_m) & np.all(np.isfinite(g.base_sat_pos_ecef_m), axis=1)
     rho_b = np.linalg.norm(g.base_sat_pos_ecef_m - g.base_pos_ecef_m, axis=1)
-    sd = (g.code_m + C_MPS * g.sat_clk_s) - (g.base_code_m + C_MPS * g.base_sat_clk_s) + rho_b
+    atm_r = g.iono_m + g.tropo_m
+    atm_b = np.zeros(g.n) if g.base_tropo_m is None else g.base_iono_m + g.base_tropo_m
+    sd = (g.code_m + C_MPS * g.sat_clk_s - atm_r) - (g.base_code_m + C_MPS * g.base_sat_clk_s - atm_b) + rho_b
     meas = np.where(use, sd, np.nan)
     sigma = np.sqrt(2.0) * measurement_sigma(p.code_sigma_m, g.el_rad, g.cn0_dbhz, p.t_elev_deg, p.cn0_ref_dbhz)
     res, rej = _solve_position(g.sat_pos_ecef_m, meas, sigma, g.systems, x0, p, g.glo_freq_num)

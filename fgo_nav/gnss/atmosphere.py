@@ -51,7 +51,7 @@ def klobuchar_l1_m(t_gps_s, lat_rad, lon_rad, az_rad, el_rad, alpha=None, beta=N
     Args:
         t_gps_s: time [s GPST] (only the time of day matters).
         lat_rad, lon_rad: receiver geodetic latitude and longitude [rad].
-        az_rad, el_rad: satellite azimuth and elevation [rad] (arrays broadcast together).
+        az_rad, el_rad: satellite azimuth and elevation [rad]. All five broadcast together.
         alpha, beta: the 4 + 4 broadcast coefficients [s, s/semicircle^n]; None (or all zero) selects
             RTKLIB's default set.
 
@@ -67,10 +67,10 @@ def klobuchar_l1_m(t_gps_s, lat_rad, lon_rad, az_rad, el_rad, alpha=None, beta=N
     el_sc = el / np.pi
     # Earth-centred angle and ionospheric pierce point [semicircles]
     psi = 0.0137 / (el_sc + 0.11) - 0.022
-    phi = np.clip(float(lat_rad) / np.pi + psi * np.cos(az), -0.416, 0.416)
-    lam = float(lon_rad) / np.pi + psi * np.sin(az) / np.cos(phi * np.pi)
+    phi = np.clip(np.asarray(lat_rad, float) / np.pi + psi * np.cos(az), -0.416, 0.416)
+    lam = np.asarray(lon_rad, float) / np.pi + psi * np.sin(az) / np.cos(phi * np.pi)
     phi_m = phi + 0.064 * np.cos((lam - 1.617) * np.pi)          # geomagnetic latitude
-    tow = float(t_gps_s) % 604800.0
+    tow = np.mod(np.asarray(t_gps_s, float), 604800.0)
     t_local = 43200.0 * lam + tow
     t_local = t_local - np.floor(t_local / 86400.0) * 86400.0
     slant = 1.0 + 16.0 * (0.53 - el_sc) ** 3

@@ -207,12 +207,16 @@ def _kepler_row(rec: KeplerEphemeris) -> np.ndarray:
     return row
 
 
-def _kepler_states(rows: np.ndarray, t: np.ndarray):
-    """Positions, velocities, clocks, drifts of Kepler records ``rows`` (m, 26) at GPST ``t`` (m,)."""
+def _kepler_states(rows: np.ndarray, t_ref: np.ndarray, dt: np.ndarray):
+    """Positions, velocities, clocks, drifts of Kepler records ``rows`` (m, 26) at GPST ``t_ref + dt``.
+
+    The time is split so that ``t - toe`` keeps full precision when ``dt`` is a small offset (a float64
+    GPS time alone resolves only 2.4e-7 s, i.e. 1 mm of satellite motion).
+    """
     (toe, toc, af0, af1, af2, crs, dn, m0, cuc, e, cus, sqrt_a, cic, omega0, cis, i0, crc, omega, omega_dot,
      idot, mu, omge, toes, geo, _tgd, _ok) = rows.T
     a = sqrt_a * sqrt_a
-    tk = t - toe
+    tk = (t_ref - toe) + dt
     n_mean = np.sqrt(mu / (a * a * a)) + dn
     m = m0 + n_mean * tk
     ecc = e
@@ -271,7 +275,7 @@ def _kepler_states(rows: np.ndarray, t: np.ndarray):
         vel[g, 0] = vxg * cth + vy5 * sth + w * (-xg * sth + y5 * cth)
         vel[g, 1] = -vxg * sth + vy5 * cth + w * (-xg * cth - y5 * sth)
         vel[g, 2] = vz5
-    tc = t - toc
+    tc = (t_ref - toc) + dt
     rel_coef = -2.0 * np.sqrt(mu * a) * ecc / _C2
     clk = af0 + af1 * tc + af2 * tc * tc + rel_coef * sin_e
     drift = af1 + 2.0 * af2 * tc + rel_coef * cos_e * ea_dot
@@ -362,25 +366,26 @@ def _glo_grid(rec: GlonassEphemeris) -> _GloGrid:
     return g
 
 
-def _glonass_states(recs: list[GlonassEphemeris], t: np.ndarray):
+def _glonass_states(recs: list[GlonassEphemeris], t_ref: np.ndarray, dt_off: np.ndarray):
     m = len(recs)
     start = np.empty((m, 6))
     h = np.empty(m)
     acc = np.empty((m, 3))
-    toe = np.empty(m)
+    t_k = np.empty(m)
     tau = np.empty(m)
     gam = np.empty(m)
     for j, rec in enumerate(recs):
-        dt = float(t[j]) - rec.toe_gps_s
+        dt = (float(t_ref[j]) - rec.toe_gps_s) + float(dt_off[j])
+        t_k[j] = dt
         # Full 60 s steps towards t, then one partial step: the same sequence as RTKLIB's geph2pos.
         i = int(dt / GLONASS_STEP_S)
         start[j] = _glo_grid(rec).at(i)
         rem = dt - i * GLONASS_STEP_S
         h[j] = rem if abs(rem) > 1e-9 else 0.0
         acc[j] = rec.acc_ecef_mps2
-        toe[j], tau[j], gam[j] = rec.toe_gps_s, rec.tau_n_s, rec.gamma_n
+        tau[j], gam[j] = rec.tau_n_s, rec.gamma_n
     x = _glo_step_vec(start, h, acc) if np.any(h != 0.0) else start
-    clk = -tau + gam * (t - toe)
+    clk = -tau + gam * t_k
     return x[:, :3], x[:, 3:], clk, gam
 
 
@@ -401,11 +406,18 @@ def satellite_states(nav: NavData, sats: Sequence[str], t_tx_gps_s, *, t_eph_gps
     """
     sats = list(sats)
     n = len(sats)
+    t = np.broadcast_to(np.asarray(t_tx_gps_s, float), (n,)).astype(float)
+    t_sel = t if t_eph_gps_s is None else np.broadcast_to(np.asarray(t_eph_gps_s, float), (n,))
+    return _states(nav, sats, t, np.zeros(n), t_sel)
+
+
+def _states(nav: NavData, sats: list[str], t_ref: np.ndarray, dt: np.ndarray, t_sel: np.ndarray) -> SatStates:
+    """States at ``t_ref + dt`` (kept split for precision), records selected at ``t_sel``."""
+    n = len(sats)
     out = SatStates.empty(n)
     if n == 0:
         return out
-    t = np.broadcast_to(np.asarray(t_tx_gps_s, float), (n,)).astype(float)
-    t_sel = t if t_eph_gps_s is None else np.broadcast_to(np.asarray(t_eph_gps_s, float), (n,))
+    t = t_ref + dt
     kep_i, kep_rows, glo_i, glo_recs = [], [], [], []
     for i, sat in enumerate(sats):
         ti = t[i]
@@ -423,7 +435,7 @@ def satellite_states(nav: NavData, sats: Sequence[str], t_tx_gps_s, *, t_eph_gps
     if kep_i:
         idx = np.array(kep_i)
         rows = np.array(kep_rows)
-        pos, vel, clk, drift = _kepler_states(rows, t[idx])
+        pos, vel, clk, drift = _kepler_states(rows, t_ref[idx], dt[idx])
         out.pos_ecef_m[idx] = pos
         out.vel_ecef_mps[idx] = vel
         out.clk_s[idx] = clk
@@ -432,7 +444,7 @@ def satellite_states(nav: NavData, sats: Sequence[str], t_tx_gps_s, *, t_eph_gps
         out.ok[idx] = rows[:, 25] > 0.5
     if glo_i:
         idx = np.array(glo_i)
-        pos, vel, clk, drift = _glonass_states(glo_recs, t[idx])
+        pos, vel, clk, drift = _glonass_states(glo_recs, t_ref[idx], dt[idx])
         out.pos_ecef_m[idx] = pos
         out.vel_ecef_mps[idx] = vel
         out.clk_s[idx] = clk
@@ -441,22 +453,23 @@ def satellite_states(nav: NavData, sats: Sequence[str], t_tx_gps_s, *, t_eph_gps
     return out
 
 
-def _broadcast_clock_s(nav: NavData, sats: Sequence[str], t_sv: np.ndarray, t_sel: float) -> np.ndarray:
-    """Clock polynomial without relativity at satellite-clock time (RTKLIB ``eph2clk``/``geph2clk``)."""
+def _broadcast_clock_s(nav: NavData, sats: Sequence[str], t_rx: float, dt_sv: np.ndarray) -> np.ndarray:
+    """Clock polynomial without relativity at satellite-clock time ``t_rx + dt_sv``, ephemeris selected
+    at ``t_rx`` (RTKLIB ``eph2clk``/``geph2clk``, including their two fixed-point iterations)."""
     out = np.full(len(sats), np.nan)
     for i, sat in enumerate(sats):
-        if not math.isfinite(t_sv[i]):
+        if not math.isfinite(dt_sv[i]):
             continue
-        rec = select_ephemeris(nav, sat, t_sel)
+        rec = select_ephemeris(nav, sat, t_rx)
         if rec is None:
             continue
         if isinstance(rec, GlonassEphemeris):
-            ts = tt = t_sv[i] - rec.toe_gps_s
+            ts = tt = (t_rx - rec.toe_gps_s) + dt_sv[i]
             for _ in range(2):
                 tt = ts - (-rec.tau_n_s + rec.gamma_n * tt)
             out[i] = -rec.tau_n_s + rec.gamma_n * tt
         else:
-            ts = tt = t_sv[i] - rec.toc_gps_s
+            ts = tt = (t_rx - rec.toc_gps_s) + dt_sv[i]
             for _ in range(2):
                 tt = ts - (rec.af0 + rec.af1 * tt + rec.af2 * tt * tt)
             out[i] = rec.af0 + rec.af1 * tt + rec.af2 * tt * tt
@@ -478,16 +491,20 @@ def transmit_states_from_code(nav: NavData, sats: Sequence[str], t_rx_gps_s: flo
         code_m: (n,) pseudoranges [m] (NaN: not available -> ok False).
 
     Returns:
-        (states at t_tx, t_tx [s GPST] per satellite (NaN where unavailable)).
+        (states at t_tx, t_tx [s GPST] per satellite (NaN where unavailable)). The states are computed
+        from ``t_rx`` and the offset separately, so they do not suffer the 2.4e-7 s resolution of the
+        returned float64 ``t_tx``.
     """
     sats = list(sats)
-    code = np.asarray(code_m, float).reshape(len(sats))
-    t_sv = float(t_rx_gps_s) - code / k.C_MPS
-    dt = _broadcast_clock_s(nav, sats, t_sv, float(t_rx_gps_s))
-    t_tx = t_sv - dt
-    states = satellite_states(nav, sats, t_tx, t_eph_gps_s=float(t_rx_gps_s))
-    states.ok &= np.isfinite(t_tx)
-    return states, t_tx
+    n = len(sats)
+    t_rx = float(t_rx_gps_s)
+    code = np.asarray(code_m, float).reshape(n)
+    dt_sv = -code / k.C_MPS
+    dt_tx = dt_sv - _broadcast_clock_s(nav, sats, t_rx, dt_sv)
+    t_ref = np.full(n, t_rx)
+    states = _states(nav, sats, t_ref, dt_tx, t_ref)
+    states.ok &= np.isfinite(dt_tx)
+    return states, t_rx + dt_tx
 
 
 def transmit_states(nav: NavData, sats: Sequence[str], t_rx_gps_s: float, rx_pos_ecef_m,
@@ -512,18 +529,18 @@ def transmit_states(nav: NavData, sats: Sequence[str], t_rx_gps_s: float, rx_pos
     sats = list(sats)
     n = len(sats)
     rx = np.asarray(rx_pos_ecef_m, float).reshape(3)
-    t_true = float(t_rx_gps_s) - float(rx_clock_s)
+    t_ref = np.full(n, float(t_rx_gps_s))
+    t_sel = t_ref - float(rx_clock_s)
     tau = np.full(n, 0.075)
-    states = SatStates.empty(n)
     for _ in range(10):
-        states = satellite_states(nav, sats, t_true - tau, t_eph_gps_s=t_true)
+        states = _states(nav, sats, t_ref, -float(rx_clock_s) - tau, t_sel)
         rot = sagnac_rotate(states.pos_ecef_m, tau)
         new_tau = np.linalg.norm(rot - rx, axis=1) / k.C_MPS
-        done = np.all(~np.isfinite(new_tau) | (np.abs(new_tau - tau) < 1e-12))
+        done = np.all(~np.isfinite(new_tau) | (np.abs(new_tau - tau) < 1e-13))
         tau = np.where(np.isfinite(new_tau), new_tau, tau)
         if done:
             break
-    states = satellite_states(nav, sats, t_true - tau, t_eph_gps_s=t_true)
+    states = _states(nav, sats, t_ref, -float(rx_clock_s) - tau, t_sel)
     states.pos_ecef_m = sagnac_rotate(states.pos_ecef_m, tau)
     states.vel_ecef_mps = sagnac_rotate(states.vel_ecef_mps, tau)
     tau = np.where(np.isfinite(states.pos_ecef_m[:, 0]), tau, np.nan)

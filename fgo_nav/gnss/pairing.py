@@ -124,6 +124,24 @@ def rough_position(sat_pos_ecef_m, code_corr_m, systems, x0=None, n_iter: int = 
     return x, dict(zip(usys, clk))
 
 
+def _geometry(states, x, lam, t_gps_s, ion_a, ion_b):
+    """Rotated satellite states, elevation/azimuth, band-scaled ionosphere and troposphere seen from x."""
+    n = lam.size
+    tau = np.linalg.norm(states.pos_ecef_m - x, axis=1) / C_MPS
+    sat_pos = sagnac_rotate(states.pos_ecef_m, tau)
+    sat_vel = sagnac_rotate(states.vel_ecef_mps, tau)
+    el, az = elevation_azimuth(sat_pos, x)
+    lat, lon, h = ecef_to_geodetic(x)
+    el0 = np.maximum(np.nan_to_num(el, nan=0.0), 0.0)
+    tropo = np.asarray(atmosphere.saastamoinen_m(lat, h, el0), float) * np.ones(n)
+    if ion_a is not None and ion_b is not None:
+        iono = np.asarray(atmosphere.klobuchar_l1_m(t_gps_s, lat, lon, az, el0, ion_a, ion_b), float)
+    else:
+        iono = np.zeros(n)
+    iono = iono * (FREQ_L1 * lam / C_MPS) ** 2
+    return sat_pos, sat_vel, el, az, iono, tropo
+
+
 def _nearest_base(base_times: np.ndarray, t: float, max_age_s: float) -> int | None:
     if base_times.size == 0:
         return None
@@ -186,25 +204,24 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
             x = x_prev
         if x is None:
             continue  # no position yet: cannot form geometry
+        # second pass with the modelled atmosphere: the models depend on the height (~0.3 mm of zenith
+        # troposphere per metre), so the geometry point must be good to ~1 m, not only ~10 m
+        for _ in range(2):
+            sat_pos, sat_vel, el, az, iono, tropo = _geometry(states, x, lam, ep.t_gps_s, ion_a, ion_b)
+            x2, _ = rough_position(np.where(ok[:, None], states.pos_ecef_m, np.nan), code_corr - iono - tropo,
+                                   sys_arr, x)
+            if x2 is None:
+                break
+            x = x2
         x_prev = x
-        tau = np.linalg.norm(states.pos_ecef_m - x, axis=1) / C_MPS
-        sat_pos = sagnac_rotate(states.pos_ecef_m, tau)
-        sat_vel = sagnac_rotate(states.vel_ecef_mps, tau)
-        el, az = elevation_azimuth(sat_pos, x)
-        lat, lon, h = ecef_to_geodetic(x)
-        tropo = atmosphere.saastamoinen_m(lat, h, np.maximum(el, 0.0))
-        if ion_a is not None and ion_b is not None:
-            iono = atmosphere.klobuchar_l1_m(ep.t_gps_s, lat, lon, az, np.maximum(el, 0.0), ion_a, ion_b)
-        else:
-            iono = np.zeros(n)
-        iono = np.asarray(iono, float) * (FREQ_L1 * lam / C_MPS) ** 2
+        sat_pos, sat_vel, el, az, iono, tropo = _geometry(states, x, lam, ep.t_gps_s, ion_a, ion_b)
         g = GnssEpoch(
             t_gps_s=ep.t_gps_s, sats=sats, systems=sys_arr, bands=band_arr, wavelength_m=lam, glo_freq_num=kk,
             code_m=code, phase_cyc=ep.phase_cyc[si, bi], doppler_hz=ep.doppler_hz[si, bi],
             cn0_dbhz=ep.cn0_dbhz[si, bi], lli=ep.lli[si, bi].astype(np.int8),
             sat_pos_ecef_m=sat_pos, sat_vel_ecef_mps=sat_vel, sat_clk_s=clk,
             sat_clk_drift_sps=np.asarray(states.clk_drift_sps, float), el_rad=el, az_rad=az,
-            iono_m=iono, tropo_m=np.asarray(tropo, float) * np.ones(n), sat_ok=ok, flag=ep.flag)
+            iono_m=iono, tropo_m=tropo, sat_ok=ok, flag=ep.flag)
         j = _nearest_base(base_times, ep.t_gps_s, params.max_base_age_s) if base is not None else None
         if j is not None:
             _attach_base(g, base.epochs[j], base, nav, base_pos_ecef_m)
@@ -243,6 +260,8 @@ def _attach_base(g: GnssEpoch, bep: ObsEpoch, base: ObsData, nav: NavData, base_
     have = np.isfinite(code)
     pos = np.full((n, 3), np.nan)
     clk = np.full(n, np.nan)
+    iono = np.full(n, np.nan)
+    tropo = np.full(n, np.nan)
     if np.any(have):
         sats_b = [s for s, h in zip(g.sats, have) if h]
         st, _ = ephemeris.transmit_states_from_code(nav, sats_b, bep.t_gps_s, code[have])
@@ -254,6 +273,9 @@ def _attach_base(g: GnssEpoch, bep: ObsEpoch, base: ObsData, nav: NavData, base_
         c = _band_clock(st, g.systems[have], g.bands[have], g.wavelength_m[have])
         c[~ok] = np.nan
         clk[have] = c
+        _, _, _, _, io, tr = _geometry(st, base_pos, g.wavelength_m[have], bep.t_gps_s, nav.ion_alpha, nav.ion_beta)
+        iono[have] = io
+        tropo[have] = tr
     g.base_t_gps_s = bep.t_gps_s
     g.base_age_s = g.t_gps_s - bep.t_gps_s
     g.base_code_m = code
@@ -263,3 +285,5 @@ def _attach_base(g: GnssEpoch, bep: ObsEpoch, base: ObsData, nav: NavData, base_
     g.base_sat_pos_ecef_m = pos
     g.base_sat_clk_s = clk
     g.base_pos_ecef_m = base_pos
+    g.base_iono_m = iono
+    g.base_tropo_m = tropo

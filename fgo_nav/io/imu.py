@@ -44,7 +44,7 @@ def read_text(path) -> str:
         except (OSError, EOFError) as err:
             raise InputFileError(path, f"corrupt gzip file: {err}") from None
     try:
-        return raw.decode("utf-8")
+        return raw.decode("utf-8-sig")  # drops a byte-order mark that spreadsheet exports put first
     except UnicodeDecodeError:
         return raw.decode("latin-1")
 

@@ -200,6 +200,10 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
             if v3 and not hdr["obs_types"] or not v3 and not hdr["v2_types"]:
                 raise InputFileError(path, "header lists no observation types "
                                      f"({'SYS / # / OBS TYPES' if v3 else '# / TYPES OF OBSERV'} missing)", i + 1)
+            for sys_, v in hdr["obs_types"].items():
+                if len(v) - 1 != v[0]:
+                    raise InputFileError(path, f"SYS / # / OBS TYPES of system {sys_} announces {v[0]} types but "
+                                         f"lists {len(v) - 1}", hdr["_obs_line"][sys_])
             if not v3 and len(hdr["v2_types"]) < v2_count:
                 raise InputFileError(path, f"'# / TYPES OF OBSERV' announces {v2_count} types but lists "
                                      f"{len(hdr['v2_types'])}", i + 1)
@@ -233,6 +237,7 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
                 except ValueError:
                     raise InputFileError(path, f"bad number of observation types {s[3:6]!r}", i + 1) from None
                 hdr["obs_types"][cur_sys] = [cnt]
+                hdr.setdefault("_obs_line", {})[cur_sys] = i + 1
             elif cur_sys is None:
                 raise InputFileError(path, "SYS / # / OBS TYPES continuation without a system", i + 1)
             hdr["obs_types"][cur_sys].extend(s[7 + 4 * k:10 + 4 * k].strip() for k in range(13)
@@ -608,10 +613,6 @@ def read_rinex_obs(path, bands=("L1",), systems=None, signal_priority=None) -> O
 
     if v3:
         obs_types = {s: tuple(v[1:]) for s, v in hdr["obs_types"].items()}
-        for s, v in hdr["obs_types"].items():
-            if len(v) - 1 != v[0]:
-                raise InputFileError(path, f"SYS / # / OBS TYPES of system {s} announces {v[0]} types but "
-                                     f"lists {len(v) - 1}", data_start)
     else:
         obs_types = _v2_attribute_table(hdr["v2_types"], priority)
 
@@ -632,20 +633,13 @@ def read_rinex_obs(path, bands=("L1",), systems=None, signal_priority=None) -> O
     t_arr = np.array([e.t_gps_s for e in epochs], dtype=np.float64)
     n_back = int(np.count_nonzero(np.diff(t_arr) < 0)) if len(t_arr) > 1 else 0
     order = np.argsort(t_arr, kind="stable")
-    ts_sorted = t_arr[order]
-    keep = np.ones(len(order), bool)
-    if len(order) > 1:
-        keep[1:] = ts_sorted[1:] != ts_sorted[:-1]
-    n_dup = int(np.count_nonzero(~keep))
     if n_back:
         warn.add(None, f"{n_back} epoch(s) out of time order; epochs sorted by time")
-    if n_dup:
-        warn.add(None, f"{n_dup} epoch(s) with a duplicated time dropped (first kept)")
-    epochs = [epochs[k] for k in order[keep]]
+    epochs = [epochs[k] for k in order]
 
     signals, rows = _decode(lines, epochs, obs_types, hdr["scale"], version, bands, wanted, priority, warn)
 
-    # Assemble epochs (malformed ones were dropped by _decode and reported there).
+    # Assemble epochs (malformed and duplicated ones were dropped by _decode and reported there).
     kept_epochs, rec_epoch, sats_arr, code, phase, dopp, cn0, lli = rows
     bounds = np.searchsorted(rec_epoch, np.arange(len(epochs) + 1))
     out: list[ObsEpoch] = []
@@ -672,9 +666,8 @@ def _decode(lines, epochs, obs_types, scale, version, bands, wanted, priority, w
     """Decode all satellite records of all epochs, system by system, on fixed-width byte matrices."""
     v3 = version >= 3.0
     nb = len(bands)
-    # Records: (epoch index, sat id bytes, record bytes starting at the first observation field).
+    # Records per system: (epoch index, line index) in RINEX 3, (epoch index, (sat id, lines)) in RINEX 2.
     by_sys: dict[str, list] = {}
-    n_bad_id = 0
     epoch_bad = np.zeros(len(epochs), bool)
     dropped = Counter()
     if v3:
@@ -683,13 +676,13 @@ def _decode(lines, epochs, obs_types, scale, version, bands, wanted, priority, w
                 ln = lines[j]
                 by_sys.setdefault(chr(ln[0]) if ln else " ", []).append((ei, j))
     else:
-        nl = max(1, -(-sum(1 for _ in next(iter(obs_types.values()))) // 5))
+        nl = max(1, -(-len(next(iter(obs_types.values()))) // 5))
         for ei, e in enumerate(epochs):
             for k, sat in enumerate(e.sats):
                 sys_ = chr(sat[0]) if sat[0] != 32 else "G"
                 by_sys.setdefault(sys_, []).append((ei, (sat, e.rec_lines[k * nl:(k + 1) * nl])))
 
-    sys_results = []   # (epoch idx array, order key, sats, code, phase, dopp, cn0, lli, sel codes)
+    sys_results = []   # per system: epoch index, sats, values by observable, lli, selected signal, line
     chosen: dict[tuple[str, str], Counter] = {}
     n_carrier_drop = 0
     for sys_, recs in by_sys.items():
@@ -834,6 +827,15 @@ def _decode(lines, epochs, obs_types, scale, version, bands, wanted, priority, w
         sel_all = np.zeros((0, nb), np.int8)
         pos = np.zeros(0, np.int64)
 
+    # Same time twice (after sorting, among readable epochs): keep the first in the file.
+    good = np.flatnonzero(~epoch_bad)
+    t_good = np.array([epochs[k].t_gps_s for k in good])
+    dup = np.zeros(len(good), bool)
+    dup[1:] = t_good[1:] == t_good[:-1]
+    if dup.any():
+        warn.add(None, f"{int(dup.sum())} epoch(s) with a duplicated time dropped (first kept)")
+        epoch_bad[good[dup]] = True
+
     # Keep: epochs not malformed; rows with some code/phase/Doppler; no satellite twice in an epoch.
     useful = (~np.isnan(cols_all["C"]) | ~np.isnan(cols_all["L"]) | ~np.isnan(cols_all["D"])).any(axis=1)
     row_keep = ~epoch_bad[ei_all] & useful
@@ -871,8 +873,7 @@ def _decode(lines, epochs, obs_types, scale, version, bands, wanted, priority, w
             hit = hit[~np.isnan(phase[hit, bi])]
             lli[hit, bi] |= LLI_SLIP
 
-    kept_epochs = ~epoch_bad
-    return signals, (kept_epochs, ei_s, sats_s, code, phase, dopp, cn0, lli)
+    return signals, (~epoch_bad, ei_s, sats_s, code, phase, dopp, cn0, lli)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1029,7 +1030,7 @@ def write_rinex_obs(path, obs: ObsData, program="fgo_nav") -> None:
         out.extend(rows)
     data = "".join(out).encode("latin-1")
     if path.name.endswith(".gz"):
-        with open(path, "wb") as fh, gzip.GzipFile(filename="", mode="wb", fileobj=fh, mtime=0) as gz:
+        with open(path, "wb") as fh, gzip.GzipFile(filename="", mode="wb", fileobj=fh, mtime=0, compresslevel=6) as gz:
             gz.write(data)
     else:
         path.write_bytes(data)

@@ -127,13 +127,13 @@ class ScenarioParams:
     trajectory: TrajectoryParams = field(default_factory=TrajectoryParams)
     buildings: bool = True
     building_height_m: tuple[float, float] = (20.0, 80.0)
-    building_setback_m: tuple[float, float] = (6.0, 12.0)
+    building_setback_m: tuple[float, float] = (5.0, 10.0)
     building_block_m: tuple[float, float] = (30.0, 150.0)
-    building_gap_prob: float = 0.08
-    p_nlos: float = 0.35
+    building_gap_prob: float = 0.05
+    p_nlos: float = 0.3
     outages_per_10min: float = 2.0
     outage_s: tuple[float, float] = (5.0, 30.0)
-    slip_rate: float = 0.004
+    slip_rate: float = 0.0025
     p_slip_lli: float = 0.6
     cn0_min_dbhz: float = 30.0
     cn0_max_dbhz: float = 50.0

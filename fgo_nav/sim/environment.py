@@ -11,7 +11,7 @@
 * NLOS: a masked satellite is received by reflection from the opposite building row with probability
   ``p_nlos`` (a smooth per-satellite random process, so NLOS comes in runs); the extra path is
   ``2 d_opposite cos(el) |sin(az - psi)|`` (specular reflection on a vertical wall) plus 0.5 to 3 m, on code
-  and phase alike, with the C/N0 lowered by 6 to 14 dB.
+  and phase alike, with the C/N0 lowered by 8 to 18 dB.
 * C/N0 in line of sight: ``cn0_min + (cn0_max - cn0_min) sqrt(sin el)`` + a per-satellite offset + a slow
   fluctuation; 2 to 8 dB less near a building edge (diffraction, within 3 deg of the edge).
 * Outages: tunnels/underpasses of 5 to 30 s where nothing is tracked.
@@ -106,7 +106,7 @@ def evaluate_visibility(el_rad: np.ndarray, az_rad: np.ndarray, heading_rad: np.
     sat_offset = rng.normal(0.0, 1.5, n_sat)
     fluct = gauss_markov(n_ep, epoch_dt_s, np.full(n_sat, 1.0), 30.0, rng)
     u_nlos = gauss_markov(n_ep, epoch_dt_s, np.ones(n_sat), 20.0, rng)
-    nlos_loss = rng.uniform(6.0, 14.0, n_sat)
+    nlos_loss = rng.uniform(8.0, 18.0, n_sat)
     nlos_extra = rng.uniform(0.5, 3.0, n_sat)
     cn0 = cn0_open_sky(el_rad, cn0_min, cn0_max)
     if not zero_noise:

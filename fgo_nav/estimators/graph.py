@@ -1,0 +1,1041 @@
+"""The factor-graph estimator: keys, per-epoch increments and the driver ``solve_graph``.
+
+Variables (one place assigns keys; every solver consumes the same per-epoch stream)
+-----------------------------------------------------------------------------------
+=====  =====================================================================================================
+key    variable
+=====  =====================================================================================================
+X(k)   ``Pose3`` nav_T_body (IMU modes): IMU pose in the ENU nav frame anchored at the first epoch's initial
+       position; GNSS factors are the ``...Arm`` ones with ``ecef_T_nav`` and the lever arm.
+P(k)   ``Point3`` antenna position in ECEF (modes without IMU), with the plain GNSS factors.
+V(k)   velocity: nav (ENU) of the IMU with an IMU, ECEF of the antenna without.
+A(k)   acceleration ECEF (constant-acceleration model, no IMU).
+B(k)   ``imuBias.ConstantBias``.
+C(k)   receiver clock [s]: rover-base single-difference clock in the differential modes (what SD code and
+       GLONASS SD phase see), rover clock in standalone.
+D(k)   drift of C [s/s].
+O      one variable: minus the base clock drift [s/s] (pinned to 0 in standalone). Doppler measures the
+       ROVER drift = D(k) - O; the native DopplerFactor computes drift = (curr - prev)/dt, so it gets keys
+       (prev=O, curr=D(k)) with dt = 1 s: exact and instantaneous, unlike a bias difference over the epoch.
+N(j)   single-difference ambiguity of one arc: CYCLES for GPS/Galileo/BeiDou/QZSS (DD phase factors), METRES
+       for GLONASS (SD phase, float, absorbing the phase inter-channel bias).
+I(s)   code inter-system bias correction of system s [m] (``DifferentialPseudorangeFactor``: corr = -bias).
+G(k)   GLONASS code correction of frequency number k (index k + 8) [m]; tied by an exact linear factor to
+       R (b_r) and K (b_ICB): corr_k = -(b_r + k b_ICB) (paper Eq. 7), within ``glo_icb_tie_sigma_m``.
+=====  =====================================================================================================
+
+Factors per epoch: IMU (``CombinedImuFactor``) or constant-acceleration model, two-state clock model (exact
+linear native factor), weak clock prior from the code (GTSAM_NOTES pitfall 3), SD code, DD phase (one
+reference satellite per constellation and band, highest elevation, kept while usable), GLONASS SD
+code/phase, rover Doppler, ambiguity priors/ties from the slip decisions, and whatever the extra factor
+providers add (vehicle constraints).
+
+Extra factor providers (hook for ZUPT/NHC/ZARU): callables
+``provider(i, t_gps_s, keys: EpochKeys, predicted: gtsam.Values, builder) -> list[gtsam.NonlinearFactor]``
+called once per epoch after the motion factors are built; ``predicted`` holds the initial values of this
+epoch's new keys (pose, velocity, bias), ``builder.imu`` the IMU data. Returned factors go into the same
+increment (and into the batch graph).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factors import gnss as fg
+from factors import motion as fm
+from fgo_nav.errors import ConfigError
+from fgo_nav.frames import ecef_R_enu, ecef_T_nav_pose, nav_R_body_to_rpy, rpy_to_nav_R_body
+from fgo_nav.gnss.constants import C_MPS
+from fgo_nav.records import (ARC_CONTINUE, ARC_NEW, LLI_SLIP, GnssEpoch, ImuData, MotionPrediction, SlipDecision,
+                             Solution)
+from fgo_nav.estimators import fde as fde_mod
+from fgo_nav.estimators.solvers import FixedLagSolver, Isam2Solver, batch_optimize, isam2_params
+
+log = logging.getLogger(__name__)
+
+MODES = ("float-rtk", "gnss-ins", "float-rtk-ins", "standalone", "dgnss")
+SOLVERS = ("batch", "isam2", "fixed-lag")
+IMU_REQUIRED = ("gnss-ins", "float-rtk-ins")
+PHASE_MODES = ("float-rtk", "float-rtk-ins")
+QUALITY = {"float-rtk": 2, "float-rtk-ins": 2, "gnss-ins": 4, "dgnss": 4, "standalone": 5}
+
+X = lambda k: gtsam.symbol("X", k)  # noqa: E731
+P = lambda k: gtsam.symbol("P", k)  # noqa: E731
+V = lambda k: gtsam.symbol("V", k)  # noqa: E731
+A = lambda k: gtsam.symbol("A", k)  # noqa: E731
+B = lambda k: gtsam.symbol("B", k)  # noqa: E731
+C = lambda k: gtsam.symbol("C", k)  # noqa: E731
+D = lambda k: gtsam.symbol("D", k)  # noqa: E731
+N = lambda k: gtsam.symbol("N", k)  # noqa: E731
+O_KEY = gtsam.symbol("O", 0)
+R_KEY = gtsam.symbol("R", 0)
+K_KEY = gtsam.symbol("K", 0)
+SYS_INDEX = {"G": 0, "R": 1, "E": 2, "C": 3, "J": 4}
+
+
+def I_KEY(system: str) -> int:  # noqa: N802
+    return gtsam.symbol("I", SYS_INDEX[system])
+
+
+def G_KEY(k: int) -> int:  # noqa: N802
+    return gtsam.symbol("G", int(k) + 8)
+
+
+@dataclass(frozen=True)
+class GraphParams:
+    """Everything the graph needs (paper defaults where the paper gives them).
+
+    Attributes:
+        noise: GNSS sigmas and weighting (``factors.gnss.GnssNoise``).
+        standalone_code_sigma_m: zenith sigma of undifferenced code (absorbs iono/tropo model errors) [m].
+        elevation_mask_deg, cn0_mask_dbhz: a-priori masks (paper section 4.3: 10 deg, 35 dB-Hz).
+        systems: systems used.
+        use_doppler: add rover Doppler factors.
+        clock_h: rover oscillator h-parameters (Table 2, TCXO); base_clock_h: base (OCXO), added to Q.
+        clock_prior_sigma_m: weak per-epoch prior on the clock from the code (pitfall 3) [m].
+        drift_prior_sigma_mps: prior on the first drift [m/s]; base_drift_sigma_mps: prior on O [m/s].
+        clock_jump_m: a code clock that departs from the clock prediction by more than this breaks the bias
+            chain (receiver millisecond jumps) [m].
+        ca_jerk_psd_enu: constant-acceleration model PSD [m^2/s^5] (paper [0.7, 0.7, 0.2]).
+        amb_prior_sigma_cyc: prior of a new SD ambiguity arc [cycles] (pitfall 3).
+        amb_same_key_sigma2_cyc2: an ARC_CONTINUE with zero slip and a tie variance at most this keeps the
+            same ambiguity variable (a 1e-8 cycle^2 tie is equivalent); otherwise a new variable and a tie.
+        isb_prior_sigma_m: inter-system bias prior [m]; glo_*: GLONASS ICB model (Eq. 7-8) and an optional
+            pre-calibration table {frequency number: code bias [m]} subtracted from the SD code.
+        lever_arm_body_m: IMU to antenna in body FRD [m].
+        imu_noise: Table 1 (``factors.motion.ImuNoise``); imu_earth_rotation: model the Earth rate.
+        accel_bias_prior_mps2, gyro_bias_prior_radps: turn-on bias priors.
+        roll_pitch_prior_deg, yaw_prior_deg, yaw_unknown_prior_deg: initial attitude priors.
+        yaw_init_speed_mps: speed from which the velocity direction gives the initial yaw.
+        init_pos_sigma_m, init_vel_sigma_mps: priors on the first epoch.
+        init_reset_m: when a prediction is farther than this from the initial solution, the initial solution
+            is used as initial value instead.
+        lag_s: fixed-lag smoother lag [s]; batch_forward_lag_s: lag of the forward (FDE/initialisation) pass
+            of the batch solver.
+        fde: innovation tests on (pfa_global, pfa_local paper 0.2/0.03); fde_min_keep: minimum rows kept.
+        robust: None, "huber" or "cauchy" on the GNSS factors; robust_k: kernel parameter (whitened units).
+        batch_max_iterations: LM iterations.
+    """
+
+    noise: fg.GnssNoise = field(default_factory=fg.GnssNoise)
+    standalone_code_sigma_m: float = 3.0
+    elevation_mask_deg: float = 10.0
+    cn0_mask_dbhz: float = 35.0
+    systems: tuple = ("G", "E", "C", "J", "R")
+    use_doppler: bool = True
+    clock_h: tuple = fm.TCXO_H
+    base_clock_h: tuple = fm.OCXO_H
+    clock_prior_sigma_m: float = 30.0
+    drift_prior_sigma_mps: float = 100.0
+    base_drift_sigma_mps: float = 30.0
+    clock_jump_m: float = 1000.0
+    ca_jerk_psd_enu: tuple = (0.7, 0.7, 0.2)
+    amb_prior_sigma_cyc: float = 20.0
+    amb_same_key_sigma2_cyc2: float = 1e-6
+    isb_prior_sigma_m: float = 10.0
+    glo_icb_tie_sigma_m: float = 0.5
+    glo_br_prior_sigma_m: float = 100.0
+    glo_icb_prior_sigma_m: float = 5.0
+    glo_icb_table_m: dict = field(default_factory=dict)
+    lever_arm_body_m: tuple = (0.0, 0.0, 0.0)
+    imu_noise: fm.ImuNoise = field(default_factory=fm.ImuNoise)
+    imu_earth_rotation: bool = True
+    accel_bias_prior_mps2: float = 0.1
+    gyro_bias_prior_radps: float = 5e-3
+    roll_pitch_prior_deg: float = 3.0
+    yaw_prior_deg: float = 10.0
+    yaw_unknown_prior_deg: float = 90.0
+    yaw_init_speed_mps: float = 2.0
+    init_pos_sigma_m: float = 30.0
+    init_vel_sigma_mps: float = 5.0
+    init_reset_m: float = 30.0
+    lag_s: float = 10.0
+    batch_forward_lag_s: float = 5.0
+    fde: bool = True
+    fde_pfa_global: float = 0.2
+    fde_pfa_local: float = 0.03
+    fde_min_keep: int = 4
+    robust: str | None = None
+    robust_k: float = 1.345
+    batch_max_iterations: int = 100
+
+
+@dataclass
+class EpochKeys:
+    """Keys of one epoch's state (None where the mode has no such variable)."""
+
+    index: int
+    t_gps_s: float
+    x: int
+    v: int
+    c: int
+    d: int
+    b: int | None = None
+    a: int | None = None
+    pose: bool = True
+
+
+@dataclass
+class GnssRow:
+    """One GNSS factor of an epoch, with what FDE and statistics need."""
+
+    kind: str           # "code", "phase", "doppler"
+    sat: str
+    band: str
+    factor: gtsam.NonlinearFactor
+
+
+@dataclass
+class EpochIncrement:
+    """What the builder emits per epoch; every solver consumes exactly this."""
+
+    index: int
+    t_gps_s: float
+    keys: EpochKeys
+    factors: gtsam.NonlinearFactorGraph         # motion, clock, priors, ambiguity ties, providers
+    gnss: list                                  # GnssRow
+    values: gtsam.Values                        # initial values of the new keys
+    timestamps: dict                            # key -> time, incl. refreshed long-lived keys
+    process_cov: dict                           # key -> additive predicted covariance (FDE)
+    prev_keys: EpochKeys | None = None
+    new_amb_sigma: dict = field(default_factory=dict)   # new ambiguity key -> prior/tie sigma
+
+
+@dataclass
+class EpochState:
+    """Estimate of one epoch read back from a solver (what the builder needs to predict the next one)."""
+
+    pose: gtsam.Pose3 | None
+    pos_ecef_m: np.ndarray
+    vel: np.ndarray
+    clock_s: float
+    drift: float
+    bias: gtsam.imuBias.ConstantBias | None = None
+    accel: np.ndarray | None = None
+    offset: float = 0.0
+
+
+class LliSlipSource:
+    """Default slip rule: LLI bit 0 on rover or base, or a channel absent at the previous epoch -> ARC_NEW."""
+
+    def __init__(self):
+        self._seen_prev: set = set()
+
+    def __call__(self, epoch: GnssEpoch, prediction: MotionPrediction | None = None) -> dict:
+        out = {}
+        seen = set()
+        for j, sat in enumerate(epoch.sats):
+            ch = (sat, str(epoch.bands[j]))
+            lli = int(epoch.lli[j]) & LLI_SLIP
+            if epoch.base_lli is not None:
+                lli |= int(epoch.base_lli[j]) & LLI_SLIP
+            if not np.isfinite(epoch.phase_cyc[j]):
+                continue
+            seen.add(ch)
+            new = bool(lli) or ch not in self._seen_prev
+            out[ch] = SlipDecision(action=ARC_NEW if new else ARC_CONTINUE, detected=bool(lli), lli=bool(lli))
+        self._seen_prev = seen
+        return out
+
+
+@dataclass
+class _Arc:
+    key: int
+    last_t: float
+    metres: bool
+
+
+def _code_fix(sat_pos: np.ndarray, meas: np.ndarray, x0: np.ndarray, w: np.ndarray, n_iter: int = 10):
+    """Tiny Gauss-Newton position + clock fix [m] (initialisation only)."""
+    x = np.array(x0, float)
+    clk = 0.0
+    for _ in range(n_iter):
+        los = sat_pos - x
+        rho = np.linalg.norm(los, axis=1)
+        h = np.hstack([-los / rho[:, None], np.ones((len(rho), 1))])
+        r = meas - (rho + clk)
+        sw = np.sqrt(w)
+        dx, *_ = np.linalg.lstsq(h * sw[:, None], r * sw, rcond=None)
+        x += dx[:3]
+        clk += dx[3]
+        if np.linalg.norm(dx[:3]) < 1e-4:
+            break
+    return x, clk
+
+
+class GraphBuilder:
+    """Assigns keys and builds the per-epoch increments (see module docstring)."""
+
+    def __init__(self, params: GraphParams, mode: str, imu: ImuData | None, init: Solution | None,
+                 slip_source=None, providers=None, origin_ecef_m=None):
+        if mode not in MODES:
+            raise ConfigError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}", key="mode")
+        if mode in IMU_REQUIRED and imu is None:
+            raise ConfigError(f"mode {mode!r} needs IMU data", key="mode")
+        self.p = params
+        self.mode = mode
+        self.use_imu = imu is not None and mode != "float-rtk"
+        self.imu = imu if self.use_imu else None
+        self.use_phase = mode in PHASE_MODES
+        self.differential = mode != "standalone"
+        self.init = init
+        self.slip_source = slip_source or LliSlipSource()
+        self.providers = list(providers or [])
+        self.origin = None if origin_ecef_m is None else np.asarray(origin_ecef_m, float)
+        self.lever = np.asarray(params.lever_arm_body_m, float) if self.use_imu else np.zeros(3)
+        self.max_key_age_s = np.inf
+        self.arcs: dict = {}
+        self.refs: dict = {}
+        self.n_amb = 0
+        self.constant_keys: set = set()
+        self.prev_keys: EpochKeys | None = None
+        self.prev_t: float | None = None
+        self.prev_state: EpochState | None = None
+        self.yaw_known = False
+        self.clock_sys = None
+        self._imu_params = None
+        self._init_index = None
+        if init is not None and len(init.t_gps_s):
+            self._init_t = np.asarray(init.t_gps_s, float)
+        else:
+            self._init_t = None
+        self.geom = None
+
+    # -------------------------------------------------------------------------------------------
+    def _setup_origin(self, epoch: GnssEpoch, x0: np.ndarray) -> None:
+        self.origin = np.asarray(x0, float) if self.origin is None else self.origin
+        self.R_en = ecef_R_enu(self.origin)
+        if self.use_imu:
+            self.geom = fg.Geometry(ecef_T_nav_pose(self.origin), self.lever)
+            self._imu_params = fm.imu_params(self.p.imu_noise, self.origin, self.p.imu_earth_rotation)
+        else:
+            self.geom = fg.Geometry(None)
+
+    def _init_row(self, t: float):
+        if self._init_t is None:
+            return None
+        j = int(np.argmin(np.abs(self._init_t - t)))
+        if abs(self._init_t[j] - t) > 0.05 or not np.all(np.isfinite(self.init.pos_ecef_m[j])):
+            return None
+        return j
+
+    def _init_velocity_enu(self, j) -> np.ndarray | None:
+        if j is None:
+            return None
+        v = self.init.vel_enu_mps[j]
+        if np.all(np.isfinite(v)):
+            return np.asarray(v, float)
+        # finite differences of the initial positions
+        t = self._init_t
+        jj = [k for k in (j - 1, j + 1) if 0 <= k < len(t) and np.all(np.isfinite(self.init.pos_ecef_m[k]))]
+        if len(jj) == 0:
+            return None
+        k = jj[-1]
+        dt = t[k] - t[j]
+        if abs(dt) < 1e-3:
+            return None
+        return self.R_en.T @ (self.init.pos_ecef_m[k] - self.init.pos_ecef_m[j]) / dt
+
+    # -------------------------------------------------------------------------------------------
+    def _mask(self, e: GnssEpoch) -> np.ndarray:
+        p = self.p
+        ok = np.asarray(e.sat_ok, bool).copy()
+        ok &= np.isin(np.asarray(e.systems), list(p.systems))
+        ok &= np.asarray(e.el_rad) >= np.deg2rad(p.elevation_mask_deg)
+        cn0 = np.asarray(e.cn0_dbhz, float)
+        ok &= ~(np.isfinite(cn0) & (cn0 < p.cn0_mask_dbhz))
+        ok &= np.all(np.isfinite(e.sat_pos_ecef_m), axis=1)
+        return ok
+
+    def _initial_attitude(self, epochs_t0: float) -> tuple[np.ndarray, bool]:
+        """Roll/pitch from gravity in the first second, yaw from the initial velocity direction."""
+        imu = self.imu
+        sel = (imu.t_gps_s >= epochs_t0 - 0.5) & (imu.t_gps_s <= epochs_t0 + 1.0)
+        if sel.sum() < 5:
+            sel = np.arange(len(imu.t_gps_s)) < 100
+        f = imu.accel_mps2[sel].mean(axis=0)
+        roll = math.atan2(-f[1], -f[2])
+        pitch = math.atan2(f[0], math.hypot(f[1], f[2]))
+        yaw, known = 0.0, False
+        if self._init_t is not None:
+            for j in range(len(self._init_t)):
+                if self._init_t[j] < epochs_t0 - 0.05:
+                    continue
+                v = self._init_velocity_enu(j)
+                if v is not None and math.hypot(v[0], v[1]) > self.p.yaw_init_speed_mps:
+                    yaw_move = math.atan2(v[0], v[1])  # heading clockwise from north
+                    # rotate back by the gyro-integrated heading change between t0 and that epoch
+                    r0 = rpy_to_nav_R_body(roll, pitch, 0.0)
+                    r = r0.copy()
+                    gsel = np.flatnonzero((imu.t_gps_s >= epochs_t0) & (imu.t_gps_s < self._init_t[j]))
+                    for g in gsel:
+                        dt = (imu.t_gps_s[g + 1] - imu.t_gps_s[g]) if g + 1 < len(imu.t_gps_s) else 0.01
+                        r = r @ gtsam.Rot3.Expmap(imu.gyro_radps[g] * dt).matrix()
+                    yaw_at_move_from_zero = nav_R_body_to_rpy(r)[2]
+                    yaw = yaw_move - yaw_at_move_from_zero
+                    known = True
+                    break
+        return np.array([roll, pitch, yaw]), known
+
+    # -------------------------------------------------------------------------------------------
+    def build_epoch(self, i: int, e: GnssEpoch, prev: EpochState | None) -> EpochIncrement:
+        """Build the increment of epoch ``i`` given the current estimate of the previous epoch."""
+        p = self.p
+        t = float(e.t_gps_s)
+        j_init = self._init_row(t)
+        ok = self._mask(e)
+        if self.differential and e.has_base:
+            ok &= np.isfinite(e.base_code_m) | np.isfinite(e.base_phase_cyc)
+        use_base = self.differential and e.has_base and e.base_pos_ecef_m is not None
+
+        # ---------------- predicted antenna position (for geometry and initial values)
+        first = self.prev_keys is None
+        init_pos = None if j_init is None else np.asarray(self.init.pos_ecef_m[j_init], float)
+        if first:
+            x0 = init_pos
+            if x0 is None:
+                x0 = self._code_init_position(e, ok, use_base)
+            self._setup_origin(e, x0)
+        factors = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        ts: dict = {}
+        proc: dict = {}
+        pose_mode = self.use_imu
+        keys = EpochKeys(i, t, X(i) if pose_mode else P(i), V(i), C(i), D(i),
+                         B(i) if pose_mode else None, None if pose_mode else A(i), pose_mode)
+        dt = None if first else t - self.prev_t
+        if dt is not None and dt <= 0:
+            raise ValueError(f"epochs must be strictly increasing in time (epoch {i} at {t} after {self.prev_t})")
+
+        pred_pose = None
+        pred_vel = None
+        pred_bias = None
+        pim = None
+        if pose_mode:
+            if first:
+                rpy, self.yaw_known = self._initial_attitude(t)
+                r_nb = rpy_to_nav_R_body(*rpy)
+                p_nav = self.R_en.T @ (x0 - self.origin) - r_nb @ self.lever
+                pred_pose = gtsam.Pose3(gtsam.Rot3(r_nb), p_nav)
+                v0 = self._init_velocity_enu(j_init)
+                pred_vel = np.zeros(3) if v0 is None else v0
+                pred_bias = gtsam.imuBias.ConstantBias()
+                yaw_sig = p.yaw_prior_deg if self.yaw_known else p.yaw_unknown_prior_deg
+                sig = np.r_[np.deg2rad([p.roll_pitch_prior_deg, p.roll_pitch_prior_deg, yaw_sig]),
+                            np.full(3, p.init_pos_sigma_m)]
+                # Pose3 tangent is [rotation in body, translation in body]; yaw is about nav Up, so express
+                # the prior covariance in body axes
+                cov = np.diag(sig ** 2)
+                rb = r_nb.T
+                cov[:3, :3] = rb @ np.diag(sig[:3] ** 2) @ rb.T   # (E, N, Up) axes ~ (roll, pitch, yaw)
+                cov[3:, 3:] = rb @ np.diag(sig[3:] ** 2) @ rb.T
+                factors.add(gtsam.PriorFactorPose3(keys.x, pred_pose, gtsam.noiseModel.Gaussian.Covariance(cov)))
+                factors.add(gtsam.PriorFactorVector(keys.v, pred_vel,
+                                                    gtsam.noiseModel.Isotropic.Sigma(3, p.init_vel_sigma_mps)))
+                factors.add(gtsam.PriorFactorConstantBias(keys.b, pred_bias, gtsam.noiseModel.Diagonal.Sigmas(
+                    np.r_[np.full(3, p.accel_bias_prior_mps2), np.full(3, p.gyro_bias_prior_radps)])))
+                proc[keys.x] = cov
+                proc[keys.v] = np.eye(3) * p.init_vel_sigma_mps ** 2
+            else:
+                pim = gtsam.PreintegratedCombinedMeasurements(self._imu_params, prev.bias)
+                n = fm.preintegrate(pim, self.imu.t_gps_s, self.imu.accel_mps2, self.imu.gyro_radps, self.prev_t, t)
+                if n > 0:
+                    nav = pim.predict(gtsam.NavState(prev.pose, prev.vel), prev.bias)
+                    pred_pose, pred_vel = nav.pose(), np.asarray(nav.velocity(), float)
+                    factors.add(gtsam.CombinedImuFactor(self.prev_keys.x, self.prev_keys.v, keys.x, keys.v,
+                                                        self.prev_keys.b, keys.b, pim))
+                    cov = np.asarray(pim.preintMeasCov())
+                    proc[keys.x] = cov[:6, :6]
+                    proc[keys.v] = cov[6:9, 6:9]
+                else:
+                    # no IMU samples in the interval: keep the chain determinate with loose ties
+                    pred_pose, pred_vel = prev.pose, prev.vel
+                    factors.add(gtsam.BetweenFactorPose3(self.prev_keys.x, keys.x, gtsam.Pose3(),
+                                gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.1), np.full(3, 30.0)])))
+                    factors.add(gtsam.BetweenFactorVector(self.prev_keys.v, keys.v, np.zeros(3),
+                                                          gtsam.noiseModel.Isotropic.Sigma(3, 10.0)))
+                    factors.add(gtsam.BetweenFactorConstantBias(self.prev_keys.b, keys.b,
+                                gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+                    proc[keys.x] = np.diag(np.r_[np.full(3, 0.01), np.full(3, 900.0)])
+                    proc[keys.v] = np.eye(3) * 100.0
+                pred_bias = prev.bias
+                if init_pos is not None:
+                    ant = self._antenna_ecef(pred_pose)
+                    if np.linalg.norm(ant - init_pos) > p.init_reset_m:
+                        pred_pose = gtsam.Pose3(pred_pose.rotation(), pred_pose.translation() +
+                                                self.R_en.T @ (init_pos - ant))
+            values.insert(keys.x, pred_pose)
+            values.insert(keys.v, np.asarray(pred_vel, float))
+            values.insert(keys.b, pred_bias)
+            ts[keys.x] = ts[keys.v] = ts[keys.b] = t
+            rx0 = self._antenna_ecef(pred_pose)
+            omega_b = self._gyro_at(t) - pred_bias.gyroscope()
+            vel_ecef0 = self.R_en @ (pred_vel + pred_pose.rotation().matrix() @ np.cross(omega_b, self.lever))
+        else:
+            omega_b = np.zeros(3)
+            if first:
+                v0 = self._init_velocity_enu(j_init)
+                pos0, vel0, acc0 = x0, (np.zeros(3) if v0 is None else self.R_en @ v0), np.zeros(3)
+                factors.add(gtsam.PriorFactorPoint3(keys.x, pos0, gtsam.noiseModel.Isotropic.Sigma(3, p.init_pos_sigma_m)))
+                factors.add(gtsam.PriorFactorVector(keys.v, vel0, gtsam.noiseModel.Isotropic.Sigma(3, p.init_vel_sigma_mps)))
+                factors.add(gtsam.PriorFactorVector(keys.a, acc0, gtsam.noiseModel.Isotropic.Sigma(3, 3.0)))
+                proc[keys.x] = np.eye(3) * p.init_pos_sigma_m ** 2
+                proc[keys.v] = np.eye(3) * p.init_vel_sigma_mps ** 2
+                proc[keys.a] = np.eye(3) * 9.0
+            else:
+                phi = fm.ca_transition(dt)
+                s0 = np.r_[prev.pos_ecef_m, prev.vel, prev.accel]
+                s1 = phi @ s0
+                pos0, vel0, acc0 = s1[:3], s1[3:6], s1[6:]
+                q = fm.ca_process_noise(dt, p.ca_jerk_psd_enu, self.R_en)
+                lp = gtsam.Values()
+                for kk, vv in ((self.prev_keys.x, prev.pos_ecef_m), (self.prev_keys.v, prev.vel),
+                               (self.prev_keys.a, prev.accel)):
+                    lp.insert(kk, np.asarray(vv, float))
+                for kk, vv in ((keys.x, pos0), (keys.v, vel0), (keys.a, acc0)):
+                    lp.insert(kk, np.asarray(vv, float))
+                factors.add(fm.ca_factor((self.prev_keys.x, self.prev_keys.v, self.prev_keys.a),
+                                         (keys.x, keys.v, keys.a), dt, q, lp))
+                proc["ca"] = (phi, q)
+                if init_pos is not None and np.linalg.norm(pos0 - init_pos) > p.init_reset_m:
+                    pos0 = init_pos
+            values.insert(keys.x, np.asarray(pos0, float))
+            values.insert(keys.v, np.asarray(vel0, float))
+            values.insert(keys.a, np.asarray(acc0, float))
+            ts[keys.x] = ts[keys.v] = ts[keys.a] = t
+            rx0 = np.asarray(pos0, float)
+            vel_ecef0 = np.asarray(vel0, float)
+            pred_vel = vel0
+
+        # ---------------- clock: initial value from the code at the predicted position
+        sat = np.asarray(e.sat_pos_ecef_m, float)
+        rho_rov = np.linalg.norm(sat - rx0, axis=1)
+        code_meas, code_sig, code_sel = self._code_measurements(e, ok, use_base)
+        clk0 = None
+        if code_sel.any():
+            clk0 = float(np.median(code_meas[code_sel] - rho_rov[code_sel])) / C_MPS
+        if first:
+            if clk0 is None:
+                clk0 = 0.0
+            drift0 = self._doppler_drift(e, ok, rx0, vel_ecef0)
+            drift0 = 0.0 if drift0 is None else drift0
+            factors.add(gtsam.PriorFactorDouble(keys.d, drift0, gtsam.noiseModel.Isotropic.Sigma(
+                1, p.drift_prior_sigma_mps / C_MPS)))
+            values.insert(O_KEY, 0.0)
+            osig = p.base_drift_sigma_mps / C_MPS if self.differential else 1e-3 / C_MPS
+            factors.add(gtsam.PriorFactorDouble(O_KEY, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, osig)))
+            self.constant_keys.add(O_KEY)
+            proc[keys.c] = np.array([[(p.clock_prior_sigma_m / C_MPS) ** 2]])
+            proc[keys.d] = np.array([[(p.drift_prior_sigma_mps / C_MPS) ** 2]])
+            offset = 0.0
+        else:
+            qclk = fm.clock_process_noise(dt, p.clock_h) + fm.clock_process_noise(dt, p.base_clock_h)
+            clk_pred = prev.clock_s + prev.drift * dt
+            jump = clk0 is not None and abs(clk0 - clk_pred) * C_MPS > p.clock_jump_m
+            if jump:
+                log.info("epoch %d: receiver clock jump of %.0f m, clock bias chain broken", i,
+                         (clk0 - clk_pred) * C_MPS)
+                factors.add(gtsam.BetweenFactorDouble(self.prev_keys.d, keys.d, 0.0,
+                                                      gtsam.noiseModel.Isotropic.Sigma(1, math.sqrt(qclk[1, 1]))))
+            else:
+                lp = gtsam.Values()
+                lp.insert(self.prev_keys.c, prev.clock_s)
+                lp.insert(self.prev_keys.d, prev.drift)
+                lp.insert(keys.c, clk_pred)
+                lp.insert(keys.d, prev.drift)
+                factors.add(fm.clock_factor(self.prev_keys.c, self.prev_keys.d, keys.c, keys.d, dt, qclk, lp))
+                clk0 = clk_pred if clk0 is None else clk0
+            drift0 = prev.drift
+            proc[keys.c] = np.array([[qclk[0, 0]]])
+            proc[keys.d] = np.array([[qclk[1, 1]]])
+            proc["clock"] = (dt, qclk)
+            offset = prev.offset
+            if clk0 is None:
+                clk0 = clk_pred
+        values.insert(keys.c, float(clk0))
+        values.insert(keys.d, float(drift0))
+        ts[keys.c] = ts[keys.d] = t
+        factors.add(gtsam.PriorFactorDouble(keys.c, float(clk0), gtsam.noiseModel.Isotropic.Sigma(
+            1, p.clock_prior_sigma_m / C_MPS)))
+
+        # ---------------- extra factor providers (vehicle constraints)
+        for prov in self.providers:
+            for f in prov(i, t, keys, values, self) or []:
+                factors.add(f)
+
+        # ---------------- GNSS factors
+        rows: list[GnssRow] = []
+        new_amb_sigma: dict = {}
+        self._add_code(e, keys, code_meas, code_sig, code_sel, rx0, values, factors, rows, clk0)
+        if self.p.use_doppler:
+            self._add_doppler(e, ok, keys, rx0, vel_ecef0, omega_b, rows)
+        if self.use_phase and use_base:
+            prediction = None
+            if self.prev_state is not None and not first:
+                prediction = MotionPrediction(rx0 - self.prev_state.pos_ecef_m, np.eye(3) * 0.01)
+            decisions = self.slip_source(e, prediction) or {}
+            self._add_phase(e, ok, keys, rx0, clk0, decisions, values, factors, rows, new_amb_sigma)
+        for k in self.constant_keys:
+            ts[k] = t
+        for a in self.arcs.values():
+            if a.last_t == t:
+                ts[a.key] = t
+        for prev_key, _ in new_amb_sigma.values():
+            if prev_key is not None:
+                ts[prev_key] = t
+        inc = EpochIncrement(i, t, keys, factors, rows, values, ts, proc, self.prev_keys, new_amb_sigma)
+        self.prev_keys = keys
+        self.prev_t = t
+        return inc
+
+    # -------------------------------------------------------------------------------------------
+    def _antenna_ecef(self, pose: gtsam.Pose3) -> np.ndarray:
+        return self.origin + self.R_en @ (pose.translation() + pose.rotation().matrix() @ self.lever)
+
+    def _gyro_at(self, t: float) -> np.ndarray:
+        j = int(np.clip(np.searchsorted(self.imu.t_gps_s, t) - 1, 0, len(self.imu.t_gps_s) - 1))
+        return np.asarray(self.imu.gyro_radps[j], float)
+
+    def _code_init_position(self, e: GnssEpoch, ok: np.ndarray, use_base: bool) -> np.ndarray:
+        x_guess = np.asarray(e.base_pos_ecef_m, float) if use_base else np.zeros(3)
+        meas, sig, sel = self._code_measurements(e, ok, use_base, rho_base_only=True)
+        if sel.sum() < 4:
+            raise ValueError(f"epoch at {e.t_gps_s}: no initial solution and fewer than 4 usable code measurements")
+        x, _ = _code_fix(np.asarray(e.sat_pos_ecef_m)[sel], meas[sel], x_guess, 1.0 / sig[sel] ** 2)
+        return x
+
+    def _code_measurements(self, e: GnssEpoch, ok: np.ndarray, use_base: bool, rho_base_only: bool = False):
+        """Code 'measured' values as the factors take them (rho + c clock form) and their sigmas."""
+        p = self.p
+        n = e.n
+        vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        code = np.asarray(e.code_m, float)
+        if self.differential:
+            if not use_base:
+                return np.zeros(n), np.ones(n), np.zeros(n, bool)
+            bsat = np.asarray(e.base_sat_pos_ecef_m, float)
+            rho_b = np.linalg.norm(bsat - np.asarray(e.base_pos_ecef_m, float), axis=1)
+            bclk = np.zeros(n) if e.base_sat_clk_s is None else np.asarray(e.base_sat_clk_s, float)
+            meas = (code + C_MPS * e.sat_clk_s) - (np.asarray(e.base_code_m, float) + C_MPS * bclk) + rho_b
+            vfb = fg.variance_factor(e.el_rad, e.base_cn0_dbhz if e.base_cn0_dbhz is not None else e.cn0_dbhz,
+                                     p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+            sig = p.noise.code_sigma_m * np.sqrt(vf + vfb)
+        else:
+            meas = code + C_MPS * np.asarray(e.sat_clk_s, float) - np.nan_to_num(e.iono_m) - np.nan_to_num(e.tropo_m)
+            sig = p.standalone_code_sigma_m * np.sqrt(vf)
+        if len(p.glo_icb_table_m):
+            k = np.asarray(e.glo_freq_num, int)
+            glo = np.asarray(e.systems) == "R"
+            meas = meas - np.where(glo, [p.glo_icb_table_m.get(int(kk), 0.0) for kk in k], 0.0)
+        sel = ok & np.isfinite(meas)
+        return meas, sig, sel
+
+    def _add_code(self, e, keys, meas, sig, sel, rx0, values, factors, rows, clk0):
+        p = self.p
+        systems = np.asarray(e.systems)
+        if self.clock_sys is None:
+            # the clock variable is that of the first CDMA system seen; the others get a bias variable
+            cdma = [s for s in p.systems if s != "R"]
+            self.clock_sys = next((s for s in cdma if np.any(sel & (systems == s))), None)
+        clock_sys = self.clock_sys
+        for j in np.flatnonzero(sel):
+            s = str(systems[j])
+            corr = None
+            if s == "R":
+                corr = self._glonass_code_key(int(e.glo_freq_num[j]), values, factors)
+            elif s != clock_sys and clock_sys is not None:
+                corr = I_KEY(s)
+                if corr not in self.constant_keys:
+                    values.insert(corr, 0.0)
+                    sd = p.isb_prior_sigma_m if self.differential else 100.0 * p.isb_prior_sigma_m
+                    factors.add(gtsam.PriorFactorDouble(corr, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, sd)))
+                    self.constant_keys.add(corr)
+            f = fg.code_factor(self.geom, keys.x, keys.c, float(meas[j]), e.sat_pos_ecef_m[j], rx0, float(sig[j]),
+                               corr, p.robust)
+            rows.append(GnssRow("code", e.sats[j], str(e.bands[j]), f))
+
+    def _glonass_code_key(self, k: int, values, factors) -> int:
+        p = self.p
+        key = G_KEY(k)
+        if key in self.constant_keys:
+            return key
+        if R_KEY not in self.constant_keys:
+            values.insert(R_KEY, 0.0)
+            values.insert(K_KEY, 0.0)
+            factors.add(gtsam.PriorFactorDouble(R_KEY, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, p.glo_br_prior_sigma_m)))
+            factors.add(gtsam.PriorFactorDouble(K_KEY, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, p.glo_icb_prior_sigma_m)))
+            self.constant_keys.update((R_KEY, K_KEY))
+        values.insert(key, 0.0)
+        w = 1.0 / p.glo_icb_tie_sigma_m
+        # corr_k + b_r + k b_ICB = 0 (corr = -bias, DifferentialPseudorangeFactor convention)
+        factors.add(fm.linear_factor([(key, np.array([[w]])), (R_KEY, np.array([[w]])),
+                                      (K_KEY, np.array([[w * k]]))], np.zeros(1)))
+        self.constant_keys.add(key)
+        return key
+
+    def _doppler_drift(self, e, ok, rx0, vel_ecef0):
+        sel = ok & np.isfinite(e.doppler_hz)
+        if not sel.any():
+            return None
+        sat = np.asarray(e.sat_pos_ecef_m, float)[sel]
+        los = sat - rx0
+        los /= np.linalg.norm(los, axis=1)[:, None]
+        rr = -np.asarray(e.wavelength_m)[sel] * np.asarray(e.doppler_hz)[sel]
+        geo = np.einsum("ij,ij->i", los, np.asarray(e.sat_vel_ecef_mps)[sel] - vel_ecef0)
+        return float(np.median(rr - geo) / C_MPS + np.median(np.asarray(e.sat_clk_drift_sps)[sel]))
+
+    def _add_doppler(self, e, ok, keys, rx0, vel_ecef0, omega_b, rows):
+        p = self.p
+        sel = ok & np.isfinite(e.doppler_hz)
+        vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        for j in np.flatnonzero(sel):
+            f = fg.doppler_factor(self.geom, keys.x, keys.v, O_KEY, keys.d, float(e.doppler_hz[j]),
+                                  float(e.wavelength_m[j]), e.sat_pos_ecef_m[j], e.sat_vel_ecef_mps[j],
+                                  float(e.sat_clk_drift_sps[j]), rx0, vel_ecef0, omega_b, 1.0,
+                                  p.noise.doppler_sigma_mps * math.sqrt(vf[j]), p.robust)
+            rows.append(GnssRow("doppler", e.sats[j], str(e.bands[j]), f))
+
+    def _add_phase(self, e, ok, keys, rx0, clk0, decisions, values, factors, rows, new_amb_sigma):
+        p = self.p
+        t = float(e.t_gps_s)
+        lam = np.asarray(e.wavelength_m, float)
+        bclk = np.zeros(e.n) if e.base_sat_clk_s is None else np.asarray(e.base_sat_clk_s, float)
+        ph_r = np.asarray(e.phase_cyc, float) * lam + C_MPS * np.asarray(e.sat_clk_s, float)
+        ph_b = np.asarray(e.base_phase_cyc, float) * lam + C_MPS * bclk
+        sel = ok & np.isfinite(ph_r) & np.isfinite(ph_b)
+        if not sel.any():
+            return
+        sat = np.asarray(e.sat_pos_ecef_m, float)
+        bsat = np.asarray(e.base_sat_pos_ecef_m, float)
+        base = np.asarray(e.base_pos_ecef_m, float)
+        rho_b = np.linalg.norm(bsat - base, axis=1)
+        rho_r = np.linalg.norm(sat - rx0, axis=1)
+        sd_m = ph_r - ph_b
+        vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        vfb = fg.variance_factor(e.el_rad, e.base_cn0_dbhz if e.base_cn0_dbhz is not None else e.cn0_dbhz,
+                                 p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        var_sd = p.noise.phase_sigma_m ** 2 * (vf + vfb)
+        systems = np.asarray(e.systems)
+        bands = np.asarray(e.bands)
+        groups: dict = {}
+        for j in np.flatnonzero(sel):
+            s = str(systems[j])
+            if s == "R":
+                groups.setdefault(("R", str(bands[j]), j), []).append(j)   # SD: each its own "group"
+            else:
+                groups.setdefault((s, str(bands[j])), []).append(j)
+        for g, members in groups.items():
+            if g[0] != "R" and len(members) < 2:
+                continue          # a satellite alone in its constellation: no DD
+            amb = {}
+            for j in members:
+                ch = (e.sats[j], str(bands[j]))
+                metres = g[0] == "R"
+                unit = lam[j] if metres else 1.0
+                geo0 = (sd_m[j] - (rho_r[j] - rho_b[j]) - C_MPS * clk0) / unit
+                amb[j] = self._ambiguity(ch, t, decisions.get(ch), metres, unit, geo0, values, factors, new_amb_sigma)
+            if g[0] == "R":
+                j = members[0]
+                f = fg.sd_phase_factor(self.geom, keys.x, keys.c, amb[j], float(sd_m[j] + rho_b[j]), sat[j], rx0,
+                                       math.sqrt(var_sd[j]), p.robust)
+                rows.append(GnssRow("phase", e.sats[j], str(bands[j]), f))
+                continue
+            ref_sat = self.refs.get(g)
+            ref = next((j for j in members if e.sats[j] == ref_sat), None)
+            if ref is None:
+                ref = max(members, key=lambda j: e.el_rad[j])
+                self.refs[g] = e.sats[ref]
+            for j in members:
+                if j == ref:
+                    continue
+                f = fg.dd_phase_factor(self.geom, keys.x, amb[ref], amb[j],
+                                       (ph_r[ref], ph_b[ref], ph_r[j], ph_b[j]), (sat[ref], sat[j], bsat[ref], bsat[j]),
+                                       base, rx0, float(lam[j]), math.sqrt(var_sd[ref] + var_sd[j]), p.robust)
+                rows.append(GnssRow("phase", e.sats[j], str(bands[j]), f))
+
+    def _ambiguity(self, ch, t, dec: SlipDecision | None, metres, unit, geo0, values, factors, new_amb_sigma) -> int:
+        p = self.p
+        arc = self.arcs.get(ch)
+        if dec is None:
+            dec = SlipDecision(action=ARC_NEW) if arc is None else SlipDecision()
+        if arc is not None and dec.action != ARC_NEW and (t - arc.last_t) <= self.max_key_age_s:
+            if dec.action == ARC_CONTINUE and dec.slip_cycles == 0 and dec.sigma2_cyc2 <= p.amb_same_key_sigma2_cyc2:
+                arc.last_t = t
+                return arc.key
+            key = N(self.n_amb)
+            self.n_amb += 1
+            values.insert(key, float(geo0))
+            sig = math.sqrt(max(dec.sigma2_cyc2, 1e-12)) * unit
+            factors.add(fm.ambiguity_tie(arc.key, key, dec.slip_cycles * unit, sig))
+            new_amb_sigma[key] = (arc.key, sig)
+            self.arcs[ch] = _Arc(key, t, metres)
+            return key
+        key = N(self.n_amb)
+        self.n_amb += 1
+        values.insert(key, float(geo0))
+        sig = p.amb_prior_sigma_cyc * unit
+        factors.add(gtsam.PriorFactorDouble(key, float(geo0), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
+        new_amb_sigma[key] = (None, sig)
+        self.arcs[ch] = _Arc(key, t, metres)
+        return key
+
+
+
+# ------------------------------------------------------------------------------------------------
+# Driver
+def _read_state(solver, keys: EpochKeys, builder: GraphBuilder) -> EpochState:
+    offset = solver.estimate(O_KEY, "double")
+    if keys.pose:
+        pose = solver.estimate(keys.x, "pose")
+        vel = solver.estimate(keys.v, "vector")
+        bias = solver.estimate(keys.b, "bias")
+        return EpochState(pose, builder._antenna_ecef(pose), vel, solver.estimate(keys.c, "double"),
+                          solver.estimate(keys.d, "double"), bias=bias, offset=offset)
+    pos = solver.estimate(keys.x, "point")
+    return EpochState(None, pos, solver.estimate(keys.v, "vector"), solver.estimate(keys.c, "double"),
+                      solver.estimate(keys.d, "double"), accel=solver.estimate(keys.a, "vector"), offset=offset)
+
+
+def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: GraphParams) -> list[int]:
+    """Innovation test of this epoch's GNSS rows at the predicted state; returns rejected row indices."""
+    if not inc.gnss or inc.prev_keys is None:
+        return []
+    prev = inc.prev_keys
+    keys = inc.keys
+    # values: predicted new keys + current estimates of the existing keys the rows touch
+    vals = gtsam.Values(inc.values)
+    existing = []
+    for row in inc.gnss:
+        for k in row.factor.keys():
+            if not vals.exists(k) and k not in existing:
+                existing.append(k)
+    for k in existing:
+        if solver.has(k):
+            vals.insert(k, solver.estimate(k, "double"))
+        else:
+            return []
+    # predicted covariance: joint marginal of the previous state and existing keys, shifted to the new
+    # state keys and inflated by the process noise (cross-covariances kept, dynamics coupling approximated)
+    state_map = [(prev.x, keys.x), (prev.v, keys.v), (prev.c, keys.c), (prev.d, keys.d)]
+    if prev.a is not None:
+        state_map.append((prev.a, keys.a))
+    query = [a for a, _ in state_map] + existing
+    try:
+        jm = solver.joint_marginal(query)
+    except RuntimeError:
+        return []
+    new_of = {a: b for a, b in state_map}
+    order = [new_of.get(k, k) for k in query]
+    dims = {}
+    for k_old, k_new in zip(query, order):
+        dims[k_new] = jm[(k_old, k_old)].shape[0]
+    offs = np.cumsum([0] + [dims[k] for k in order])
+    n = offs[-1]
+    pm = np.zeros((n, n))
+    for ia, ka in enumerate(query):
+        for ib, kb in enumerate(query):
+            pm[offs[ia]:offs[ia + 1], offs[ib]:offs[ib + 1]] = jm[(ka, kb)]
+    idx = {k: (offs[i], offs[i + 1]) for i, k in enumerate(order)}
+    # process noise
+    if "ca" in inc.process_cov:
+        phi, q = inc.process_cov["ca"]
+        sl = np.r_[np.arange(*idx[keys.x]), np.arange(*idx[keys.v]), np.arange(*idx[keys.a])]
+        t_mat = np.eye(n)
+        t_mat[np.ix_(sl, sl)] = phi
+        pm = t_mat @ pm @ t_mat.T
+        pm[np.ix_(sl, sl)] += q
+    else:
+        for k in (keys.x, keys.v):
+            if k in inc.process_cov:
+                a, b = idx[k]
+                pm[a:b, a:b] += inc.process_cov[k]
+    if "clock" in inc.process_cov:
+        dt, qclk = inc.process_cov["clock"]
+        ic, id_ = idx[keys.c][0], idx[keys.d][0]
+        t_mat = np.eye(n)
+        t_mat[ic, id_] = dt
+        pm = t_mat @ pm @ t_mat.T
+        pm[np.ix_([ic, id_], [ic, id_])] += qclk
+    # new keys of this epoch that are not state keys (new ambiguities): prior/tie variance
+    extra = [k for k in inc.values.keys() if k not in idx and any(k in r.factor.keys() for r in inc.gnss)]
+    if extra:
+        m0 = pm.shape[0]
+        ext = np.zeros((m0 + len(extra), m0 + len(extra)))
+        ext[:m0, :m0] = pm
+        for ii, k in enumerate(extra):
+            prev_key, sig = inc.new_amb_sigma.get(k, (None, 1e3))
+            ext[m0 + ii, m0 + ii] = sig ** 2 + (0.0 if prev_key is None else 0.0)
+            idx[k] = (m0 + ii, m0 + ii + 1)
+        pm = ext
+        n = pm.shape[0]
+    # linearise the rows
+    a_rows = np.zeros((len(inc.gnss), n))
+    r = np.zeros(len(inc.gnss))
+    for ir, row in enumerate(inc.gnss):
+        jf = row.factor.linearize(vals)
+        amat, b = jf.jacobian()
+        col = 0
+        for k in jf.keys():
+            lo, hi = idx.get(k, (None, None))
+            if lo is None:
+                return []
+            w = hi - lo
+            a_rows[ir, lo:hi] = amat[0, col:col + w]
+            col += w
+        r[ir] = b[0]
+    return fde_mod.innovation_test(a_rows, r, pm, params.fde_pfa_global, params.fde_pfa_local,
+                                   min_keep=params.fde_min_keep)
+
+
+def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParams, mode: str, solver: str,
+                init: Solution | None = None, slip_source=None, on_epoch=None, providers=None) -> Solution:
+    """Factor-graph estimation of a campaign.
+
+    Args:
+        epochs: paired GNSS epochs in time order.
+        imu: IMU samples (body FRD) or None.
+        params: :class:`GraphParams`.
+        mode: one of :data:`MODES`.
+        solver: ``"batch"``, ``"isam2"`` or ``"fixed-lag"``. Batch runs a forward fixed-lag pass (FDE and
+            initial values) and then Levenberg-Marquardt over the graph of accepted measurements.
+        init: initial trajectory (standalone/DGNSS solution), matched to epochs by time; optional.
+        slip_source: ``callable(epoch, prediction) -> {(sat, band): SlipDecision}``; default LLI rule.
+        on_epoch: ``callable(i, row: dict)`` called by online solvers after each epoch.
+        providers: extra factor providers (module docstring).
+
+    Returns:
+        :class:`fgo_nav.records.Solution` with one row per epoch.
+    """
+    if solver not in SOLVERS:
+        raise ConfigError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}", key="solver")
+    t_start = time.perf_counter()
+    builder = GraphBuilder(params, mode, imu, init, slip_source, providers)
+    if solver == "isam2":
+        online = Isam2Solver(isam2_params())
+    else:
+        lag = params.lag_s if solver == "fixed-lag" else params.batch_forward_lag_s
+        online = FixedLagSolver(lag, isam2_params())
+    builder.max_key_age_s = online.max_key_age_s
+    n = len(epochs)
+    sol = Solution.empty(n, mode, solver)
+    latency = np.full(n, np.nan)
+    rejected = {"code": 0, "phase": 0, "doppler": 0}
+    fde_list = []
+    full_graph = gtsam.NonlinearFactorGraph() if solver == "batch" else None
+    full_values = gtsam.Values() if solver == "batch" else None
+    epoch_keys: list[EpochKeys] = []
+    n_sats = np.zeros(n, int)
+    has_gnss = np.zeros(n, bool)
+    state = None
+    for i, e in enumerate(epochs):
+        t0 = time.perf_counter()
+        inc = builder.build_epoch(i, e, state)
+        rej = _fde_filter(inc, online, builder, params) if params.fde else []
+        rej_set = set(rej)
+        g = gtsam.NonlinearFactorGraph(inc.factors)
+        used_sats = set()
+        for ir, row in enumerate(inc.gnss):
+            if ir in rej_set:
+                rejected[row.kind] += 1
+                fde_list.append({"t_gps_s": inc.t_gps_s, "sat": row.sat, "band": row.band, "kind": row.kind})
+                continue
+            g.add(row.factor)
+            if row.kind != "doppler":
+                used_sats.add(row.sat)
+        # new keys touched only by rejected rows must not enter without a factor: they always have a prior
+        online.update(g, inc.values, inc.timestamps)
+        state = _read_state(online, inc.keys, builder)
+        builder.prev_state = state
+        n_sats[i] = len(used_sats)
+        has_gnss[i] = len(used_sats) > 0
+        _write_row(sol, i, inc, state, builder, online, std=True)
+        latency[i] = time.perf_counter() - t0
+        epoch_keys.append(inc.keys)
+        if full_graph is not None:
+            full_graph.push_back(g)
+            vals = gtsam.Values(inc.values)
+            _overwrite_state(vals, inc.keys, state)
+            full_values.insert(vals)
+        elif on_epoch is not None:
+            on_epoch(i, _row_dict(sol, i))
+    stats = {"outliers_rejected": rejected, "fde_rejections": fde_list}
+    if full_graph is not None:
+        # refresh the ambiguity/constant initial values from the forward pass where still available
+        for k in list(builder.constant_keys) + [a.key for a in builder.arcs.values()]:
+            if online.has(k):
+                full_values.update(k, online.estimate(k, "double"))
+        result, info = batch_optimize(full_graph, full_values, params.batch_max_iterations)
+        stats["lm_iterations"] = info.iterations
+        stats["lm_initial_error"] = info.initial_error
+        stats["lm_final_error"] = info.final_error
+        for i, keys in enumerate(epoch_keys):
+            st = _state_from_values(result, keys, builder)
+            _write_row(sol, i, None, st, builder, None, std=False, keys=keys)
+        sol.epoch_latency_s = None
+    else:
+        sol.epoch_latency_s = latency
+    sol.n_sats = n_sats
+    q = QUALITY[mode]
+    sol.quality = np.where(has_gnss, q, 6 if builder.use_imu else q).astype(int)
+    sol.runtime_s = time.perf_counter() - t_start
+    sol.stats = stats
+    return sol
+
+
+def _overwrite_state(vals: gtsam.Values, keys: EpochKeys, st: EpochState) -> None:
+    if keys.pose:
+        vals.update(keys.x, st.pose)
+        vals.update(keys.b, st.bias)
+    else:
+        vals.update(keys.x, st.pos_ecef_m)
+        vals.update(keys.a, st.accel)
+    vals.update(keys.v, st.vel)
+    vals.update(keys.c, st.clock_s)
+    vals.update(keys.d, st.drift)
+
+
+def _state_from_values(v: gtsam.Values, keys: EpochKeys, builder: GraphBuilder) -> EpochState:
+    if keys.pose:
+        pose = v.atPose3(keys.x)
+        return EpochState(pose, builder._antenna_ecef(pose), np.asarray(v.atVector(keys.v)), v.atDouble(keys.c),
+                          v.atDouble(keys.d), bias=v.atConstantBias(keys.b))
+    return EpochState(None, np.asarray(v.atPoint3(keys.x)), np.asarray(v.atVector(keys.v)), v.atDouble(keys.c),
+                      v.atDouble(keys.d), accel=np.asarray(v.atVector(keys.a)))
+
+
+def _write_row(sol: Solution, i: int, inc, st: EpochState, builder: GraphBuilder, solver, std: bool, keys=None):
+    keys = keys if keys is not None else inc.keys
+    sol.t_gps_s[i] = keys.t_gps_s
+    sol.pos_ecef_m[i] = st.pos_ecef_m
+    sol.clock_m[i] = st.clock_s * C_MPS
+    r_en = builder.R_en
+    if keys.pose:
+        r_nb = st.pose.rotation().matrix()
+        omega = builder._gyro_at(keys.t_gps_s) - st.bias.gyroscope()
+        sol.vel_enu_mps[i] = st.vel + r_nb @ np.cross(omega, builder.lever)
+        sol.rpy_rad[i] = nav_R_body_to_rpy(r_nb)
+    else:
+        sol.vel_enu_mps[i] = r_en.T @ st.vel
+    if std and solver is not None:
+        try:
+            cov = solver.marginal(keys.x)
+            if keys.pose:
+                r_nb = st.pose.rotation().matrix()
+                c = r_nb @ cov[3:, 3:] @ r_nb.T
+            else:
+                c = r_en.T @ cov @ r_en
+            sol.std_enu_m[i] = np.sqrt(np.clip(np.diag(c), 0, None))
+        except RuntimeError:
+            pass
+
+
+def _row_dict(sol: Solution, i: int) -> dict:
+    return {"t_gps_s": float(sol.t_gps_s[i]), "pos_ecef_m": sol.pos_ecef_m[i].copy(),
+            "vel_enu_mps": sol.vel_enu_mps[i].copy(), "rpy_rad": sol.rpy_rad[i].copy(),
+            "clock_m": float(sol.clock_m[i]), "std_enu_m": sol.std_enu_m[i].copy()}
