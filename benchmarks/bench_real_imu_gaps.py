@@ -26,7 +26,8 @@ sys.path.insert(0, str(REPO))
 
 from factors.vehicle import VehicleConstraintParams  # noqa: E402
 from fgo_nav.config import ImuFormat  # noqa: E402
-from fgo_nav.estimators.loose import LooseParams, carve_gaps, problem_from_fixes, solve_batch, solve_causal  # noqa: E402
+from fgo_nav.estimators.loose import (LooseParams, carve_problem_gaps, problem_from_fixes, solve_batch,  # noqa: E402
+                                     solve_causal)
 from fgo_nav.frames import rpy_to_nav_R_body  # noqa: E402
 from fgo_nav.gnss.geodesy import ecef_to_geodetic  # noqa: E402
 from fgo_nav.immobility import ImmobilityParams, learn_sigma_acc0  # noqa: E402
@@ -79,8 +80,8 @@ def load_drive(drive_dir: Path = DRIVE, rate_hz: float = 4.0, params: LooseParam
 def run_gaps(prob, p: LooseParams, enu_all, gap_starts_s, gap_length_s=GAP_LENGTH_S, batch=True):
     """Causal end-of-gap and smoothed in-gap horizontal errors [m] for constraints on and off."""
     t = prob.t_gps_s
-    fixes, gaps = carve_gaps(t, prob.fix_pos_nav_m, [t[0] + s for s in gap_starts_s], gap_length_s)
-    gp = replace(prob, fix_pos_nav_m=fixes)
+    gp, gaps = carve_problem_gaps(prob, [t[0] + s for s in gap_starts_s], gap_length_s)
+    fixes = gp.fix_pos_nav_m
     out = {}
     for name, pp in (("IMU only", p.without_constraints()), ("NHC+ZUPT+ZARU", p)):
         t_run = time.perf_counter()

@@ -1,7 +1,8 @@
 """Cost of satellite_states() / transmit_states*() per call, on the MatRTKLIB mixed navigation file.
 
 Run: ``python3 benchmarks/bench_satpos.py [path/to/nav]`` from the repository root. Prints microseconds
-per call for ~25 Kepler satellites, for GLONASS satellites (cached 60 s grid), and for the mix.
+per call (best of 5 runs) for ~25 Kepler satellites, for GLONASS satellites (cached 60 s grid), and
+for a mix of both.
 """
 
 from __future__ import annotations
@@ -22,12 +23,16 @@ from fgo_nav.io.rinex_nav import read_rinex_nav  # noqa: E402
 DEFAULT_NAV = REPO.parent / "shared" / "data" / "matrtklib_static_rtk" / "base.nav.gz"
 
 
-def _time(fn, n_calls: int) -> float:
+def _time(fn, n_calls: int, repeats: int = 5) -> float:
+    """Best of ``repeats`` mean call times [s] (the minimum is robust to other load on the machine)."""
     fn(0)                       # warm caches (record rows, GLONASS grid)
-    t0 = time.perf_counter()
-    for i in range(n_calls):
-        fn(i)
-    return (time.perf_counter() - t0) / n_calls
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for i in range(n_calls):
+            fn(i)
+        best = min(best, (time.perf_counter() - t0) / n_calls)
+    return best
 
 
 def main(argv: list[str]) -> None:
@@ -44,7 +49,7 @@ def main(argv: list[str]) -> None:
     mix = kep[:18] + glo[:7]
     rx = geodetic_to_ecef(np.radians(35.13), np.radians(136.98), 105.0)
     print(f"read {path.name}: {t_read * 1e3:.1f} ms")
-    n = 2000
+    n = 400
     for name, sats in (("Kepler", kep), ("GLONASS", glo), ("mixed", mix)):
         if not sats:
             continue
@@ -54,7 +59,7 @@ def main(argv: list[str]) -> None:
     code = np.full(len(mix), 2.2e7)
     dt = _time(lambda i: transmit_states_from_code(nav, mix, t_ref + 0.5 * i, code), n)
     print(f"transmit_states_from_code mixed {len(mix)} sats: {dt * 1e6:8.1f} us/call")
-    dt = _time(lambda i: transmit_states(nav, mix, t_ref + 0.5 * i, rx), 500)
+    dt = _time(lambda i: transmit_states(nav, mix, t_ref + 0.5 * i, rx), 100)
     print(f"transmit_states (light time)  mixed {len(mix)} sats: {dt * 1e6:8.1f} us/call")
 
 

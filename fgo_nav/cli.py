@@ -96,17 +96,26 @@ def cmd_simulate_imu(args) -> int:
     from .io.reference import read_reference
     from .sim.campaign import simulate_imu_along_reference
 
-    ref = read_reference(args.reference, ReferenceFormat())
+    base = load_config(args.config) if args.config else None
+    t_ref = None
+    if args.gps_week is not None:
+        t_ref = args.gps_week * 604800.0 + 302400.0
+    elif base is not None:
+        from .io.rinex_obs import read_rinex_obs
+
+        t_ref = read_rinex_obs(base.inputs.rover_obs).epochs[0].t_gps_s  # the week of a time-of-week reference
+    fmt = base.reference_format if base is not None else ReferenceFormat()
+    ref = read_reference(args.reference, fmt, t_ref_gps_s=t_ref)
     path = simulate_imu_along_reference(ref, args.out, seed=args.seed)
     print(f"IMU written to {path}")
-    if args.config:
+    if base is not None:
         import dataclasses
 
-        from .config import config_to_toml
+        from .config import ImuFormat, config_to_toml
 
-        base = load_config(args.config)
         inputs = dataclasses.replace(base.inputs, imu=Path(path).resolve())
-        cfg = dataclasses.replace(base, inputs=inputs)
+        # the synthesised log is in fgo_nav's own IMU format, whatever the base config's IMU format was
+        cfg = dataclasses.replace(base, inputs=inputs, imu_format=ImuFormat())
         out_cfg = Path(args.out) / "config.toml"
         out_cfg.write_text(config_to_toml(cfg, relative_to=Path(args.out)))
         print(f"config written to {out_cfg}")
@@ -147,8 +156,18 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--reference", type=Path, required=True)
     si.add_argument("--config", type=Path, default=None)
     si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--gps-week", type=int, default=None,
+                    help="GPS week of a reference that has time of week only (else taken from --config's rover file)")
     si.add_argument("--out", type=Path, required=True)
     si.set_defaults(func=cmd_simulate_imu)
+
+    from .allan import add_allan_parser
+    from .batch import add_batch_parser
+    from .compare import add_compare_parser
+
+    add_compare_parser(sub)
+    add_batch_parser(sub)
+    add_allan_parser(sub)
     return p
 
 

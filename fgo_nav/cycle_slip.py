@@ -102,6 +102,11 @@ class CycleSlipParams:
         repair_pfa: false-alarm rate of the residual test after fixing.
         allow_half_cycle: search half-cycle slips on channels with the half-cycle LLI bit.
         max_exclusions: data-snooping iterations of step 2.
+        pfa_step2_recover: a failed step-2 test without identifiable culprit still confirms S when it
+            passes at this level and every S row would show a half-cycle slip (see ``_recover_s``);
+            None for the paper's behaviour (case b at once).
+        max_wtest_correlation: snooping stops (S not confirmed) when the two largest w-tests are
+            correlated beyond this: the culprit cannot be told apart.
     """
 
     method: str = "csdr"
@@ -124,6 +129,8 @@ class CycleSlipParams:
     repair_pfa: float = 0.001
     allow_half_cycle: bool = True
     max_exclusions: int = 12
+    max_wtest_correlation: float = 0.9
+    pfa_step2_recover: float | None = 0.001
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -515,6 +522,8 @@ class CycleSlipDetector:
         w_phi = 1.0 / np.sqrt(var_phi)
         confirmed = False
         sol = None
+        last = None
+        snooped: list[int] = []
         use_prior = pri_a is not None
         for _ in range(p.max_exclusions + 1):
             si = np.flatnonzero(in_s)
@@ -524,6 +533,7 @@ class CycleSlipDetector:
                 a_rows = np.vstack([a_rows, pri_a])
                 y_rows = np.concatenate([y_rows, pri_y])
             dof = a_rows.shape[0] - 4
+            last = None
             if dof < 1 or si.size == 0:
                 break
             sol = _wls(a_rows, y_rows)
@@ -531,6 +541,7 @@ class CycleSlipDetector:
                 break
             _, _, v, lev = sol
             chi = float(v @ v)
+            last = (si, sol, chi, dof)
             log.debug("step2 |S|=%d prior=%s dof=%d chi2=%.2f thr=%.2f", si.size, use_prior, dof, chi,
                       _chi2_thr(dof, p.pfa_step2))
             if chi <= _chi2_thr(dof, p.pfa_step2):
@@ -541,6 +552,15 @@ class CycleSlipDetector:
             r = np.maximum(1.0 - lev, 1e-9)
             w2 = v[: si.size] ** 2 / r[: si.size]
             worst = int(np.argmax(w2))
+            if si.size >= 2:
+                # identifiability: when the two largest w-tests are nearly the same test, removing either
+                # one fits, and a wrong choice hides the slip in the displacement estimate
+                second = int(np.argsort(w2)[-2])
+                ai, aj = a_rows[worst], a_rows[second]
+                c = sol[1]
+                corr = -(ai @ c @ aj) / math.sqrt(max(r[worst] * r[second], 1e-18))
+                if abs(corr) > p.max_wtest_correlation:
+                    break
             log.debug("  S=%s w=%s stat1=%s v_pri=%s", L[si], np.sqrt(w2).round(1), stat1[si].round(1),
                       v[si.size:].round(1))
             if use_prior:
@@ -555,14 +575,27 @@ class CycleSlipDetector:
                         use_prior = False
                         continue
             in_s[si[worst]] = False
+            snooped.append(si[worst])
+            last = None
+        if not confirmed and last is not None and p.pfa_step2_recover is not None:
+            confirmed = self._recover_s(last, var_phi, lam_l)
 
         # ---- step 3: slip estimation
         if confirmed:
-            self.stats["case_a"] += 1
             theta, c_theta = sol[0], sol[1]
             est = np.flatnonzero(~in_s)
+            a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
+            fixed, z = self._fix(a_e, q_e, lli_half[L][est])
+            # a channel removed by data snooping passed step 1, so its slip is small and precisely
+            # estimated: if it does not come out an integer, the identification (hence S) is doubtful
+            if snooped and not np.all(fixed[np.isin(est, snooped)]):
+                confirmed = False
+                self.stats["snooping_rejected"] = self.stats.get("snooping_rejected", 0) + 1
+        if confirmed:
+            self.stats["case_a"] += 1
             side.action[L[in_s]] = _CONT
             side.var[L[in_s]] = p.tight_sigma2_cyc2
+            self._apply(side, L[est], a_e, q_e, fixed, z)
         else:
             self.stats["case_b"] += 1
             in_s[:] = False
@@ -583,28 +616,60 @@ class CycleSlipDetector:
                 return side
             theta, c_theta = sol[0], sol[1]
             est = np.arange(L.size)
-        theta_store = (theta, c_theta)
-        if est.size:
-            self._estimate_slips(side, L, est, y_phi, var_phi, h, theta, c_theta, lam_l, lli_half[L])
-        self._chain.add(k, *theta_store)
+            a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
+            fixed, z = self._fix(a_e, q_e, lli_half[L][est])
+            self._apply(side, L[est], a_e, q_e, fixed, z)
+        self._chain.add(k, theta, c_theta)
         return side
 
-    def _estimate_slips(self, side: _Side, L, est, y, var, h, theta, c_theta, lam_l, half) -> None:
+    def _recover_s(self, last, var_phi, lam_l) -> bool:
+        """Accept an S that failed the paper's chi-square (pfa 0.2) without an identifiable culprit.
+
+        At pfa 0.2 one slip-free epoch in five fails, and the paper then treats every channel as
+        slipped. S is accepted anyway when it passes the chi-square and all w-tests at
+        ``pfa_step2_recover`` AND every S row is controlled well enough that a 1/2-cycle slip in it would
+        have failed that w-test with 80% power (minimal detectable bias < lambda / 2).
+        """
         p = self.params
+        si, sol, chi, dof = last
+        _, _, v, lev = sol
+        if chi > _chi2_thr(dof, p.pfa_step2_recover):
+            return False
+        r = np.maximum(1.0 - lev[: si.size], 1e-12)
+        k_w = _norm_thr(p.pfa_step2_recover)
+        if np.max(np.abs(v[: si.size]) / np.sqrt(r)) > k_w:
+            return False
+        mdb = np.sqrt(var_phi[si]) * (k_w + 0.84) / np.sqrt(r)
+        if np.any(mdb > 0.5 * lam_l[si]):
+            return False
+        self.stats["s_recovered"] = self.stats.get("s_recovered", 0) + 1
+        return True
+
+    @staticmethod
+    def _slip_floats(est, y, var, h, theta, c_theta, lam_l):
+        """Float slips [cycles] of the channels ``est`` given (dX, ddt), and their full covariance."""
         he = h[est]
         a = (y[est] - he @ theta) / lam_l[est]
         q = (np.diag(var[est]) + he @ c_theta @ he.T) / np.outer(lam_l[est], lam_l[est])
-        self._decide_estimates(side, L[est], a, q, half[est])
+        return a, q
 
     def _decide_estimates(self, side: _Side, chans, a, q, half) -> None:
+        fixed, z = self._fix(a, q, half)
+        self._apply(side, chans, a, q, fixed, z)
+
+    def _fix(self, a, q, half):
         p = self.params
+        if not p.integer_repair or a.size == 0:
+            return np.zeros(a.size, bool), np.zeros(a.size)
         grid = np.where(half & p.allow_half_cycle, 0.5, 1.0)
+        fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa)
+        return fixed, z
+
+    def _apply(self, side: _Side, chans, a, q, fixed, z) -> None:
+        p = self.params
         if p.integer_repair:
             self.stats["repair_attempted"] += int(a.size)
-            fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa)
             self.stats["repair_accepted"] += int(fixed.sum())
-        else:
-            fixed, z = np.zeros(a.size, bool), np.zeros(a.size)
         sd_all = np.sqrt(np.diag(q))
         for j, ch in enumerate(chans):
             if fixed[j]:

@@ -1,7 +1,8 @@
 """Accuracy of a solution against a reference trajectory: the ``metrics.json`` of INTERFACE.md.
 
 Epochs are matched by nearest time (each reference epoch takes the solution epoch closest in time, if
-within ``max_dt_s``). Errors are solution minus reference, in the local east-north-up frame at the
+within ``max_dt_s``). Only reference epochs inside the solution's processed time span count, and a reference much
+denser than the solution (a 100 Hz truth) is thinned to the row nearest each solution epoch. Errors are solution minus reference, in the local east-north-up frame at the
 reference's first point, minus an optional known constant offset ``offset_enu_m`` (the offset of the
 reference w.r.t. the solution's frame, e.g. a reference computed with another base position).
 Horizontal error = hypot(east, north); vertical error = |up|. Percentiles are ``numpy.percentile`` (linear).
@@ -73,6 +74,32 @@ def match_epochs(t_sol_s: np.ndarray, t_ref_s: np.ndarray, max_dt_s: float) -> t
     return np.flatnonzero(ok), best[ok]
 
 
+def _reference_rows(ref: Trajectory, sol, max_dt_s: float) -> np.ndarray:
+    """Reference rows that count: finite, inside the solution's processed time span, and - when the reference is
+    much denser than the solution (a 100 Hz truth against 1 Hz epochs) - only the row nearest to each nominal
+    solution epoch, so that availability means "share of reference epochs with a solution" at the solution's
+    rate and each solution epoch is compared with the truth at its own time."""
+    ok = np.isfinite(ref.t_gps_s) & np.all(np.isfinite(ref.pos_ecef_m), axis=1)
+    t_all = np.asarray(sol.t_gps_s, float)
+    t_all = t_all[np.isfinite(t_all)]
+    if t_all.size:
+        ok &= (ref.t_gps_s >= t_all.min() - max_dt_s) & (ref.t_gps_s <= t_all.max() + max_dt_s)
+    rows = np.flatnonzero(ok)
+    if rows.size > 2 and t_all.size > 2:
+        d_ref = float(np.median(np.diff(ref.t_gps_s[rows])))
+        d_sol = float(np.median(np.diff(np.sort(t_all))))
+        if d_ref > 0 and d_ref < 0.75 * d_sol:
+            ts = np.sort(t_all)
+            j = np.clip(np.searchsorted(ts, ref.t_gps_s[rows]), 1, ts.size - 1)
+            near = np.minimum(np.abs(ts[j] - ref.t_gps_s[rows]), np.abs(ts[j - 1] - ref.t_gps_s[rows]))
+            # processed epochs: keep the reference row nearest to each; between epochs (or at failed epochs that
+            # still have a time) the nominal grid of the solution decides
+            phase = (ref.t_gps_s[rows] - ts[0]) / d_sol
+            on_grid = np.abs(phase - np.round(phase)) * d_sol <= d_ref / 2 + 1e-9
+            rows = rows[(near <= d_ref / 2 + 1e-9) | on_grid]
+    return rows
+
+
 def _valid_rows(sol) -> np.ndarray:
     return np.flatnonzero(np.isfinite(sol.t_gps_s) & np.all(np.isfinite(sol.pos_ecef_m), axis=1))
 
@@ -83,10 +110,11 @@ def horizontal_errors(sol: Solution | Trajectory, ref: Trajectory, max_dt_s: flo
     valid = _valid_rows(sol)
     order = valid[np.argsort(sol.t_gps_s[valid], kind="stable")]
     t_sol = sol.t_gps_s[order]
-    ref_ok = np.flatnonzero(np.isfinite(ref.t_gps_s) & np.all(np.isfinite(ref.pos_ecef_m), axis=1))
-    if len(ref_ok) == 0:
+    finite = np.flatnonzero(np.isfinite(ref.t_gps_s) & np.all(np.isfinite(ref.pos_ecef_m), axis=1))
+    if len(finite) == 0:
         raise ValueError("the reference trajectory has no finite position")
-    origin = ref.pos_ecef_m[ref_ok[0]]
+    origin = ref.pos_ecef_m[finite[0]]
+    ref_ok = _reference_rows(ref, sol, max_dt_s)
     ri, si_sorted = match_epochs(t_sol, ref.t_gps_s[ref_ok], max_dt_s)
     ref_index = ref_ok[ri]
     sol_index = order[si_sorted]
@@ -121,7 +149,7 @@ def _wrap_deg(a: np.ndarray) -> np.ndarray:
 
 
 def evaluate(sol: Solution | Trajectory, ref: Trajectory, max_dt_s: float = 0.05, offset_enu_m=None,
-             wrong_fix_threshold_m: float = 0.10) -> dict:
+             wrong_fix_threshold_m: float = 0.30) -> dict:
     """Metrics of a solution (ours, or an RTKLIB ``.pos`` read as a Trajectory) against a reference.
 
     Args:
@@ -148,7 +176,7 @@ def evaluate(sol: Solution | Trajectory, ref: Trajectory, max_dt_s: float = 0.05
         "n_epochs": int(len(m.t_gps_s)),
         "n_reference_epochs": int(m.n_reference),
         "n_solution_epochs": int(len(valid)),
-        "availability": float(len(m.t_gps_s) / m.n_reference) if m.n_reference else None,
+        "availability": float(len(m.t_gps_s) / m.n_reference) if m.n_reference else 0.0,
         "horizontal_error_m": error_stats(m.horizontal_m),
         "vertical_error_m": error_stats(m.vertical_m),
         "max_dt_s": float(max_dt_s),

@@ -82,18 +82,16 @@ def load_campaign(cfg: Config, need_base: bool = True, need_imu: bool = False) -
     t["pairing_s"] = time.perf_counter() - t1
     imu = None
     if inp.imu is not None and need_imu:
-        from .io.imu import read_imu
+        from .io.imu import load_imu
 
-        imu = read_imu(inp.imu, cfg.imu_format, t_ref_gps_s=epochs[0].t_gps_s)
+        imu = load_imu(cfg, t_ref_gps_s=epochs[0].t_gps_s)
         if imu.t_gps_s[-1] < epochs[0].t_gps_s or imu.t_gps_s[0] > epochs[-1].t_gps_s:
             raise DataMismatchError(
                 f"{inp.imu}: IMU data ({imu.t_gps_s[0]:.1f}-{imu.t_gps_s[-1]:.1f} s GPST) do not overlap the "
                 f"observations ({epochs[0].t_gps_s:.1f}-{epochs[-1].t_gps_s:.1f} s)")
-    ref = None
-    if inp.reference is not None:
-        from .io.reference import read_reference
+    from .io.reference import load_reference
 
-        ref = read_reference(inp.reference, cfg.reference_format, t_ref_gps_s=epochs[0].t_gps_s)
+    ref = load_reference(cfg, t_ref_gps_s=epochs[0].t_gps_s)
     return Campaign(cfg, rover, nav, base, epochs, imu, ref, t)
 
 
@@ -158,18 +156,6 @@ def write_results(camp: Campaign, sol: Solution, out_dir: Path, plots: bool | No
         off = cfg.reference_format.offset_enu_m
         metrics = evaluate.evaluate(sol, camp.reference, max_dt_s=cfg.evaluation.max_dt_s,
                                     offset_enu_m=None if off is None else np.asarray(off, float))
-        metrics["mode"] = sol.mode
-        metrics["solver"] = sol.solver
-        metrics["runtime_s"] = sol.runtime_s
-        dur = float(sol.t_gps_s[-1] - sol.t_gps_s[0]) if sol.t_gps_s.size > 1 else 0.0
-        metrics["realtime_factor"] = dur / sol.runtime_s if sol.runtime_s > 0 else None
-        if sol.epoch_latency_s is not None and len(sol.epoch_latency_s):
-            lat_ms = np.asarray(sol.epoch_latency_s) * 1e3
-            metrics["epoch_latency_ms"] = {k: float(np.percentile(lat_ms, q)) for k, q in
-                                           (("p50", 50), ("p95", 95), ("p99", 99))} | {"max": float(lat_ms.max())}
-        for k in ("outliers_rejected", "cycle_slips", "cs_free_rate", "fde"):
-            if k in sol.stats:
-                metrics[k] = sol.stats[k]
         evaluate.write_metrics(out_dir / "metrics.json", metrics)
         files.append(out_dir / "metrics.json")
     if plots if plots is not None else cfg.output.plots:

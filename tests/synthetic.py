@@ -45,8 +45,9 @@ def _controls(t: float, static_s: float):
     if t < static_s:
         return 0.0, 0.0
     tau = t - static_s
-    a_fwd = 1.0 if tau < 8.0 else (0.0 if tau < 20 else -0.3 * np.sin(0.2 * tau))
-    yaw_rate = 0.0 if tau < 10.0 else 0.12 * np.sin(0.15 * (tau - 10.0))
+    # smooth (C1) profiles: the constant-acceleration model of the no-IMU modes then fits them closely
+    a_fwd = 1.2 * np.sin(np.pi * tau / 12.0) ** 2 if tau < 12.0 else 0.3 * np.sin(0.2 * (tau - 12.0)) ** 3
+    yaw_rate = 0.0 if tau < 10.0 else 0.1 * np.sin(0.1 * (tau - 10.0)) ** 2
     return a_fwd, yaw_rate
 
 
@@ -78,18 +79,26 @@ def generate(duration_s: float = 40.0, gnss_rate_hz: float = 1.0, imu_rate_hz: f
     acc = np.zeros((n_imu, 3))
     gyr = np.zeros((n_imu, 3))
     states = []
+    # truth = GTSAM's own preintegration of the samples (no bias, no Earth rate): exactly the graph's model
+    pp = gtsam.PreintegrationCombinedParams.MakeSharedU(g)
+    pp.setAccelerometerCovariance(np.eye(3) * 1e-6)
+    pp.setGyroscopeCovariance(np.eye(3) * 1e-6)
+    pp.setIntegrationCovariance(np.eye(3) * 1e-8)
+    pim = gtsam.PreintegratedCombinedMeasurements(pp, gtsam.imuBias.ConstantBias())
+    nav0 = gtsam.NavState(gtsam.Rot3(r), p, v)
+    nav = nav0
     for j in range(n_imu):
         a_fwd, yaw_rate = _controls(t_imu[j] - t0_gps_s, static_s)
+        r = nav.attitude().matrix()
+        v = np.asarray(nav.velocity(), float)
         speed = float(np.linalg.norm(v))
         a_b = np.array([a_fwd, speed * yaw_rate, 0.0])     # forward and centripetal (right, for +yaw rate)
         w_b = np.array([0.0, 0.0, yaw_rate])               # yaw rate about body z (down): clockwise heading
         f_b = a_b - r.T @ g_n
         acc[j], gyr[j] = f_b, w_b
-        states.append((r.copy(), p.copy(), v.copy()))
-        a_n = r @ f_b + g_n
-        p = p + v * dt_imu + 0.5 * a_n * dt_imu ** 2
-        v = v + a_n * dt_imu
-        r = r @ gtsam.Rot3.Expmap(w_b * dt_imu).matrix()
+        states.append((r.copy(), np.asarray(nav.position(), float), v.copy()))
+        pim.integrateMeasurement(f_b, w_b, dt_imu)
+        nav = pim.predict(nav0, gtsam.imuBias.ConstantBias())
     imu = ImuData(t_imu, acc, gyr)
 
     r_en = ecef_R_enu(ORIGIN)

@@ -140,9 +140,9 @@ def test_transmit_from_code_against_rtklib_satposs(matrtk_nav, matrtk_dir, tmp_p
     dts = np.array(list(dts)).reshape(n, 2)
     st, t_tx = transmit_states_from_code(matrtk_nav, sats, t_rx, code)
     assert np.all(np.isfinite(t_tx))
-    # float64 GPS seconds carry ~2e-7 s: sub-millimetre at satellite speeds
-    np.testing.assert_allclose(st.pos_ecef_m, rs[:, :3], rtol=0, atol=2e-3)
-    np.testing.assert_allclose(st.clk_s, dts[:, 0], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(st.pos_ecef_m, rs[:, :3], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(st.clk_s, dts[:, 0], rtol=0, atol=1e-15)
+    # (velocity: RTKLIB's forward difference over 1 ms is off by ~a * 0.5 ms)
     np.testing.assert_allclose(st.vel_ecef_mps, rs[:, 3:], rtol=0, atol=2e-3)
 
 
@@ -188,7 +188,7 @@ def test_orbit_radii_and_beidou_geo_longitudes(matrtk_nav, hk_nav):
     # would put them 5 deg off the equator and moving at ~270 m/s in ECEF.
     st = satellite_states(hk_nav, ["C01", "C02", "C03", "C04"], _median_toe(hk_nav))
     lat, lon, h = ecef_to_geodetic(st.pos_ecef_m).T
-    np.testing.assert_allclose(np.degrees(lon[2:]), [110.5, 160.0], atol=0.5)
+    np.testing.assert_allclose(np.degrees(lon[2:]), [110.5, 160.0], rtol=0, atol=0.5)
     assert np.all(np.abs(np.degrees(lat)) < 2.0)
     assert np.all(np.abs(h - 35.786e6) < 0.1e6)
     # geostationary: only the small inclination (~1 deg, z motion up to ~70 m/s) moves them in ECEF
@@ -215,7 +215,7 @@ def test_glonass_rk4_matches_high_accuracy_integration(hk_nav):
     for dt in (-1795.0, -610.3, 0.0, 59.99, 905.5, 1800.0):
         st = satellite_states(NavData(glonass={"R01": [rec]}), ["R01"], rec.toe_gps_s + dt)
         if dt == 0.0:
-            np.testing.assert_allclose(st.pos_ecef_m[0], rec.pos_ecef_m)
+            np.testing.assert_array_equal(st.pos_ecef_m[0], rec.pos_ecef_m)
             continue
         sol = solve_ivp(rhs, (0.0, dt), x0, method="DOP853", rtol=1e-12, atol=1e-6)
         assert np.linalg.norm(st.pos_ecef_m[0] - sol.y[:3, -1]) < 0.01, dt
@@ -250,7 +250,8 @@ def test_transmit_states_light_time(hk_nav):
     rng = np.linalg.norm(st.pos_ecef_m - rx, axis=1)
     np.testing.assert_allclose(rng[have], k.C_MPS * tau[have], rtol=0, atol=1e-5)
     raw = satellite_states(hk_nav, sats, t_rx - 1e-4 - tau)
-    np.testing.assert_allclose(st.pos_ecef_m[have], sagnac_rotate(raw.pos_ecef_m, tau)[have], atol=1e-6)
+    # raw is evaluated at a float64 time rounded to 2.4e-7 s (<= 0.5 mm of satellite motion)
+    np.testing.assert_allclose(st.pos_ecef_m[have], sagnac_rotate(raw.pos_ecef_m, tau)[have], rtol=0, atol=1e-3)
     assert np.all((tau[have] > 0.06) & (tau[have] < 0.15))
     # Consistency with the code-based route: a noiseless pseudorange recovers the same transmit time
     code = k.C_MPS * (tau + 1e-4 - st.clk_s)
@@ -258,7 +259,9 @@ def test_transmit_states_light_time(hk_nav):
     dt_err = (t_tx - (t_rx - 1e-4 - tau))[have]
     # float64 resolution of t_gps_s in 2020 is 2.4e-7 s; the relativistic term adds < 50 ns
     assert np.max(np.abs(dt_err)) < 3e-7
-    assert np.max(np.linalg.norm(st2.pos_ecef_m - raw.pos_ecef_m, axis=1)[have]) < 1.5e-3   # 1 ulp * 3.9 km/s
+    # states are computed from t_rx and the offset apart, so only the relativistic term (< 50 ns) differs
+    unrotated = sagnac_rotate(st.pos_ecef_m, -tau)
+    assert np.max(np.linalg.norm(st2.pos_ecef_m - unrotated, axis=1)[have]) < 2.5e-4
 
 
 def test_missing_code_and_unknown_satellite(hk_nav):

@@ -15,12 +15,12 @@ from fgo_nav.records import Solution, Trajectory
 T0 = 1.3e9
 
 
-def _reference(n: int = 600) -> Trajectory:
+def _reference(n: int = 600, dt_s: float = 1.0) -> Trajectory:
     origin = geodetic_to_ecef(np.radians(43.6), np.radians(1.44), 150.0)
     k = np.arange(n)
     # a loop of 1.5 km radius: the local frames along it differ from the origin's by up to ~0.01 deg
     enu = np.stack([1500 * np.sin(k / 100.0), 1500 * (1 - np.cos(k / 100.0)), 2.0 * np.sin(k / 30.0)], 1)
-    return Trajectory(t_gps_s=T0 + k.astype(float), pos_ecef_m=enu_to_ecef(enu, origin))
+    return Trajectory(t_gps_s=T0 + dt_s * k.astype(float), pos_ecef_m=enu_to_ecef(enu, origin))
 
 
 def _solution_with_errors(ref: Trajectory, err_enu_m: np.ndarray, dt_s: float = 0.0) -> Solution:
@@ -68,18 +68,33 @@ def test_constant_offset_and_its_removal():
 def test_matching_availability_and_fix_rate():
     ref = _reference(200)
     sol = _solution_with_errors(ref, np.zeros((200, 3)))
-    sol.t_gps_s[:50] += 0.2            # outside max_dt_s = 0.05: no match
-    sol.pos_ecef_m[50:60] = np.nan     # no position
-    sol.quality[60:100] = 1
+    sol.t_gps_s[1:51] += 0.2           # outside max_dt_s = 0.05: no match
+    sol.pos_ecef_m[51:61] = np.nan     # no position
+    sol.pos_ecef_m[0] = np.nan
+    sol.quality[61:101] = 1
     m = evaluate(sol, ref, max_dt_s=0.05)
-    assert m["n_epochs"] == 140 and m["availability"] == pytest.approx(140 / 200)
-    assert m["n_solution_epochs"] == 190
-    assert m["fix_rate"] == pytest.approx(40 / 190)
+    assert m["n_epochs"] == 139 and m["availability"] == pytest.approx(139 / 200)
+    assert m["n_solution_epochs"] == 189
+    assert m["fix_rate"] == pytest.approx(40 / 189)
     assert m["wrong_fix_rate"] == 0.0
     e = horizontal_errors(sol, ref, 0.05)
-    np.testing.assert_array_equal(e.ref_index, np.arange(60, 200))
+    np.testing.assert_array_equal(e.ref_index, np.arange(61, 200))
     m2 = evaluate(sol, ref, max_dt_s=0.25)
-    assert m2["n_epochs"] == 190
+    assert m2["n_epochs"] == 189
+
+
+def test_dense_reference_is_thinned_to_the_solution_epochs():
+    ref = _reference(2001, dt_s=0.01)             # 100 Hz truth over 20 s
+    sol = _solution_with_errors(ref, np.zeros((2001, 3)))
+    keep = np.arange(0, 2001, 100)                # a 1 Hz solution
+    for name in ("t_gps_s", "pos_ecef_m", "quality", "n_sats"):
+        setattr(sol, name, getattr(sol, name)[keep])
+    sol.pos_ecef_m[5] = np.nan                    # one epoch without a position
+    m = evaluate(sol, ref, max_dt_s=0.05)
+    assert m["n_reference_epochs"] == 21
+    assert m["n_epochs"] == 20 and m["availability"] == pytest.approx(20 / 21)
+    e = horizontal_errors(sol, ref, 0.05)
+    np.testing.assert_array_equal(ref.t_gps_s[e.ref_index], sol.t_gps_s[np.isfinite(sol.pos_ecef_m[:, 0])])
 
 
 def test_match_epochs_against_brute_force():

@@ -342,6 +342,7 @@ def test_irregular_5hz_epochs_exact(tmp_path):
     write_rinex_obs(out, obs)
     epoch_lines = [l for l in out.read_text().splitlines() if l.startswith(">")]
     assert [l[18:29].strip() for l in epoch_lines] == secs
+    assert "INTERVAL" not in out.read_text()          # irregular spacing: no INTERVAL line
     np.testing.assert_array_equal(read_rinex_obs(out).times_gps_s, t)
 
 
@@ -513,10 +514,13 @@ def test_argument_validation(tmp_path):
 
 
 def test_scale_factor(tmp_path):
-    hdr = v3_header(extra=[h("G   10  1 C1C", "SYS / SCALE FACTOR")])
+    hdr = v3_header(extra=[h("G   10   1 C1C", "SYS / SCALE FACTOR")])     # A1,1X,I4,2X,I2,12(1X,A3)
     obs = read_rinex_obs(write(tmp_path, hdr + GOOD_BODY))
     assert obs.epochs[0].code_m[0, 0] == pytest.approx(2171098.6981, abs=1e-9)
     assert obs.epochs[0].phase_cyc[0, 0] == 114092012.053
+    obs = read_rinex_obs(write(tmp_path, v3_header(extra=[h("G  100", "SYS / SCALE FACTOR")]) + GOOD_BODY))
+    assert obs.epochs[0].code_m[0, 0] == pytest.approx(217109.86981, abs=1e-9)
+    assert obs.epochs[0].phase_cyc[0, 0] == pytest.approx(1140920.12053, abs=1e-9)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -564,7 +568,9 @@ def test_round_trip_ucr_prefix(ucr_dir, tmp_path):
     raw = gzip.open(ucr_dir / "COM3_200712.obs.gz", "rt", encoding="latin-1").read().splitlines()[:3000]
     p = write(tmp_path, "\n".join(raw) + "\n")
     obs = read_rinex_obs(p)
-    assert any("file ends" in w for w in obs.warnings) or len(obs.epochs) > 100
+    n_epoch_lines = sum(1 for l in raw if l.startswith(">"))
+    assert len(obs.epochs) in (n_epoch_lines, n_epoch_lines - 1) and len(obs.epochs) > 100
+    assert len(obs.epochs) == n_epoch_lines or any("file ends" in w for w in obs.warnings)
     out = tmp_path / "w.obs"
     write_rinex_obs(out, obs)
     assert_same_obs(obs, read_rinex_obs(out))
@@ -652,3 +658,49 @@ def test_random_corruption_never_crashes(tmp_path, base):
             assert e.code_m.shape == e.phase_cyc.shape == e.lli.shape == (len(e.sats), 2)
         assert np.all(np.diff(obs.times_gps_s) > 0)
     assert n_ok > 50
+
+
+def test_write_hand_made_obsdata_without_signals(tmp_path):
+    """An ObsData built in code (as a simulator would) with no ``signals``: default codes are used."""
+    from fgo_nav.records import ObsEpoch, ObsHeader
+    t0 = datetime_to_gps_s(2021, 3, 4, 5, 6, 7)
+    sats = ["G05", "R12", "E11"]
+    rng = np.random.default_rng(3)
+    epochs = []
+    for k, dt in enumerate((0.0, 1.0, 3.0)):       # a gap: INTERVAL is still 1 s
+        code = np.round(2.0e7 + rng.uniform(0, 1e6, (3, 2)), 3)
+        phase = np.round(1.0e8 + rng.uniform(0, 1e6, (3, 2)), 3)
+        phase[1, 1] = np.nan
+        lli = np.zeros((3, 2), np.int8)
+        lli[0, 0] = LLI_SLIP if k == 1 else 0
+        epochs.append(ObsEpoch(t0 + dt, 0, list(sats), code, phase, np.round(rng.normal(0, 1e3, (3, 2)), 3),
+                               np.full((3, 2), 45.25), lli))
+    epochs[2].code_m[2, 0] = 3.0e10                   # does not fit F14.3 -> written blank
+    hdr = ObsHeader(path="sim", version=3.04, glonass_slots={"R12": -1})
+    obs = ObsData(hdr, ("L1", "L2"), epochs)
+    out = tmp_path / "sim.obs"
+    write_rinex_obs(out, obs)
+    back = read_rinex_obs(out, bands=("L1", "L2"))
+    assert back.signals == {("G", "L1"): "1C", ("G", "L2"): "2W", ("R", "L1"): "1C", ("R", "L2"): "2C",
+                            ("E", "L1"): "1C", ("E", "L2"): "7Q"}
+    assert back.header.glonass_slots == {"R12": -1} and back.header.interval_s == 1.0
+    assert np.isnan(back.epochs[2].code_m[2, 0]) and back.epochs[2].phase_cyc[2, 0] == epochs[2].phase_cyc[2, 0]
+    epochs[2].code_m[2, 0] = np.nan
+    assert_same_obs(obs, back)
+
+
+def test_undeclared_system_skips_epoch(tmp_path):
+    body = GOOD_BODY.replace("G27  20117926.611", "Q27  20117926.611")
+    obs = read_rinex_obs(write(tmp_path, v3_header() + body, "undecl.obs"))
+    n_hdr = len(v3_header().splitlines())
+    assert len(obs.epochs) == 2
+    assert any("not declared" in w and f"line {n_hdr + 6}" in w for w in _malformed(obs, "undecl.obs", n_hdr + 4))
+
+
+def test_many_malformed_epochs_capped_warnings(tmp_path, caplog):
+    bad = "> 2020  7 12  1 36 24.0000000  0  2\nG24  2171098x.981\nG27  20117573.536\n"
+    with caplog.at_level(logging.WARNING):
+        obs = read_rinex_obs(write(tmp_path, v3_header() + bad * 300 + GOOD_BODY, "many_bad.obs"))
+    assert len(obs.epochs) == 3
+    assert len(obs.warnings) == 101 and "further warnings not listed" in obs.warnings[-1]
+    assert "many_bad.obs: 300 malformed epoch(s) skipped" in caplog.text

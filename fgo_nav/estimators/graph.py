@@ -518,8 +518,16 @@ class GraphBuilder:
         rho_rov = np.linalg.norm(sat - rx0, axis=1)
         code_meas, code_sig, code_sel = self._code_measurements(e, ok, use_base)
         clk0 = None
+        rx_fix = rx0
         if code_sel.any():
             clk0 = float(np.median(code_meas[code_sel] - rho_rov[code_sel])) / C_MPS
+            # a code-only fix of this epoch centres the weak clock and ambiguity priors (centring them on the
+            # prediction would bias the estimate by the prediction error times the prior weight)
+            fix_sel = code_sel & (np.asarray(e.systems) != "R")
+            if fix_sel.sum() >= 5:
+                x_fix, clk_fix_m = _code_fix(sat[fix_sel], code_meas[fix_sel], rx0, 1.0 / code_sig[fix_sel] ** 2)
+                if np.linalg.norm(x_fix - rx0) < 10 * self.p.init_pos_sigma_m:
+                    rx_fix, clk0 = x_fix, clk_fix_m / C_MPS
         if first:
             if clk0 is None:
                 clk0 = 0.0
@@ -572,15 +580,18 @@ class GraphBuilder:
         # ---------------- GNSS factors
         rows: list[GnssRow] = []
         new_amb_sigma: dict = {}
-        self._add_code(e, keys, code_meas, code_sig, code_sel, rx0, values, factors, rows, clk0)
+        # nominal position for the Doppler line of sight and the Sagnac compensation: the filter prediction,
+        # except at the start (or after a bad prediction) where this epoch's code fix is better
+        rx_nom = rx_fix if (first or np.linalg.norm(rx_fix - rx0) > p.init_reset_m) else rx0
+        self._add_code(e, keys, code_meas, code_sig, code_sel, rx_nom, values, factors, rows, clk0)
         if self.p.use_doppler:
-            self._add_doppler(e, ok, keys, rx0, vel_ecef0, omega_b, rows)
+            self._add_doppler(e, ok, keys, rx_nom, vel_ecef0, omega_b, rows)
         if self.use_phase and use_base:
             prediction = None
             if self.prev_state is not None and not first:
                 prediction = MotionPrediction(rx0 - self.prev_state.pos_ecef_m, np.eye(3) * 0.01)
             decisions = self.slip_source(e, prediction) or {}
-            self._add_phase(e, ok, keys, rx0, clk0, decisions, values, factors, rows, new_amb_sigma)
+            self._add_phase(e, ok, keys, rx_nom, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma)
         for k in self.constant_keys:
             ts[k] = t
         for a in self.arcs.values():
@@ -599,7 +610,7 @@ class GraphBuilder:
         return self.origin + self.R_en @ (pose.translation() + pose.rotation().matrix() @ self.lever)
 
     def _gyro_at(self, t: float) -> np.ndarray:
-        j = int(np.clip(np.searchsorted(self.imu.t_gps_s, t) - 1, 0, len(self.imu.t_gps_s) - 1))
+        j = int(np.clip(np.searchsorted(self.imu.t_gps_s, t, side="right") - 1, 0, len(self.imu.t_gps_s) - 1))
         return np.asarray(self.imu.gyro_radps[j], float)
 
     def _code_init_position(self, e: GnssEpoch, ok: np.ndarray, use_base: bool) -> np.ndarray:
@@ -701,7 +712,7 @@ class GraphBuilder:
                                   p.noise.doppler_sigma_mps * math.sqrt(vf[j]), p.robust)
             rows.append(GnssRow("doppler", e.sats[j], str(e.bands[j]), f))
 
-    def _add_phase(self, e, ok, keys, rx0, clk0, decisions, values, factors, rows, new_amb_sigma):
+    def _add_phase(self, e, ok, keys, rx0, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma):
         p = self.p
         t = float(e.t_gps_s)
         lam = np.asarray(e.wavelength_m, float)
@@ -715,7 +726,7 @@ class GraphBuilder:
         bsat = np.asarray(e.base_sat_pos_ecef_m, float)
         base = np.asarray(e.base_pos_ecef_m, float)
         rho_b = np.linalg.norm(bsat - base, axis=1)
-        rho_r = np.linalg.norm(sat - rx0, axis=1)
+        rho_r = np.linalg.norm(sat - rx_fix, axis=1)
         sd_m = ph_r - ph_b
         vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
         vfb = fg.variance_factor(e.el_rad, e.base_cn0_dbhz if e.base_cn0_dbhz is not None else e.cn0_dbhz,
@@ -738,7 +749,7 @@ class GraphBuilder:
                 ch = (e.sats[j], str(bands[j]))
                 metres = g[0] == "R"
                 unit = lam[j] if metres else 1.0
-                geo0 = (sd_m[j] - (rho_r[j] - rho_b[j]) - C_MPS * clk0) / unit
+                geo0 = (sd_m[j] - (rho_r[j] - rho_b[j]) - C_MPS * clk0) / (1.0 if metres else lam[j])
                 amb[j] = self._ambiguity(ch, t, decisions.get(ch), metres, unit, geo0, values, factors, new_amb_sigma)
             if g[0] == "R":
                 j = members[0]

@@ -96,6 +96,9 @@ class LooseProblem:
         imu: IMU samples in the body frame, covering ``t_gps_s``.
         nav_T_body0: initial pose of the IMU at ``t_gps_s[0]``.
         vel0_nav_mps: initial nav velocity (3,) [m/s].
+        stationary: (n,) stop flags from an external detector; None = :func:`detect_stationary` on the IMU
+            with the INS speed (and ``fix_speed_mps`` as the Doppler-like confirmation).
+        fix_speed_mps: (n,) speed measured by the position source (RTK velocity) [m/s], NaN where unknown.
     """
 
     t_gps_s: np.ndarray
@@ -104,6 +107,8 @@ class LooseProblem:
     imu: ImuData
     nav_T_body0: gtsam.Pose3
     vel0_nav_mps: np.ndarray
+    stationary: np.ndarray | None = None
+    fix_speed_mps: np.ndarray | None = None
 
 
 @dataclass
@@ -207,6 +212,15 @@ class _Builder:
         self.speeds = np.full(len(prob.t_gps_s), np.nan)
 
     def _is_stationary(self, k: int, speed_mps: float) -> bool:
+        if self.prob.stationary is not None:
+            return bool(self.prob.stationary[k])
+        fs = None if self.prob.fix_speed_mps is None else self.prob.fix_speed_mps[k]
+        if fs is not None and np.isfinite(fs):
+            # the measured speed vetoes a stop the INS cannot see (slow creeping); paper: Doppler confirmation
+            speed_mps = max(speed_mps, float(fs))
+            if self.p.immobility.use_doppler and fs >= self.p.immobility.doppler_speed_threshold_mps:
+                self.speeds[k] = speed_mps
+                return False
         self.speeds[k] = speed_mps
         if not self.imu_flags[k]:
             return False
@@ -237,8 +251,7 @@ class _Builder:
         tied = False
         if k > 0:
             if p.stop_tie and stat and self.stationary[k - 1]:
-                for f in stationary_tie(X(k - 1), X(k), V(k), B(k - 1), B(k), p.vehicle,
-                                        gyro_mean_radps=_segment_gyro_mean(prob.imu, t[k - 1], t[k]) if p.zaru else None):
+                for f in stationary_tie(X(k - 1), X(k), V(k), B(k - 1), B(k), p.vehicle):
                     new.add(f)
                 tied = True
             else:
@@ -250,11 +263,13 @@ class _Builder:
             std = None if prob.fix_std_nav_m is None else prob.fix_std_nav_m[k]
             model = _fix_model(std if std is not None else np.zeros(3), self.floor)
             new.add(gtsam.GPSFactorArm(X(k), fix, self.lever, model))
-        if stat and not tied:
-            if p.zupt:
-                new.add(zupt_factor(V(k), p.vehicle.zupt_sigma_mps))
-            if p.zaru and k > 0:
-                new.add(zaru_factor(B(k), _segment_gyro_mean(prob.imu, t[k - 1], t[k]), p.vehicle.zaru_sigma_radps))
+        if stat and p.zupt and not tied:
+            new.add(zupt_factor(V(k), p.vehicle.zupt_sigma_mps))
+        if stat and p.zaru and k > 0:
+            # the mean of the gyro over the epoch interval is no better than its white noise allows
+            dt = t[k] - t[k - 1]
+            sig = np.maximum(np.asarray(p.vehicle.zaru_sigma_radps, float), p.gyro_noise_density / np.sqrt(dt))
+            new.add(zaru_factor(B(k), _segment_gyro_mean(prob.imu, t[k - 1], t[k]), sig))
         self.values.insert(vals)
         for i in range(new.size()):
             self.graph.add(new.at(i))
@@ -441,5 +456,24 @@ def problem_from_fixes(imu: ImuData, fixes, t_start_s: float, t_end_s: float, p:
     R0 = initial_attitude(imu, t[sel[0]], course, p.vehicle.vehicle_R_body)
     lever = np.asarray(p.lever_arm_body_m, float)
     pos0 = enu[0] - R0 @ lever
-    prob = LooseProblem(t[sel], fix_nav, std, imu, gtsam.Pose3(gtsam.Rot3(R0), pos0), vel[0])
+    fix_speed = np.where(good, np.linalg.norm(vel, axis=1), np.nan)
+    prob = LooseProblem(t[sel], fix_nav, std, imu, gtsam.Pose3(gtsam.Rot3(R0), pos0), vel[0],
+                        fix_speed_mps=fix_speed)
     return prob, origin, enu, sel
+
+
+def carve_problem_gaps(prob: LooseProblem, gap_starts_s, gap_length_s: float):
+    """:func:`carve_gaps` applied to a problem: fixes and fix speeds removed over the outages.
+
+    Returns:
+        (new problem, list of epoch-index arrays of the outages).
+    """
+    from dataclasses import replace
+
+    fixes, gaps = carve_gaps(prob.t_gps_s, prob.fix_pos_nav_m, gap_starts_s, gap_length_s)
+    speed = None
+    if prob.fix_speed_mps is not None:
+        speed = np.array(prob.fix_speed_mps, float, copy=True)
+        for g in gaps:
+            speed[g] = np.nan
+    return replace(prob, fix_pos_nav_m=fixes, fix_speed_mps=speed), gaps

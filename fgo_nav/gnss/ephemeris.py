@@ -13,9 +13,10 @@
   ``clk_s - tgd_s``).
 
 Ephemeris selection follows RTKLIB's ``seleph``/``selgeph``: the record with the nearest ``toe`` within
-``MAX_DTOE_S`` of the selection time (ties go to the later record); Galileo I/NAV records are preferred
-to F/NAV ones and, as in RTKLIB, only records with ``toe`` before the selection time are used (age of
-data > 0). Health is not a selection criterion: the nearest record's health decides ``ok``.
+``MAX_DTOE_S`` of the selection time (ties go to the later record). Galileo: I/NAV records (the E1
+user's message) are used whenever one is valid, F/NAV ones only otherwise (RTKLIB with its I/NAV
+selection has no fallback), and, as in RTKLIB, only records with ``toe`` before the selection time
+(age of data > 0). Health is not a selection criterion: the nearest record's health decides ``ok``.
 """
 
 from __future__ import annotations

@@ -16,6 +16,7 @@ written fraction are added in one rounding step, so nothing else is lost.
 
 from __future__ import annotations
 
+import datetime
 import gzip
 import logging
 import math
@@ -268,7 +269,8 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
             except ValueError:
                 raise InputFileError(path, f"bad scale factor {s[2:6]!r}", i + 1) from None
             hdr["_scale_fac"] = fac
-            types = [s[10 + 4 * k:13 + 4 * k].strip() for k in range(12) if s[10 + 4 * k:13 + 4 * k].strip()]
+            # A1,1X,I4,2X,I2,12(1X,A3)
+            types = [s[11 + 4 * k:14 + 4 * k].strip() for k in range(12) if s[11 + 4 * k:14 + 4 * k].strip()]
             hdr["scale"].setdefault(sys_, {})
             if not types and s[0:1].strip():
                 hdr["scale"][sys_]["*"] = fac
@@ -336,6 +338,15 @@ def _check_event_block(lines, start: int, n: int, warn: _Warnings) -> None:
                      "definition is kept")
 
 
+def _skip_records(lines, start: int, n: int, is_epoch_line) -> int:
+    """Index after ``n`` special records, stopping early at an epoch line (a wrong count)."""
+    j = start
+    end = min(start + n, len(lines))
+    while j < end and not is_epoch_line(lines[j]):
+        j += 1
+    return j
+
+
 _SAT_RE = re.compile(rb"^[A-Z][ \d]\d")
 
 
@@ -378,7 +389,7 @@ def _scan_v3(lines, start, path, time_system, warn: _Warnings) -> list[_Epoch]:
             elif flag != 6:
                 warn.add(i + 1, f"special record (epoch flag {flag}) with {nrec} header line(s) skipped")
                 _check_event_block(lines, i + 1, nrec, warn)
-            i += 1 + nrec
+            i = _skip_records(lines, i + 1, nrec, lambda b: b.startswith(b">"))
             continue
         if flag > 6:
             warn.malformed(i + 1, f"epoch flag {flag} not in 0-6")
@@ -457,7 +468,7 @@ def _scan_v2(lines, start, path, n_types, time_system, warn: _Warnings) -> list[
             else:
                 warn.add(i + 1, f"special record (epoch flag {flag}) with {nrec} header line(s) skipped")
                 _check_event_block(lines, i + 1, nrec, warn)
-            i += 1 + nrec
+            i = _skip_records(lines, i + 1, nrec, is_epoch)
             continue
         n_sat_lines = max(1, -(-nrec // 12))
         sat_txt = s[32:68]
@@ -465,7 +476,7 @@ def _scan_v2(lines, start, path, n_types, time_system, warn: _Warnings) -> list[
             if i + k < n:
                 sat_txt += lines[i + k].decode("latin-1")[32:68].ljust(36)
         if flag == 6:
-            i += n_sat_lines + nrec * nl_per_sat
+            i = _skip_records(lines, i + n_sat_lines, nrec * nl_per_sat, is_epoch)
             continue
         try:
             y2, mo, d, h, mi = (int(v) for v in s[1:15].split())
@@ -686,21 +697,19 @@ def _decode(lines, epochs, obs_types, scale, version, bands, wanted, priority, w
     chosen: dict[tuple[str, str], Counter] = {}
     n_carrier_drop = 0
     for sys_, recs in by_sys.items():
-        if sys_ not in obs_types or not ("A" <= sys_ <= "Z"):
-            if "A" <= sys_ <= "Z" and sys_ not in ("S", "I") and sys_ not in obs_types:
-                for ei, ref in recs:
-                    epoch_bad[ei] = True
-                    ln = ref if v3 else ref[1][0] if ref[1] else None
-                    warn.malformed(epochs[ei].line,
-                                   f"satellite of system {sys_!r} not declared in the header"
-                                   + (f" (line {ln + 1})" if ln is not None else ""))
-            elif not ("A" <= sys_ <= "Z"):
-                for ei, ref in recs:
-                    epoch_bad[ei] = True
-                    ln = ref + 1 if v3 else epochs[ei].line
-                    warn.malformed(epochs[ei].line, f"bad satellite record at line {ln}")
-            else:
+        if sys_ not in obs_types:
+            if "A" <= sys_ <= "Z" and sys_ not in ("S", "I"):
+                what = f"satellite of system {sys_!r} not declared in the header"
+            elif "A" <= sys_ <= "Z":
                 dropped[sys_] += len(recs)
+                continue
+            else:
+                what = f"bad satellite id {sys_!r}"
+            for ei, ref in recs:
+                if not epoch_bad[ei]:
+                    epoch_bad[ei] = True
+                    ln = ref + 1 if v3 else (ref[1][0] + 1 if ref[1] else epochs[ei].line)
+                    warn.malformed(epochs[ei].line, f"{what} (line {ln})")
             continue
         if sys_ not in wanted:
             dropped[sys_] += len(recs)
@@ -895,8 +904,7 @@ def _calendar(t_gps_s: float) -> tuple[int, int, int, int, int, str]:
                 n = 0
             digits = f"{n:0{d}d}".ljust(7, "0") if d else "0000000"
             break
-    import datetime as _dt
-    dt = GPS_EPOCH + _dt.timedelta(seconds=int(whole))
+    dt = GPS_EPOCH + datetime.timedelta(seconds=int(whole))
     return dt.year, dt.month, dt.day, dt.hour, dt.minute, f"{dt.second:3d}.{digits}"
 
 
@@ -948,9 +956,11 @@ def write_rinex_obs(path, obs: ObsData, program="fgo_nav") -> None:
     times = np.array([e.t_gps_s for e in obs.epochs], dtype=float)
     interval = None
     if len(times) > 1:
-        dt = np.round(np.diff(times), 6)
-        if dt.size and np.all(dt == dt[0]) and dt[0] > 0:
-            interval = float(dt[0])
+        # Regular: every spacing a whole multiple of the smallest one (data gaps allowed).
+        dt = np.diff(times)
+        step = float(np.round(dt.min(), 6)) if dt.size else 0.0
+        if step > 0 and np.all(np.abs(dt / step - np.round(dt / step)) * step < 1e-6):
+            interval = step
     elif h is not None and h.interval_s:
         interval = h.interval_s
     if interval is not None:

@@ -598,8 +598,9 @@ def _write_truth(path: Path, res: CampaignResult) -> None:
     header = ["t_gps_s", "gps_week", "tow_s", "x_ecef_m", "y_ecef_m", "z_ecef_m", "lat_deg", "lon_deg", "height_m",
               "vel_e_mps", "vel_n_mps", "vel_u_mps", "roll_deg", "pitch_deg", "yaw_deg", "imu_x_ecef_m",
               "imu_y_ecef_m", "imu_z_ecef_m", "imu_vel_e_mps", "imu_vel_n_mps", "imu_vel_u_mps"]
-    fmts = ["%.4f", "%d", "%.4f"] + ["%.4f"] * 3 + ["%.10f", "%.10f", "%.4f"] + ["%.5f"] * 3 + ["%.6f"] * 3 + \
-        ["%.4f"] * 3 + ["%.5f"] * 3
+    # positions to 0.01 mm so that checks of the 1e-3-cycle RINEX phase are not limited by the truth file
+    fmts = ["%.4f", "%d", "%.4f"] + ["%.5f"] * 3 + ["%.11f", "%.11f", "%.5f"] + ["%.6f"] * 3 + ["%.6f"] * 3 + \
+        ["%.5f"] * 3 + ["%.6f"] * 3
     _fmt_csv(path, header, cols, fmts)
 
 
@@ -613,7 +614,7 @@ def _write_truth_gnss(path: Path, res: CampaignResult) -> None:
     stationary = (res.traj.speed_mps[idx] == 0.0) & (np.abs(res.traj.yaw_rate_radps[idx]) == 0.0)
     cols = [t, rv.clock_s * c, rv.clock_drift_sps * c, bs.clock_s * c, bs.clock_drift_sps * c]
     header = ["t_gps_s", "rover_clock_m", "rover_clock_drift_mps", "base_clock_m", "base_clock_drift_mps"]
-    fmts = ["%.4f", "%.4f", "%.6f", "%.4f", "%.6f"]
+    fmts = ["%.4f", "%.6f", "%.7f", "%.6f", "%.7f"]
     for k in ks:
         cols.append(np.full(len(t), res.glonass_code_icb_m[k]))
         header.append(f"glo_code_icb_k{k:+d}_m".replace("+", "p").replace("-", "m"))
@@ -713,7 +714,7 @@ def _config_toml(res: CampaignResult, files: dict, out_dir: Path) -> str:
         config_from_dict = None
     if config_from_dict is not None:
         cfg = config_from_dict(d, base_dir=out_dir, check_files=False)
-        return config_to_toml(cfg, relative_to=out_dir, only_changed=True)
+        return config_to_toml(cfg, relative_to=out_dir, only_changed=False)
     raise RuntimeError("fgo_nav.config is required to write config.toml")
 
 
@@ -768,3 +769,136 @@ def simulate_campaign(out_dir, scenario: str = "urban-canyon", seed: int = 0, du
 def file_digest(paths) -> dict:
     """SHA-256 of files (for determinism checks)."""
     return {Path(p).name: hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths}
+
+
+# --------------------------------------------------------------------------------------------------
+# IMU along a recorded reference trajectory
+def imu_along_reference(reference: Trajectory, imu_rate_hz: float = 100.0, max_gap_s: float = 5.0,
+                        position_sigma_m: float = 0.02, earth_rotation: bool = True,
+                        roll_gain_rad_per_mps2: float = 0.008, min_speed_mps: float = 1.0) -> dict:
+    """True IMU signals along a (1 Hz) reference trajectory of the IMU point.
+
+    The ENU positions (about the first reference point) are fitted by quintic smoothing splines (residual
+    sigma ``position_sigma_m``, which absorbs the reference noise), giving C4 position, C3 velocity and C2
+    acceleration. Heading and pitch follow the velocity direction where the speed exceeds ``min_speed_mps``
+    and are held while slower (stops); both are smoothed again by quintic splines so the angular rates are
+    continuous. Roll is the outward lean ``-roll_gain * lateral acceleration``. Gaps in the reference are
+    bridged by the splines; samples farther than ``max_gap_s / 2`` from any reference epoch (i.e. inside
+    gaps longer than ``max_gap_s``) are flagged ``in_gap`` because their motion is the spline's invention.
+
+    Returns:
+        dict with ``t_gps_s``, ``pos_ecef_m``, ``vel_enu_mps``, ``rpy_rad``, ``accel_mps2`` (true specific
+        force, body FRD), ``gyro_radps``, ``in_gap``, ``origin_ecef_m``, ``gravity_mps2``.
+    """
+    from scipy.interpolate import UnivariateSpline
+
+    from ..frames import ENU_R_NED
+    from .imu_model import normal_gravity_mps2
+
+    t_ref = np.asarray(reference.t_gps_s, float)
+    pos_ref = np.asarray(reference.pos_ecef_m, float)
+    good = np.isfinite(t_ref) & np.all(np.isfinite(pos_ref), axis=1)
+    t_ref, pos_ref = t_ref[good], pos_ref[good]
+    if len(t_ref) < 10:
+        raise ValueError(f"reference trajectory has {len(t_ref)} valid epochs; at least 10 are needed")
+    origin = pos_ref[0]
+    lat0, lon0, h0 = ecef_to_geodetic(origin)
+    r_enu = ecef_to_enu_rotation(lat0, lon0)
+    enu = (pos_ref - origin) @ r_enu.T
+    n_grid = int(np.floor((t_ref[-1] - t_ref[0]) * imu_rate_hz + 1e-6)) + 1
+    t = t_ref[0] + np.arange(n_grid) / imu_rate_hz
+    s_fac = len(t_ref) * position_sigma_m ** 2
+    splines = [UnivariateSpline(t_ref - t_ref[0], enu[:, i], k=5, s=s_fac) for i in range(3)]
+    tr = t - t_ref[0]
+    p = np.column_stack([sp(tr) for sp in splines])
+    v = np.column_stack([sp.derivative(1)(tr) for sp in splines])
+    a = np.column_stack([sp.derivative(2)(tr) for sp in splines])
+    speed_h = np.hypot(v[:, 0], v[:, 1])
+    fast = speed_h > min_speed_mps
+    yaw_raw = np.arctan2(v[:, 0], v[:, 1])
+    pitch_raw = np.arctan2(v[:, 2], np.maximum(speed_h, 1e-9))
+    def held(valid):
+        if not valid.any():
+            valid = np.ones_like(valid)
+        k = np.maximum.accumulate(np.where(valid, np.arange(n_grid), 0))
+        k[:int(np.argmax(valid))] = int(np.argmax(valid))
+        return k
+
+    yaw_h = np.unwrap(yaw_raw[held(fast)])
+    # the climb angle is noisy at low speed (vertical velocity noise / speed): hold it below 3 m/s too
+    pitch_h = pitch_raw[held(speed_h > max(min_speed_mps, 3.0))]
+    # smooth the held angles (10 Hz knots) so the rates are continuous
+    step = max(int(imu_rate_hz // 10), 1)
+    ys = UnivariateSpline(tr[::step], yaw_h[::step], k=5, s=len(tr[::step]) * np.radians(0.2) ** 2)
+    ps = UnivariateSpline(tr[::step], pitch_h[::step], k=5, s=len(tr[::step]) * np.radians(0.1) ** 2)
+    yaw, yaw_rate = ys(tr), ys.derivative(1)(tr)
+    pitch, pitch_rate = ps(tr), ps.derivative(1)(tr)
+    a_lat = speed_h * yaw_rate
+    roll = -roll_gain_rad_per_mps2 * a_lat
+    roll_rate = np.gradient(roll, 1.0 / imu_rate_hz)
+    cr, sr, cp, sp_, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    ned_R_b = np.empty((n_grid, 3, 3))
+    ned_R_b[:, 0] = np.column_stack([cy * cp, cy * sp_ * sr - sy * cr, cy * sp_ * cr + sy * sr])
+    ned_R_b[:, 1] = np.column_stack([sy * cp, sy * sp_ * sr + cy * cr, sy * sp_ * cr - cy * sr])
+    ned_R_b[:, 2] = np.column_stack([-sp_, cp * sr, cp * cr])
+    nav_R_b = np.einsum("ij,njk->nik", ENU_R_NED, ned_R_b)
+    w_nb = np.column_stack([roll_rate - yaw_rate * sp_, pitch_rate * cr + yaw_rate * cp * sr,
+                            yaw_rate * cp * cr - pitch_rate * sr])
+    g = normal_gravity_mps2(lat0, h0)
+    w_ie = OMEGA_E * np.array([0.0, np.cos(lat0), np.sin(lat0)]) if earth_rotation else np.zeros(3)
+    f_nav = a + np.array([0.0, 0.0, g]) + np.cross(2.0 * w_ie, v)
+    f_b = np.einsum("nji,nj->ni", nav_R_b, f_nav)
+    gyro = w_nb + np.einsum("nji,j->ni", nav_R_b, w_ie)
+    near = np.searchsorted(t_ref, t)
+    d_prev = np.abs(t - t_ref[np.clip(near - 1, 0, len(t_ref) - 1)])
+    d_next = np.abs(t_ref[np.clip(near, 0, len(t_ref) - 1)] - t)
+    in_gap = np.minimum(d_prev, d_next) > max_gap_s / 2.0
+    pos_ecef = origin + p @ r_enu
+    return {"t_gps_s": t, "pos_ecef_m": pos_ecef, "vel_enu_mps": v, "rpy_rad": np.column_stack(
+        [roll, pitch, np.mod(yaw, 2 * np.pi)]), "accel_mps2": f_b, "gyro_radps": gyro, "in_gap": in_gap,
+        "origin_ecef_m": origin, "gravity_mps2": g, "nav_R_body": nav_R_b, "pos_enu_m": p}
+
+
+OMEGA_E = K.OMEGA_E_RADPS
+
+
+def simulate_imu_along_reference(reference: Trajectory, out_dir, seed: int = 0, grade: str = "mti",
+                                 imu_rate_hz: float = 100.0, zero_noise: bool = False,
+                                 bias_model: str = "gauss-markov", **kwargs) -> Path:
+    """Write a synthetic IMU log (``imu.csv``, default ``[imu_format]``) and ``imu_truth.csv`` along a reference.
+
+    Args:
+        reference: reference trajectory (e.g. from :func:`fgo_nav.io.reference.read_reference`), taken as the
+            IMU position (lever arm 0).
+        out_dir: output folder (created).
+        seed: random seed of the IMU errors.
+        grade: IMU grade (``"mti"``, ``"consumer"``, ``"tactical"``).
+        imu_rate_hz: sampling rate [Hz].
+        zero_noise: write the true signals.
+        bias_model: see :func:`fgo_nav.sim.imu_model.corrupt_imu`.
+        **kwargs: passed to :func:`imu_along_reference` (``max_gap_s``, ``position_sigma_m``, ...).
+
+    Returns:
+        Path of ``imu.csv``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sim = imu_along_reference(reference, imu_rate_hz, **kwargs)
+    if sim["in_gap"].any():
+        log.warning("reference has gaps longer than the bridging limit: %d IMU samples inside them are "
+                    "flagged in_gap in imu_truth.csv", int(sim["in_gap"].sum()))
+    acc, gyr, err = corrupt_imu(sim["accel_mps2"], sim["gyro_radps"], imu_rate_hz, grade, _rng(seed, "imu"),
+                                zero_noise=zero_noise, bias_model=bias_model)
+    path = write_imu_csv(out / "imu.csv", sim["t_gps_s"], acc, gyr)
+    llh = ecef_to_geodetic(sim["pos_ecef_m"])
+    cols = [sim["t_gps_s"], *sim["pos_ecef_m"].T, np.degrees(llh[:, 0]), np.degrees(llh[:, 1]), llh[:, 2],
+            *sim["vel_enu_mps"].T, *np.degrees(sim["rpy_rad"]).T, *sim["accel_mps2"].T, *sim["gyro_radps"].T,
+            *err.accel_bias_mps2.T, *err.gyro_bias_radps.T, sim["in_gap"].astype(int)]
+    header = ["t_gps_s", "x_ecef_m", "y_ecef_m", "z_ecef_m", "lat_deg", "lon_deg", "height_m", "vel_e_mps",
+              "vel_n_mps", "vel_u_mps", "roll_deg", "pitch_deg", "yaw_deg", "true_ax_mps2", "true_ay_mps2",
+              "true_az_mps2", "true_gx_radps", "true_gy_radps", "true_gz_radps", "bias_ax_mps2", "bias_ay_mps2",
+              "bias_az_mps2", "bias_gx_radps", "bias_gy_radps", "bias_gz_radps", "in_gap"]
+    fmts = ["%.4f"] + ["%.4f"] * 3 + ["%.10f", "%.10f", "%.4f"] + ["%.5f"] * 3 + ["%.6f"] * 3 + ["%.7f"] * 3 + \
+        ["%.9f"] * 3 + ["%.7f"] * 3 + ["%.9f"] * 3 + ["%d"]
+    _fmt_csv(out / "imu_truth.csv", header, cols, fmts)
+    return path
