@@ -24,13 +24,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from factors.vehicle import VehicleConstraintParams  # noqa: E402
 from fgo_nav.config import ImuFormat  # noqa: E402
 from fgo_nav.estimators.loose import (LooseParams, carve_problem_gaps, problem_from_fixes, solve_batch,  # noqa: E402
                                      solve_causal)
 from fgo_nav.frames import rpy_to_nav_R_body  # noqa: E402
 from fgo_nav.gnss.geodesy import ecef_to_geodetic  # noqa: E402
-from fgo_nav.immobility import ImmobilityParams, learn_sigma_acc0  # noqa: E402
+from fgo_nav.immobility import learn_sigma_acc0  # noqa: E402
 from fgo_nav.io.imu import read_imu  # noqa: E402
 from fgo_nav.io.reference import read_reference  # noqa: E402
 from fgo_nav.records import ImuData  # noqa: E402

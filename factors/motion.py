@@ -65,9 +65,13 @@ def linear_factor(terms, b, lin_point: gtsam.Values | None = None) -> gtsam.Line
             x0 = np.zeros(a.shape[1])
         _insert_vector(lp, key, x0)
         b_shift = b_shift - a @ x0
+    # the terms constructor exists only for conditionals; re-pack through a graph into a PLAIN JacobianFactor:
+    # a conditional-derived factor inside iSAM2 made every update ~10x slower (measured, 11.5 vs 1.0 ms)
     cond = gtsam.GaussianConditional([(k, np.asarray(a, float).reshape(m, -1)) for k, a in terms], 1, b_shift,
                                      gtsam.noiseModel.Unit.Create(m))
-    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(cond), lp)
+    g = gtsam.GaussianFactorGraph()
+    g.push_back(cond)
+    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(g), lp)
 
 
 def _vector_value(values: gtsam.Values, key: int, dim: int) -> np.ndarray:

@@ -20,6 +20,12 @@ velocity on a fixed nav-frame direction, the NavState factors need NavState keys
   ``LinearContainerFactor``; an outer loop of a few Levenberg-Marquardt solves re-linearises the containers
   at each solution. At the fixed point the containers' gradient equals the exact factor's, so the outer
   loop converges to the exact solution (checked to < 1 mm in tests/test_vehicle_factors.py).
+
+Stops: every epoch keeps its own keys; between two stationary epochs :func:`stationary_tie` replaces the
+IMU factor by native zero-motion factors (identity ``BetweenFactorPose3``, ZUPT, bias tie, ZARU), so a stop
+costs no preintegration and no IMU noise accumulates over it. :func:`epoch_constraints` is the per-epoch
+hook a graph builder calls (returns the native factors, the NHC factor and what to register in
+:class:`NhcSlots`).
 """
 
 from __future__ import annotations
@@ -250,6 +256,15 @@ class NhcSlots:
         self.offsets.append(off)
         return slot
 
+    def register(self, slot: int, x_key: int, v_key: int, sigma_lat_mps: float, sigma_vert_mps: float,
+                 offset_body_mps=None) -> None:
+        """Track a container the caller has already added to ``graph`` at index ``slot``."""
+        self.slots.append(int(slot))
+        self.x_keys.append(x_key)
+        self.v_keys.append(v_key)
+        self.sigmas.append((float(sigma_lat_mps), float(sigma_vert_mps)))
+        self.offsets.append(np.zeros(3) if offset_body_mps is None else np.asarray(offset_body_mps, float).reshape(3))
+
     def exact_error(self, values: gtsam.Values) -> float:
         """Sum of 0.5 |whitened exact NHC error|^2 at ``values`` (for checks)."""
         if not self.slots:
@@ -396,3 +411,177 @@ def stationary_tie(x_prev: int, x_new: int, v_new: int, b_prev: int | None = Non
                                              gtsam.noiseModel.Isotropic.Sigma(2, attitude_sigma_rad),
                                              gtsam.Unit3(f)))
     return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-epoch hook for the graph builders
+@dataclass
+class EpochConstraints:
+    """The constraint factors of one epoch.
+
+    Attributes:
+        factors: native factors to add (ZUPT, ZARU, stop tie).
+        nhc: the NHC factor (container linearised at the guess, or the exact CustomFactor), or None.
+        nhc_spec: (x_key, v_key, sigma_lat, sigma_vert, offset_body) to :meth:`NhcSlots.register` once the
+            container is in the graph (None without NHC).
+        tied: True when the stop tie replaces the IMU factor between the previous epoch and this one (the
+            builder then adds no ``CombinedImuFactor``).
+    """
+
+    factors: list
+    nhc: gtsam.NonlinearFactor | None = None
+    nhc_spec: tuple | None = None
+    tied: bool = False
+
+
+def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose3, vel_guess_nav_mps,
+                      stationary: bool, *, prev_keys: tuple[int, int] | None = None, prev_stationary: bool = False,
+                      gyro_mean_radps=None, interval_s: float | None = None, gyro_noise_density: float = 0.0,
+                      params: VehicleConstraintParams | None = None, nhc: bool = True, zupt: bool = True,
+                      zaru: bool = True, stop_tie: bool = False, exact_nhc: bool = False,
+                      omega_body_radps=None) -> EpochConstraints:
+    """All vehicle constraints of one epoch, as a graph builder's per-epoch hook calls them.
+
+    Args:
+        x_key, v_key, b_key: this epoch's keys.
+        pose_guess, vel_guess_nav_mps: the state guess (IMU prediction): NHC sigma from its speed and the
+            container's linearisation point.
+        stationary: the immobility detector's flag for this epoch.
+        prev_keys: (x_key, b_key) of the previous epoch (needed for the stop tie).
+        prev_stationary: the previous epoch's flag.
+        gyro_mean_radps: mean gyro over the epoch interval (ZARU measurement) [rad/s].
+        interval_s: length of that interval [s] (floors the ZARU sigma at gyro_noise_density / sqrt(interval)).
+        gyro_noise_density: gyro white noise [rad/s/sqrt(Hz)].
+        params: sigmas and mounting.
+        nhc, zupt, zaru, stop_tie: switches.
+        exact_nhc: use the Python CustomFactor (short graphs, fixed-lag windows) instead of the container.
+        omega_body_radps: bias-corrected angular rate for the NHC lever-arm term [rad/s].
+
+    Returns:
+        :class:`EpochConstraints`.
+    """
+    p = params or VehicleConstraintParams()
+    out = EpochConstraints([])
+    if stationary:
+        if stop_tie and prev_stationary and prev_keys is not None:
+            out.factors += stationary_tie(prev_keys[0], x_key, v_key, prev_keys[1], b_key, p)
+            out.tied = True
+        elif zupt:
+            out.factors.append(zupt_factor(v_key, p.zupt_sigma_mps))
+        if zaru and gyro_mean_radps is not None and np.all(np.isfinite(gyro_mean_radps)):
+            sig = np.asarray(p.zaru_sigma_radps, float)
+            if interval_s and gyro_noise_density > 0:
+                # the mean of the gyro over the interval is no better than its white noise allows
+                sig = np.maximum(sig, gyro_noise_density / np.sqrt(interval_s))
+            out.factors.append(zaru_factor(b_key, gyro_mean_radps, sig))
+    if nhc:
+        vel = np.asarray(vel_guess_nav_mps, float)
+        sl, sv = nhc_sigmas(float(np.linalg.norm(vel)), p.nhc_speed_factors, p.nhc_floor_mps)
+        off = None
+        if omega_body_radps is not None and np.any(np.asarray(p.nhc_lever_arm_body_m) != 0):
+            off = nhc_offset_body_mps(omega_body_radps, p.nhc_lever_arm_body_m)
+        body_R_vehicle = np.asarray(p.vehicle_R_body, float).T
+        if exact_nhc:
+            out.nhc = nhc_factor(x_key, v_key, sl, sv, body_R_vehicle, off)
+        else:
+            out.nhc = nhc_linear_factor(x_key, v_key, pose_guess, vel, sl, sv, body_R_vehicle, off)
+        out.nhc_spec = (x_key, v_key, float(sl), float(sv), off)
+    return out
+
+
+class VehicleConstraintProvider:
+    """Extra-factor provider for :mod:`fgo_nav.estimators.graph` (its ``providers`` hook).
+
+    Called once per epoch as ``provider(i, t_gps_s, keys, predicted, builder)`` (``keys.x/.v/.b``, the
+    prediction of this epoch's new keys in ``predicted``, the IMU in ``builder.imu``); returns ZUPT/ZARU
+    when the immobility detector (IMU specific-force std over the window ending at the epoch + every
+    predicted speed in the window below the threshold) declares a stop, and the NHC at every epoch.
+    The NHC is a container linearised at the prediction (or the exact CustomFactor with ``exact_nhc``, for
+    fixed-lag windows); for a batch solve, :meth:`nhc_slots` finds the containers in the batch graph and
+    :func:`optimize_with_nhc` re-linearises them.
+
+    The stop tie cannot be applied through this hook (the builder has already added the IMU factor).
+
+    Args:
+        params: constraint sigmas and mounting.
+        immobility: :class:`fgo_nav.immobility.ImmobilityParams` (None: defaults).
+        nhc, zupt, zaru: switches.
+        exact_nhc: Python CustomFactor instead of the container.
+        gyro_noise_density: gyro white noise [rad/s/sqrt(Hz)] (floors the ZARU sigma).
+        doppler_speed_mps: optional callable t_gps_s -> speed from Doppler [m/s] (NaN if none) for the
+            paper's confirmation.
+    """
+
+    def __init__(self, params: VehicleConstraintParams | None = None, immobility=None, nhc: bool = True,
+                 zupt: bool = True, zaru: bool = True, exact_nhc: bool = False, gyro_noise_density: float = 0.0,
+                 doppler_speed_mps=None):
+        from fgo_nav.immobility import ImmobilityParams
+
+        self.params = params or VehicleConstraintParams()
+        self.immobility = immobility or ImmobilityParams()
+        self.nhc, self.zupt, self.zaru, self.exact_nhc = nhc, zupt, zaru, exact_nhc
+        self.gyro_noise_density = float(gyro_noise_density)
+        self.doppler_speed_mps = doppler_speed_mps
+        self.nhc_specs: list[tuple] = []
+        self.stationary: dict[float, bool] = {}
+        self._recent: list[tuple[float, float]] = []  # (t, predicted speed) of the last window
+        self._t_prev: float | None = None
+
+    def _imu_still(self, imu, t: float) -> bool:
+        from fgo_nav.immobility import window_acc_std
+
+        p = self.immobility
+        std, n = window_acc_std(imu, np.array([t]), p.window_s, p.acc_std_mode)
+        dt = float(np.median(np.diff(imu.t_gps_s[:1000]))) if len(imu.t_gps_s) > 1 else np.inf
+        sigma0 = p.sigma_acc0_mps2 if p.sigma_acc0_mps2 is not None else p.default_sigma_acc0_mps2
+        enough = n[0] >= max(2, p.min_samples_fraction * p.window_s / dt)
+        return bool(enough and np.all(std[0] < p.acc_std_factor * sigma0))
+
+    def __call__(self, i, t_gps_s, keys, predicted, builder) -> list:
+        imu = getattr(builder, "imu", None)
+        if imu is None or getattr(keys, "b", None) is None or not getattr(keys, "pose", True):
+            return []
+        t = float(t_gps_s)
+        pose = predicted.atPose3(keys.x)
+        vel = predicted.atVector(keys.v)
+        speed = float(np.linalg.norm(vel))
+        p = self.immobility
+        self._recent = [(tt, s) for tt, s in self._recent if tt > t - p.window_s] + [(t, speed)]
+        still = self._imu_still(imu, t) and all(s < p.speed_threshold_mps for _, s in self._recent)
+        if still and p.use_doppler and self.doppler_speed_mps is not None:
+            d = float(self.doppler_speed_mps(t))
+            still = not (np.isfinite(d) and d >= p.doppler_speed_threshold_mps)
+        self.stationary[t] = still
+        gyro_mean, interval = None, None
+        if self._t_prev is not None:
+            ts = np.asarray(imu.t_gps_s)
+            i0, i1 = np.searchsorted(ts, self._t_prev, side="left"), np.searchsorted(ts, t, side="left")
+            if i1 > i0:
+                gyro_mean = np.mean(np.asarray(imu.gyro_radps)[i0:i1], axis=0)
+                interval = t - self._t_prev
+        self._t_prev = t
+        omega = None
+        if gyro_mean is not None and predicted.exists(keys.b):
+            omega = gyro_mean - predicted.atConstantBias(keys.b).gyroscope()
+        con = epoch_constraints(keys.x, keys.v, keys.b, pose, vel, still, gyro_mean_radps=gyro_mean,
+                                interval_s=interval, gyro_noise_density=self.gyro_noise_density,
+                                params=self.params, nhc=self.nhc, zupt=self.zupt,
+                                zaru=self.zaru and gyro_mean is not None, exact_nhc=self.exact_nhc,
+                                omega_body_radps=omega)
+        out = list(con.factors)
+        if con.nhc is not None:
+            out.append(con.nhc)
+            self.nhc_specs.append(con.nhc_spec)
+        return out
+
+    def nhc_slots(self, graph: gtsam.NonlinearFactorGraph) -> NhcSlots:
+        """The NHC containers of ``graph`` (a batch graph holding this provider's factors) as :class:`NhcSlots`."""
+        slots = NhcSlots(graph, np.asarray(self.params.vehicle_R_body, float).T)
+        spec = {(s[0], s[1]): s for s in self.nhc_specs}
+        for idx in range(graph.size()):
+            f = graph.at(idx)
+            if isinstance(f, gtsam.LinearContainerFactor):
+                ks = tuple(f.keys())
+                if ks in spec:
+                    slots.register(idx, *spec[ks])
+        return slots

@@ -25,7 +25,7 @@ import numpy as np
 
 from .config import MODES, MODES_WITH_BASE, MODES_WITH_IMU, SOLVER_KINDS, Config
 from .errors import ConfigError, FgoNavError
-from .records import Solution, Trajectory
+from .records import Solution
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +84,14 @@ def check_available(specs: list[RunSpec], available: dict | None = None) -> None
     """Raise one :class:`FgoNavError` naming every requested run whose estimator is not in this build."""
     from .pipeline import available_modes
 
-    have = available if available is not None else available_modes()
+    have = dict(available if available is not None else available_modes())
+    if available is None:
+        # available_modes() sees that the module exists; an estimator still being written may not yet have
+        # its entry point, which would surface as a traceback half-way through the comparison
+        have["graph"] = have.get("graph", False) and _has_entry(
+            "fgo_nav.estimators.graph", "solve_campaign", ("camp", "mode", "solver"), ("init", "on_epoch"))
+        have["ekf"] = have.get("ekf", False) and _has_entry("fgo_nav.estimators.ekf", "solve_ekf", ("camp", "mode"),
+                                                            ("on_epoch",))
     missing = []
     for s in specs:
         if s.solver == "wls":
@@ -100,6 +107,28 @@ def check_available(specs: list[RunSpec], available: dict | None = None) -> None
         if have.get("ekf"):
             avail.append("MODE:ekf")
         raise FgoNavError(f"not available in this build: {', '.join(missing)}; available: {', '.join(avail)}")
+
+
+def _has_entry(module: str, func: str, args: tuple = (), kwargs: tuple = ()) -> bool:
+    """The module imports and ``func`` takes the arguments :func:`fgo_nav.pipeline.solve` passes it."""
+    import importlib
+    import inspect
+
+    try:
+        f = getattr(importlib.import_module(module), func, None)
+    except ImportError:
+        return False
+    if not callable(f):
+        return False
+    try:
+        inspect.signature(f).bind(*args, **{k: None for k in kwargs})
+    except TypeError:
+        log.warning("%s.%s does not take the arguments pipeline.solve passes: treated as not available",
+                    module, func)
+        return False
+    except ValueError:  # no signature (builtin): trust it
+        pass
+    return True
 
 
 def rtklib_posmodes_for(specs: list[RunSpec], explicit: str | None = None) -> list[str]:
@@ -317,8 +346,9 @@ def compare(cfg: Config, runs: list[RunSpec] | str, out_dir, rtklib: bool | str 
         files += res.files
         m = _evaluate(camp, sol)  # the same call as for RTKLIB below, so all rows are computed alike
         mets[s.label] = m
-        prog.update()
         rows.append(table_row(s.label, sol, m))
+        _write_tables(out, cfg, rows, notes)  # after each run, so an error later keeps what was computed
+        prog.update()
     if rt_modes:
         from .rtklib import RTKLIB_LABELS, rtklib_version, solve_rtklib
 
@@ -330,13 +360,14 @@ def compare(cfg: Config, runs: list[RunSpec] | str, out_dir, rtklib: bool | str 
             m = _evaluate(camp, sol)
             mets[label] = m
             rows.append(table_row(label, sol, m))
+            _write_tables(out, cfg, rows, notes)
             prog.update()
             files += [run.conf_path, run.pos_path]
             if m is not None:
                 from .evaluate import write_metrics
 
                 files.append(write_metrics(rt_dir / f"metrics_{pm}.json", m))
-        notes.append(f"RTKLIB: {rtklib_version() or 'rnx2rtkp'}, forward filter, configuration in rtklib/*.conf; "
+        notes.append(f"RTKLIB: {rtklib_version(run.pos_path) or 'rnx2rtkp'}, forward filter, configuration in rtklib/*.conf; "
                      "its runtime includes reading the RINEX files, ours does not (the campaign is read once)")
     prog.close()
     if camp.reference is None:
@@ -349,14 +380,19 @@ def compare(cfg: Config, runs: list[RunSpec] | str, out_dir, rtklib: bool | str 
         for lab, sol in sols.items():
             files.append(write_kml(out / f"{_safe_name(lab)}.kml", sol, name=lab, max_points=5000))
             files.append(write_geojson(out / f"{_safe_name(lab)}.geojson", sol, name=lab))
-    title = f"Comparison on {cfg.path.name if cfg.path else 'the campaign'}"
-    md = format_markdown(rows, title, notes)
-    (out / "comparison.md").write_text(md, encoding="utf-8")
-    (out / "comparison.csv").write_text(format_csv(rows), encoding="utf-8")
+    md = _write_tables(out, cfg, rows, notes)
     files += [out / "comparison.md", out / "comparison.csv"]
     if plots:
         files += make_comparison_plots(out, camp, sols, rows)
     return ComparisonResult(rows, sols, mets, out, files, notes, (ts, te), md)
+
+
+def _write_tables(out: Path, cfg: Config, rows: list[dict], notes: list[str]) -> str:
+    title = f"Comparison on {cfg.path.name if cfg.path else 'the campaign'}"
+    md = format_markdown(rows, title, notes)
+    (out / "comparison.md").write_text(md, encoding="utf-8")
+    (out / "comparison.csv").write_text(format_csv(rows), encoding="utf-8")
+    return md
 
 
 def make_comparison_plots(out: Path, camp, sols: dict, rows: list[dict]) -> list[Path]:

@@ -27,7 +27,9 @@ is in [s^2] for the clock bias; multiply by c^2 for metres.
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import difflib
+import functools
 import math
 import tomllib
 import types
@@ -708,13 +710,23 @@ def _convert(value, tp, meta, where: _Where, base_dir: Path, check_files: bool):
 
 
 def _resolve_path(value: str, meta, where: _Where, base_dir: Path, check_files: bool) -> Path:
-    p = Path(value).expanduser()
-    if not p.is_absolute():
-        p = base_dir / p
-    p = p.resolve()
-    if check_files and meta["must_exist"] and not p.exists():
-        where.fail(f"input file not found: {p}")
+    try:
+        p = Path(value).expanduser()
+        if not p.is_absolute():
+            p = base_dir / p
+        p = p.resolve()
+        if check_files and meta["must_exist"] and not p.exists():
+            where.fail(f"input file not found: {p}")
+    except (OSError, ValueError, RuntimeError) as err:
+        # A NUL byte (ValueError), a name too long for the file system (OSError), "~nosuchuser" (RuntimeError).
+        where.fail(f"unusable file path: {err}", value[:200])
     return p
+
+
+@functools.cache
+def _type_hints(cls) -> dict:
+    # Resolving the string annotations is half the time of loading a config: once per section class.
+    return typing.get_type_hints(cls)
 
 
 def _build_section(cls, table: dict, name: str, path, base_dir: Path, check_files: bool):
@@ -724,7 +736,7 @@ def _build_section(cls, table: dict, name: str, path, base_dir: Path, check_file
         # A preset sets every key; the file's keys override single ones, and a partial ``columns`` table
         # overrides single roles of the preset's columns.
         preset = table.get("preset", "fgo")
-        if preset not in _IMU_FORMAT_PRESETS:
+        if not isinstance(preset, str) or preset not in _IMU_FORMAT_PRESETS:   # a list or table is unhashable
             _Where(path, name, "preset").fail(
                 f"expected one of {', '.join(repr(p) for p in _IMU_FORMAT_PRESETS)}", preset)
         merged = {**_IMU_FORMAT_PRESETS[preset], **table}
@@ -732,7 +744,7 @@ def _build_section(cls, table: dict, name: str, path, base_dir: Path, check_file
             merged["columns"] = {**_IMU_FORMAT_PRESETS[preset]["columns"], **table["columns"]}
         table = merged
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     kwargs = {}
     for key, value in table.items():
         if key not in fields:
@@ -802,6 +814,10 @@ def load_config(path, check_files: bool = True) -> Config:
         raise ConfigError("not a UTF-8 text file", path=path) from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"TOML syntax error: {err}", path=path) from None
+    except ValueError as err:      # tomllib: an integer of more than 4300 digits
+        raise ConfigError(f"TOML value not readable: {err}", path=path) from None
+    except RecursionError:         # tomllib parses nested arrays and tables recursively
+        raise ConfigError("TOML syntax error: arrays or tables nested too deeply", path=path) from None
     return config_from_dict(d, path=path, check_files=check_files)
 
 
@@ -820,6 +836,8 @@ def _toml_key(k) -> str:
 
 def _toml_str(s: str) -> str:
     out = s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\t", "\\t")
+    # Other control characters are not allowed in a TOML basic string: escape them.
+    out = "".join(f"\\u{ord(c):04x}" if ord(c) < 0x20 or ord(c) == 0x7F else c for c in out)
     return f'"{out}"'
 
 
@@ -843,6 +861,8 @@ def _toml_value(v, relative_to: Path | None) -> str:
         return _toml_str(v.as_posix())
     if isinstance(v, str):
         return _toml_str(v)
+    if isinstance(v, (datetime.datetime, datetime.date, datetime.time)):   # TOML dates (free [simulation] table)
+        return v.isoformat()
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x, relative_to) for x in v) + "]"
     if isinstance(v, dict):

@@ -89,12 +89,13 @@ class CycleSlipParams:
         float_sigma2_cyc2: tie variance of a float slip estimate [cycle^2] (paper: 30^2).
         inertial_aiding: use the :class:`MotionPrediction` rows in steps 2-3 when one is given.
         integer_repair: fix precise float slips to integers (else they stay float).
-        phase_sigma_m: zenith standard deviation of one undifferenced phase [m]; with
-            ``elevation_weighting`` sigma(el) = phase_sigma_m * sqrt((1 + 1/sin^2 el) / 2).
-        doppler_sigma_mps: standard deviation of one Doppler, as a range rate [m/s].
+        phase_sigma_m: standard deviation of one undifferenced phase at 45 dB-Hz (or at zenith) [m],
+            scaled per channel by ``weighting``.
+        doppler_sigma_mps: the same for one Doppler, as a range rate [m/s].
         los_jerk_sigma_mps3: unmodelled line-of-sight jerk [m/s^3]: the trapezoidal integration of the
             Doppler misses ``dt^3/12 * jerk`` (vehicle manoeuvres).
-        elevation_weighting: scale the phase sigma with elevation.
+        weighting: noise scale per channel: ``"cn0"`` (tracking-loop jitter, 10^(-(C/N0 - 45)/20), the
+            elevation model where C/N0 is missing), ``"elevation"`` (sqrt((1 + 1/sin^2 el) / 2)) or ``"none"``.
         elevation_mask_deg: channels below are not used to estimate the displacement (they go to F).
         max_gap_s: a channel (or the whole receiver) unseen for longer starts a new arc [s].
         repair_max_sigma_cyc: float slips less precise than this are not fixed [cycles].
@@ -103,8 +104,13 @@ class CycleSlipParams:
         allow_half_cycle: search half-cycle slips on channels with the half-cycle LLI bit.
         max_exclusions: data-snooping iterations of step 2.
         pfa_step2_recover: a failed step-2 test without identifiable culprit still confirms S when it
-            passes at this level and every S row would show a half-cycle slip (see ``_recover_s``);
-            None for the paper's behaviour (case b at once).
+            passes at this level and is controlled (see ``_controlled``); None for the paper's behaviour
+            (case b at once).
+        max_cn0_jump_db: a channel whose C/N0 changed more since its previous epoch goes to F and is not
+            integer-fixed (new propagation path, e.g. the onset of a reflection) [dB]; None: off (on the
+            simulated urban canyon it removed no wrong repair and added false alarms).
+        max_mdb_cycles: largest minimal detectable slip (80% power) of a row kept in S [cycles]; S rows
+            of lower redundancy go to F.
         max_wtest_correlation: snooping stops (S not confirmed) when the two largest w-tests are
             correlated beyond this: the culprit cannot be told apart.
     """
@@ -121,7 +127,7 @@ class CycleSlipParams:
     phase_sigma_m: float = 0.005
     doppler_sigma_mps: float = 0.1
     los_jerk_sigma_mps3: float = 1.0
-    elevation_weighting: bool = True
+    weighting: str = "cn0"
     elevation_mask_deg: float = 0.0
     max_gap_s: float = 5.0
     repair_max_sigma_cyc: float = 0.15
@@ -131,6 +137,8 @@ class CycleSlipParams:
     max_exclusions: int = 12
     max_wtest_correlation: float = 0.9
     pfa_step2_recover: float | None = 0.001
+    max_cn0_jump_db: float | None = None
+    max_mdb_cycles: float = 2.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -150,6 +158,9 @@ class CycleSlipParams:
                 raise ConfigError(f"must be > 0, got {v}", section="cycle_slip", key=key)
         if self.margin_cycles < 0 or self.los_jerk_sigma_mps3 < 0:
             raise ConfigError("margins must be >= 0", section="cycle_slip")
+        if self.weighting not in ("cn0", "elevation", "none"):
+            raise ConfigError(f"unknown weighting {self.weighting!r}, expected cn0, elevation or none",
+                              section="cycle_slip", key="weighting")
         if self.min_s_size < 1:
             raise ConfigError(f"must be >= 1, got {self.min_s_size}", section="cycle_slip", key="min_s_size")
 
@@ -169,7 +180,7 @@ def _phi(x: np.ndarray) -> np.ndarray:
 
 
 def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: float, min_success: float,
-                  pfa: float) -> tuple[np.ndarray, np.ndarray, float]:
+                  pfa: float, allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Integer bootstrapping of float values with a success-rate bound and a residual test.
 
     Sequential conditional rounding, always fixing next the value with the smallest CONDITIONAL
@@ -183,6 +194,7 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
         max_sigma: a value whose conditional standard deviation is larger is not fixed [grid steps].
         min_success: required bootstrapping success rate of the fixed subset.
         pfa: false-alarm rate of the chi-square test on the fixed residual.
+        allowed: values that may be fixed (default all).
 
     Returns:
         ``(fixed, z, success_rate)``: boolean mask of the fixed values, the fixed values (meaningful
@@ -195,7 +207,7 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
         return fixed, z, 1.0
     cu = a / grid
     cq = q / np.outer(grid, grid)
-    rem = np.ones(m, bool)
+    rem = np.ones(m, bool) if allowed is None else np.asarray(allowed, bool).copy()
     p_cum = 1.0
     q_fix = 0.0
     zu = np.zeros(m)
@@ -252,6 +264,7 @@ class _Chan:
     sat_clk: float
     atmo: float
     lam: float
+    cn0: float = math.nan
 
 
 @dataclass
@@ -384,12 +397,17 @@ class CycleSlipDetector:
                 return x
         return code_position(epoch, self._x_prev)
 
-    def _sigma_phase(self, el: np.ndarray) -> np.ndarray:
+    def _noise_scale(self, el: np.ndarray, cn0) -> np.ndarray:
+        """Per-channel noise scale of phase and Doppler (1 at 45 dB-Hz / zenith)."""
         p = self.params
-        if not p.elevation_weighting:
-            return np.full(el.shape, p.phase_sigma_m)
+        if p.weighting == "none":
+            return np.ones(el.shape)
         s = np.sin(np.clip(np.where(np.isfinite(el), el, 0.5), math.radians(5.0), None))
-        return p.phase_sigma_m * np.sqrt(0.5 + 0.5 / s**2)
+        sc = np.sqrt(0.5 + 0.5 / s**2)
+        if p.weighting == "cn0" and cn0 is not None:
+            c = np.asarray(cn0, float)
+            sc = np.where(np.isfinite(c), 10.0 ** (-(np.clip(c, 15.0, 60.0) - 45.0) / 20.0), sc)
+        return sc
 
     def _links(self, store: dict, keys_idx: np.ndarray, keys, t: float, lam: np.ndarray, sat_pos: np.ndarray):
         """Channels linkable to a previous observation: mask and the list of previous records."""
@@ -465,8 +483,8 @@ class CycleSlipDetector:
         rho_ref = np.linalg.norm(s_r - x_ref, axis=1)
         geo = rho_lin + e @ dx0 - rho_ref
         sat_clk = _nz(epoch.sat_clk_s)[L]
-        atmo = _atmo(epoch)[L]
-        corr = geo - C_MPS * (sat_clk - np.array([c.sat_clk for c in pr])) + (atmo - np.array([c.atmo for c in pr]))
+        atmo = _tropo_mapped(s_k, x_lin)
+        corr = geo - C_MPS * (sat_clk - np.array([c.sat_clk for c in pr])) + _nz(atmo - np.array([c.atmo for c in pr]))
         corr = corr + chain_th[:, 3]
         lam_l = lam[L]
         dt_i = t - np.array([c.t for c in pr])
@@ -475,16 +493,24 @@ class CycleSlipDetector:
         chain_var = np.einsum("ij,ijk,ik->i", h_ref, chain_cov, h_ref)
         y_phi = lam_l * (phase[L] - np.array([c.phase for c in pr])) - corr
         el = np.asarray(epoch.el_rad, float)[L]
-        sig_phi = self._sigma_phase(el)
+        scale = self._noise_scale(el, None if epoch.cn0_dbhz is None else np.asarray(epoch.cn0_dbhz, float)[L])
+        sig_phi = p.phase_sigma_m * scale
         var_phi = 2.0 * sig_phi**2 + chain_var
         dop_k = np.asarray(epoch.doppler_hz, float)[L]
         dop_r = np.array([c.doppler for c in pr])
         y_dop = -lam_l * 0.5 * (dop_k + dop_r) * dt_i - corr
-        var_dop = 0.5 * (p.doppler_sigma_mps * dt_i) ** 2 + (p.los_jerk_sigma_mps3 * dt_i**3 / 12.0) ** 2 + chain_var
+        var_dop = 0.5 * (p.doppler_sigma_mps * scale * dt_i) ** 2 + (p.los_jerk_sigma_mps3 * dt_i**3 / 12.0) ** 2 + chain_var
         has_dop = np.isfinite(y_dop)
 
         # ---- step 1: Doppler-predicted phase test, common clock jump estimated jointly
         forced = side.lli[L].copy()
+        # a sudden C/N0 change marks a new propagation path (blockage, reflection): its phase may jump by
+        # any amount, so it is treated like an LLI and never integer-fixed
+        cn0_now = np.full(L.size, np.nan) if epoch.cn0_dbhz is None else np.asarray(epoch.cn0_dbhz, float)[L]
+        cn0_jump = (np.abs(cn0_now - np.array([c.cn0 for c in pr])) > p.max_cn0_jump_db
+                    if p.max_cn0_jump_db is not None else np.zeros(L.size, bool))
+        forced |= cn0_jump
+        self.stats["cn0_jumps"] = self.stats.get("cn0_jumps", 0) + int(cn0_jump.sum())
         diff = y_phi - y_dop
         var_t = 2.0 * sig_phi**2 + var_dop - chain_var
         use = has_dop & ~forced
@@ -525,6 +551,20 @@ class CycleSlipDetector:
         last = None
         snooped: list[int] = []
         use_prior = pri_a is not None
+        def solve(si_, with_prior=True):
+            a_ = h[si_] * w_phi[si_, None]
+            y_ = y_phi[si_] * w_phi[si_]
+            if with_prior and use_prior:
+                a_ = np.vstack([a_, pri_a])
+                y_ = np.concatenate([y_, pri_y])
+            dof_ = a_.shape[0] - 4
+            if dof_ < 1 or si_.size == 0:
+                return None
+            sol_ = _wls(a_, y_)
+            if sol_ is None:
+                return None
+            return sol_, float(sol_[2] @ sol_[2]), dof_
+
         for _ in range(p.max_exclusions + 1):
             si = np.flatnonzero(in_s)
             a_rows = h[si] * w_phi[si, None]
@@ -547,12 +587,22 @@ class CycleSlipDetector:
             if chi <= _chi2_thr(dof, p.pfa_step2):
                 confirmed = True
                 break
-            if dof < 2:
+
+            # after a removal at least 2 redundancies must remain: with 1, any single removal fits and a
+            # second slip hides in the displacement
+            if dof < 3:
                 break
             r = np.maximum(1.0 - lev, 1e-9)
             w2 = v[: si.size] ** 2 / r[: si.size]
             worst = int(np.argmax(w2))
-            if si.size >= 2:
+            # removing row i lowers the chi-square by exactly w_i^2: when exactly one removal passes, the
+            # culprit is identified; when several do, it is not (a wrong choice would hide the slip)
+            passing = np.flatnonzero(chi - w2 <= _chi2_thr(dof - 1, p.pfa_step2))
+            if passing.size > 1:
+                break
+            if passing.size == 1:
+                worst = int(passing[0])
+            elif si.size >= 2:
                 # identifiability: when the two largest w-tests are nearly the same test, removing either
                 # one fits, and a wrong choice hides the slip in the displacement estimate
                 second = int(np.argsort(w2)[-2])
@@ -577,20 +627,28 @@ class CycleSlipDetector:
             in_s[si[worst]] = False
             snooped.append(si[worst])
             last = None
-        if not confirmed and last is not None and p.pfa_step2_recover is not None:
-            confirmed = self._recover_s(last, var_phi, lam_l)
+        got = None
+        if confirmed:
+            got = self._controlled(*last, var_phi, lam_l, solve, p.pfa_step2, False)
+        elif last is not None and p.pfa_step2_recover is not None:
+            # the paper's pfa 0.2 rejects one slip-free S in five; without an identifiable culprit, S is
+            # still accepted when it passes at pfa_step2_recover and is controlled at that level
+            got = self._controlled(*last, var_phi, lam_l, solve, p.pfa_step2_recover, True)
+            if got is not None:
+                self.stats["s_recovered"] = self.stats.get("s_recovered", 0) + 1
+        confirmed = got is not None
+        if confirmed:
+            in_s[:] = False
+            in_s[got[0]] = True
+            sol = got[1]
 
         # ---- step 3: slip estimation
         if confirmed:
             theta, c_theta = sol[0], sol[1]
             est = np.flatnonzero(~in_s)
             a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
-            fixed, z = self._fix(a_e, q_e, lli_half[L][est])
-            # a channel removed by data snooping passed step 1, so its slip is small and precisely
-            # estimated: if it does not come out an integer, the identification (hence S) is doubtful
-            if snooped and not np.all(fixed[np.isin(est, snooped)]):
-                confirmed = False
-                self.stats["snooping_rejected"] = self.stats.get("snooping_rejected", 0) + 1
+            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~cn0_jump[est])
+            self.stats["snooped"] = self.stats.get("snooped", 0) + len(snooped)
         if confirmed:
             self.stats["case_a"] += 1
             side.action[L[in_s]] = _CONT
@@ -617,33 +675,42 @@ class CycleSlipDetector:
             theta, c_theta = sol[0], sol[1]
             est = np.arange(L.size)
             a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
-            fixed, z = self._fix(a_e, q_e, lli_half[L][est])
+            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~cn0_jump[est])
             self._apply(side, L[est], a_e, q_e, fixed, z)
         self._chain.add(k, theta, c_theta)
         return side
 
-    def _recover_s(self, last, var_phi, lam_l) -> bool:
-        """Accept an S that failed the paper's chi-square (pfa 0.2) without an identifiable culprit.
+    def _controlled(self, si, sol, chi, dof, var_phi, lam_l, solve, pfa: float, check_w: bool):
+        """Keep S only where it is controlled: a slip of ``max_mdb_cycles`` in any S row must fail the test.
 
-        At pfa 0.2 one slip-free epoch in five fails, and the paper then treats every channel as
-        slipped. S is accepted anyway when it passes the chi-square and all w-tests at
-        ``pfa_step2_recover`` AND every S row is controlled well enough that a 1/2-cycle slip in it would
-        have failed that w-test with 80% power (minimal detectable bias < lambda / 2).
+        A row of low redundancy (r_i -> 0) absorbs its own slip into the displacement estimate and
+        passes any test; its minimal detectable bias ``sigma_i (k_alpha + k_0.8) / sqrt(r_i)`` must stay
+        below ``max_mdb_cycles`` lambda (80% power). Such rows are moved to F once (their slips are then estimated) and the remaining
+        S tested again. With ``check_w`` every w-test must also pass at ``pfa``.
+
+        Returns:
+            ``(si, sol)`` of the accepted S, or None.
         """
-        p = self.params
-        si, sol, chi, dof = last
-        _, _, v, lev = sol
-        if chi > _chi2_thr(dof, p.pfa_step2_recover):
-            return False
-        r = np.maximum(1.0 - lev[: si.size], 1e-12)
-        k_w = _norm_thr(p.pfa_step2_recover)
-        if np.max(np.abs(v[: si.size]) / np.sqrt(r)) > k_w:
-            return False
-        mdb = np.sqrt(var_phi[si]) * (k_w + 0.84) / np.sqrt(r)
-        if np.any(mdb > 0.5 * lam_l[si]):
-            return False
-        self.stats["s_recovered"] = self.stats.get("s_recovered", 0) + 1
-        return True
+        k_w = _norm_thr(pfa)
+        for attempt in range(2):
+            _, _, v, lev = sol
+            if chi > _chi2_thr(dof, pfa):
+                return None
+            r = np.maximum(1.0 - lev[: si.size], 1e-12)
+            if check_w and np.max(np.abs(v[: si.size]) / np.sqrt(r)) > k_w:
+                return None
+            weak = np.sqrt(var_phi[si]) * (k_w + 0.84) / np.sqrt(r) > self.params.max_mdb_cycles * lam_l[si]
+            if not weak.any():
+                return si, sol
+            if attempt == 1 or weak.all():
+                return None
+            self.stats["s_weak_rows"] = self.stats.get("s_weak_rows", 0) + int(weak.sum())
+            si = si[~weak]
+            got = solve(si)
+            if got is None:
+                return None
+            sol, chi, dof = got
+        return None
 
     @staticmethod
     def _slip_floats(est, y, var, h, theta, c_theta, lam_l):
@@ -657,12 +724,13 @@ class CycleSlipDetector:
         fixed, z = self._fix(a, q, half)
         self._apply(side, chans, a, q, fixed, z)
 
-    def _fix(self, a, q, half):
+    def _fix(self, a, q, half, allowed=None):
         p = self.params
         if not p.integer_repair or a.size == 0:
             return np.zeros(a.size, bool), np.zeros(a.size)
         grid = np.where(half & p.allow_half_cycle, 0.5, 1.0)
-        fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa)
+        fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa,
+                                    allowed)
         return fixed, z
 
     def _apply(self, side: _Side, chans, a, q, fixed, z) -> None:
@@ -726,12 +794,13 @@ class CycleSlipDetector:
         s_r = np.array([c.sat_pos for c in pr])
         rho = np.linalg.norm(sat_pos[L] - xb, axis=1) - np.linalg.norm(s_r - xb, axis=1)
         clk = _nz(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else epoch.sat_clk_s)[L]
-        atmo = _atmo(epoch)[L]
+        atmo = _tropo_mapped(sat_pos[L], xb)
         chain_dt = np.array([c[0][3] for c in chain])
         chain_var = np.array([c[1][3, 3] for c in chain])
         y = (lam[L] * (phase[L] - np.array([c.phase for c in pr])) - rho
-             + C_MPS * (clk - np.array([c.sat_clk for c in pr])) - (atmo - np.array([c.atmo for c in pr])) - chain_dt)
-        var = 2.0 * self._sigma_phase(np.asarray(epoch.el_rad, float)[L]) ** 2 + chain_var
+             + C_MPS * (clk - np.array([c.sat_clk for c in pr])) - _nz(atmo - np.array([c.atmo for c in pr])) - chain_dt)
+        bcn0 = None if epoch.base_cn0_dbhz is None else np.asarray(epoch.base_cn0_dbhz, float)[L]
+        var = 2.0 * (p.phase_sigma_m * self._noise_scale(np.asarray(epoch.el_rad, float)[L], bcn0)) ** 2 + chain_var
         forced = side.lli[L].copy()
         use = ~forced
         if use.sum() < 3:
@@ -768,6 +837,8 @@ class CycleSlipDetector:
             lev = w / np.sum(w)
             in_s[si[int(np.argmax(v**2 / (1.0 - lev)))]] = False
         if not confirmed:
+            log.debug("base case b: sats %s y-med %s sd %s", [epoch.sats[i] for i in L], (y - med).round(4),
+                      sd.round(4))
             self.stats["base_case_b"] = self.stats.get("base_case_b", 0) + 1
             side.detected[L] = True
             self._base_chain.add(k, None, None)
@@ -815,32 +886,35 @@ class CycleSlipDetector:
         return out
 
     def _update_state(self, epoch: GnssEpoch, k: int, t: float, phase, lam, x_now, has_base: bool) -> None:
-        sat_pos = np.asarray(epoch.sat_pos_ecef_m, float)
-        dop = np.asarray(epoch.doppler_hz, float)
-        clk = _nz(epoch.sat_clk_s)
-        atmo = _atmo(epoch)
-        for i in np.flatnonzero(np.isfinite(phase) & np.isfinite(lam)):
-            key = (epoch.sats[i], str(epoch.bands[i]))
-            self._rover[key] = _Chan(k, t, float(phase[i]), float(dop[i]), sat_pos[i].copy(), float(clk[i]),
-                                     float(atmo[i]), float(lam[i]))
-        if has_base:
-            bp = np.asarray(epoch.base_phase_cyc, float)
-            bpos = np.asarray(epoch.base_sat_pos_ecef_m if epoch.base_sat_pos_ecef_m is not None
-                              else epoch.sat_pos_ecef_m, float)
-            bclk = _nz(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else epoch.sat_clk_s)
-            tb = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else t)
-            for i in np.flatnonzero(np.isfinite(bp) & np.isfinite(lam)):
-                key = (epoch.sats[i], str(epoch.bands[i]))
-                self._base[key] = _Chan(k, tb, float(bp[i]), math.nan, bpos[i].copy(), float(bclk[i]),
-                                        float(atmo[i]), float(lam[i]))
-        else:
-            self._base_chain.add(k, None, None)
         # a position the next epoch can linearise at; without any, the rover geometry cannot be corrected
         if x_now is None and self._x_prev is not None:
             got = self._chain.cum.get(k)
             prev = self._chain.cum.get(k - 1)
             if got is not None and prev is not None and got[2] == prev[2]:
                 x_now = self._x_prev + (got[0][:3] - prev[0][:3])
+        sat_pos = np.asarray(epoch.sat_pos_ecef_m, float)
+        dop = np.asarray(epoch.doppler_hz, float)
+        clk = _nz(epoch.sat_clk_s)
+        atmo = _tropo_mapped(sat_pos, x_now) if x_now is not None else np.full(epoch.n, np.nan)
+        cn0 = np.full(epoch.n, np.nan) if epoch.cn0_dbhz is None else np.asarray(epoch.cn0_dbhz, float)
+        for i in np.flatnonzero(np.isfinite(phase) & np.isfinite(lam)):
+            key = (epoch.sats[i], str(epoch.bands[i]))
+            self._rover[key] = _Chan(k, t, float(phase[i]), float(dop[i]), sat_pos[i].copy(), float(clk[i]),
+                                     float(atmo[i]), float(lam[i]), float(cn0[i]))
+        if has_base:
+            bp = np.asarray(epoch.base_phase_cyc, float)
+            bpos = np.asarray(epoch.base_sat_pos_ecef_m if epoch.base_sat_pos_ecef_m is not None
+                              else epoch.sat_pos_ecef_m, float)
+            bclk = _nz(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else epoch.sat_clk_s)
+            tb = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else t)
+            batmo = (_tropo_mapped(bpos, np.asarray(epoch.base_pos_ecef_m, float))
+                     if epoch.base_pos_ecef_m is not None else np.full(epoch.n, np.nan))
+            for i in np.flatnonzero(np.isfinite(bp) & np.isfinite(lam)):
+                key = (epoch.sats[i], str(epoch.bands[i]))
+                self._base[key] = _Chan(k, tb, float(bp[i]), math.nan, bpos[i].copy(), float(bclk[i]),
+                                        float(batmo[i]), float(lam[i]))
+        else:
+            self._base_chain.add(k, None, None)
         self._x_prev = x_now
         drop = [key for key, c in self._rover.items() if t - c.t > self.params.max_gap_s]
         for key in drop:
@@ -891,9 +965,17 @@ def _nz(x) -> np.ndarray:
     return np.where(np.isfinite(a), a, 0.0)
 
 
-def _atmo(epoch: GnssEpoch) -> np.ndarray:
-    """Modelled troposphere minus ionosphere on the PHASE (the ionosphere advances the phase) [m]."""
-    return _nz(epoch.tropo_m) - _nz(epoch.iono_m)
+def _tropo_mapped(sat_pos_ecef_m: np.ndarray, rx_ecef_m: np.ndarray) -> np.ndarray:
+    """Troposphere delay 2.3 m / sin(el) from our own geometry [m] (only its between-epoch change is used).
+
+    The epoch's modelled ``tropo_m``/``iono_m`` come from the pairing's rough position and can jump by
+    decimetres between epochs when that position jumps; the change of a simple mapping with the
+    elevation seen from our reference position cannot. (The ionosphere's change, mm/s, is neglected.)
+    """
+    d = np.asarray(sat_pos_ecef_m, float) - rx_ecef_m
+    up = rx_ecef_m / np.linalg.norm(rx_ecef_m)
+    sin_el = (d @ up) / np.linalg.norm(d, axis=-1)
+    return 2.3 / np.maximum(sin_el, 0.05)
 
 
 def _prior_rows(pred: MotionPrediction):

@@ -116,9 +116,61 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
         return ekf.solve_ekf(camp, mode, on_epoch=on_epoch)
     from .estimators import graph
 
-    init = spp.solve_dgnss(camp.epochs, sp) if cfg.solver.initializer == "dgnss" else spp.solve_standalone(
-        camp.epochs, sp)
-    return graph.solve_campaign(camp, mode, solver, init=init, on_epoch=on_epoch)
+    init = spp.solve_dgnss(camp.epochs, sp) if (cfg.solver.initializer == "dgnss" and any(
+        g.has_base for g in camp.epochs)) else spp.solve_standalone(camp.epochs, sp)
+    params = graph_params(cfg)
+    return graph.solve_graph(camp.epochs, camp.imu if mode in MODES_WITH_IMU or camp.imu is not None else None,
+                             params, mode, solver, init=init, slip_source=slip_source(cfg, mode),
+                             on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode))
+
+
+def graph_params(cfg: Config):
+    """The factor graph's parameters from the configuration sections (one place for the mapping)."""
+    from factors.gnss import GnssNoise
+    from factors.motion import ImuNoise
+
+    from .estimators.graph import GraphParams
+
+    g, im, sv, fde = cfg.gnss, cfg.imu, cfg.solver, cfg.fde
+    noise = GnssNoise(code_sigma_m=g.code_sigma_m, phase_sigma_m=g.phase_sigma_m,
+                      doppler_sigma_mps=g.doppler_sigma_mps, elev_threshold_deg=g.elevation_weight_threshold_deg,
+                      cn0_ref_dbhz=g.cn0_ref_dbhz)
+    imu_noise = ImuNoise(accel_n=tuple(im.accel_noise_density), gyro_n=tuple(im.gyro_noise_density),
+                         accel_b=tuple(im.accel_bias_instability), gyro_b=tuple(im.gyro_bias_instability),
+                         tau_s=im.bias_correlation_time_s)
+    ck = cfg.clock
+    earth_rot = bool(cfg.simulation.get("earth_rotation", True)) if isinstance(cfg.simulation, dict) else True
+    return GraphParams(
+        noise=noise, elevation_mask_deg=g.elevation_mask_deg, cn0_mask_dbhz=g.cn0_mask_dbhz,
+        systems=tuple(g.systems), clock_h=(ck.rover_h0, ck.rover_h_1, ck.rover_h_2),
+        base_clock_h=(ck.base_h0, ck.base_h_1, ck.base_h_2), ca_jerk_psd_enu=tuple(cfg.motion.accel_psd_enu),
+        amb_prior_sigma_cyc=cfg.ambiguity.initial_sigma_cyc,
+        glo_icb_table_m=dict(g.glonass_icb_table or {}) if g.glonass_icb == "table" else {},
+        lever_arm_body_m=tuple(im.lever_arm_body_m), imu_noise=imu_noise, imu_earth_rotation=earth_rot,
+        gyro_bias_prior_radps=im.gyro_turn_on_bias_sigma_radps, accel_bias_prior_mps2=im.accel_turn_on_bias_sigma_mps2,
+        lag_s=sv.lag_s, fde=fde.enabled, fde_pfa_global=fde.pfa_global, fde_pfa_local=fde.pfa_local,
+        robust=None if fde.robust_kernel == "none" else fde.robust_kernel, robust_k=fde.robust_k,
+        batch_max_iterations=sv.max_iterations)
+
+
+def slip_source(cfg: Config, mode: str):
+    """The cycle-slip detector the estimators consult (None: the graph's LLI-only default)."""
+    try:
+        from .cycle_slip import CycleSlipDetector, CycleSlipParams
+    except ImportError:
+        return None
+    cs = cfg.cycle_slip
+    params = CycleSlipParams(method=cs.method, pfa_step1=cs.pfa_step1, margin_cycles=cs.margin_cycles,
+                             pfa_step2=cs.pfa_step2, min_s_size=cs.min_s_size, tight_sigma2_cyc2=cs.tight_sigma2_cyc2,
+                             float_sigma2_cyc2=cs.float_sigma2_cyc2, inertial_aiding=cs.inertial_aiding,
+                             integer_repair=cs.integer_repair)
+    det = CycleSlipDetector(params)
+    return det.process
+
+
+def constraint_providers(cfg: Config, camp: Campaign, mode: str):
+    """Vehicle-constraint factor providers for the graph (ZUPT/ZARU/NHC), when the mode has an IMU."""
+    return None
 
 
 def available_modes() -> dict[str, bool]:

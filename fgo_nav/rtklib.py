@@ -63,18 +63,15 @@ def find_rnx2rtkp() -> str | None:
     return shutil.which("rnx2rtkp")
 
 
-def rtklib_version(exe: str | None = None) -> str:
-    """The RTKLIB version string rnx2rtkp reports (``""`` when unknown)."""
-    exe = exe or find_rnx2rtkp()
-    if exe is None:
-        return ""
+def rtklib_version(pos_path) -> str:
+    """The program and version in the header of a ``.pos`` file RTKLIB wrote (``"RTKLIB ver.2.4.3"``), or ``""``."""
     try:
-        p = subprocess.run([exe, "-?"], capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.TimeoutExpired):
-        return ""
-    for line in (p.stdout + p.stderr).splitlines():
-        if "ver." in line.lower():
-            return line.strip()
+        with open(pos_path, encoding="ascii", errors="replace") as f:
+            for _, line in zip(range(20), f):
+                if line.startswith("% program"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
     return ""
 
 

@@ -55,11 +55,15 @@ def generate(duration_s: float = 40.0, gnss_rate_hz: float = 1.0, imu_rate_hz: f
              static_s: float = 3.0, systems=("G", "E"), lever_arm_body_m=(0.3, -0.1, -1.0), seed: int = 0,
              code_sigma_m: float = 0.0, phase_sigma_m: float = 0.0, doppler_sigma_mps: float = 0.0,
              slips: dict | None = None, outliers: dict | None = None, glo_icb_m: dict | None = None,
-             t0_gps_s: float = 1_000_000.0):
+             t0_gps_s: float = 1_000_000.0, slip_lli: bool = True, outage: tuple | None = None,
+             sky: list | None = None, period_s: float | None = None):
     """Generate (epochs, imu, truth).
 
     Args:
-        slips: {(epoch index, sat): cycles} rover slips (LLI set on the rover at that epoch).
+        slips: {(epoch index, sat): cycles} rover slips (LLI set on the rover at that epoch if ``slip_lli``).
+        outage: (first, last) epoch indices with every satellite unusable (``sat_ok`` False).
+        sky: list of (system, prn, azimuth deg, elevation deg) replacing :data:`SKY`.
+        period_s: make the drive periodic with this period (long benchmark campaigns stay near the origin).
         outliers: {(epoch index, sat): metres} added to the rover code.
         glo_icb_m: {frequency number: SD code bias [m]} for GLONASS (default b_r + k b_icb = 1.5 + 0.3 k).
     """
@@ -88,7 +92,10 @@ def generate(duration_s: float = 40.0, gnss_rate_hz: float = 1.0, imu_rate_hz: f
     nav0 = gtsam.NavState(gtsam.Rot3(r), p, v)
     nav = nav0
     for j in range(n_imu):
-        a_fwd, yaw_rate = _controls(t_imu[j] - t0_gps_s, static_s)
+        tc = t_imu[j] - t0_gps_s
+        if period_s is not None and tc > static_s + period_s:
+            tc = static_s + 12.0 + (tc - static_s - 12.0) % period_s
+        a_fwd, yaw_rate = _controls(tc, static_s)
         r = nav.attitude().matrix()
         v = np.asarray(nav.velocity(), float)
         speed = float(np.linalg.norm(v))
@@ -103,7 +110,7 @@ def generate(duration_s: float = 40.0, gnss_rate_hz: float = 1.0, imu_rate_hz: f
 
     r_en = ecef_R_enu(ORIGIN)
     base = ORIGIN + r_en @ np.array([800.0, 600.0, -2.0])
-    sky = [s for s in SKY if s[0] in systems]
+    sky = [s for s in (sky or SKY) if s[0] in systems]
     sats = [f"{s}{prn:02d}" for s, prn, _, _ in sky]
     dirs = []
     for _, _, az, el in sky:
@@ -152,7 +159,7 @@ def generate(duration_s: float = 40.0, gnss_rate_hz: float = 1.0, imu_rate_hz: f
         for jj, s in enumerate(sats):
             if (k, s) in slips:
                 cum_slip[jj] += slips[(k, s)]
-                lli[jj] = 1
+                lli[jj] = 1 if slip_lli else 0
         code = rho + C_MPS * (rc - sat_clk) + icb + code_sigma_m * rng.standard_normal(m)
         for jj, s in enumerate(sats):
             code[jj] += outliers.get((k, s), 0.0)
@@ -168,7 +175,8 @@ def generate(duration_s: float = 40.0, gnss_rate_hz: float = 1.0, imu_rate_hz: f
             wavelength_m=lam, glo_freq_num=kk, code_m=code, phase_cyc=phase, doppler_hz=dop,
             cn0_dbhz=np.full(m, 45.0), lli=lli, sat_pos_ecef_m=sp, sat_vel_ecef_mps=sat_vel.copy(),
             sat_clk_s=sat_clk.copy(), sat_clk_drift_sps=sat_drift.copy(), el_rad=el, az_rad=az,
-            iono_m=np.zeros(m), tropo_m=np.zeros(m), sat_ok=np.ones(m, bool),
+            iono_m=np.zeros(m), tropo_m=np.zeros(m),
+            sat_ok=np.full(m, not (outage is not None and outage[0] <= k <= outage[1])),
             base_t_gps_s=t, base_age_s=0.0, base_code_m=bcode, base_phase_cyc=bphase,
             base_cn0_dbhz=np.full(m, 48.0), base_lli=np.zeros(m, np.int8), base_sat_pos_ecef_m=sp.copy(),
             base_sat_clk_s=sat_clk.copy(), base_pos_ecef_m=base))
@@ -196,3 +204,13 @@ def noisy_init(truth: Truth, sigma_m: float = 1.0, seed: int = 1) -> Solution:
 def enu_errors(sol: Solution, truth: Truth) -> np.ndarray:
     r = ecef_R_enu(ORIGIN)
     return (sol.pos_ecef_m - truth.pos_ecef_m) @ r
+
+
+def random_sky(n: int, seed: int = 0, systems=("G", "E", "C")) -> list:
+    """n satellites spread over the sky above 12 deg elevation."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        s = systems[i % len(systems)]
+        out.append((s, i + 1, float(rng.uniform(0, 360)), float(np.rad2deg(np.arcsin(rng.uniform(np.sin(np.deg2rad(12)), 1.0))))))
+    return out

@@ -33,7 +33,7 @@ class Truth:
 
 
 class SlipSim:
-    """Synthetic rover/base epochs with known slips (all ranges = ||sat - rx||, no atmosphere)."""
+    """Synthetic rover/base epochs with known slips (ranges = ||sat - rx||, troposphere 2.3 m / sin el)."""
 
     def __init__(self, seed: int, n_sats: int = 12, phase_noise_m: float = 0.003,
                  doppler_noise_mps: float = 0.1, with_base: bool = True, n_glonass: int = 2):
@@ -104,20 +104,23 @@ class SlipSim:
         return self.speed * (np.sin(self.heading) * self.e_hat + np.cos(self.heading) * self.n_hat)
 
     def advance(self, dt: float, h: float = 0.01):
-        """Integrate the vehicle and clocks over dt (yaw acceleration changes randomly)."""
+        """Integrate the vehicle and clocks over dt on a 10 ms grid (yaw acceleration changes randomly)."""
         n = max(1, int(round(dt / h)))
         h = dt / n
-        for _ in range(n):
-            self.yaw_rate = float(np.clip(self.yaw_rate + self.rng.normal(0.0, 0.02), -0.3, 0.3))
-            self.speed = float(np.clip(self.speed + self.rng.normal(0.0, 0.02), 5.0, 20.0))
-            v0 = self._vel()
-            self.heading += self.yaw_rate * h
-            v1 = self._vel()
-            self.x = self.x + 0.5 * (v0 + v1) * h
-            self.drift_r += self.rng.normal(0.0, 0.02)
-            self.drift_b += self.rng.normal(0.0, 0.005)
-            self.clk_r += self.drift_r * h
-            self.clk_b += self.drift_b * h
+        rng = self.rng
+        # yaw rate random walk: ~0.1 rad/s change per second (lively urban driving), LOS jerk ~1 m/s^3
+        yaw_rate = np.clip(self.yaw_rate + np.cumsum(rng.normal(0.0, 0.01, n)), -0.3, 0.3)
+        speed = np.clip(self.speed + np.cumsum(rng.normal(0.0, 0.02, n)), 5.0, 20.0)
+        heading = self.heading + np.concatenate([[0.0], np.cumsum(yaw_rate * h)])
+        sp = np.concatenate([[self.speed], speed])
+        v = sp[:, None] * (np.sin(heading)[:, None] * self.e_hat + np.cos(heading)[:, None] * self.n_hat)
+        self.x = self.x + np.sum(0.5 * (v[1:] + v[:-1]), axis=0) * h
+        drift = self.drift_r + np.cumsum(rng.normal(0.0, 0.02, n))
+        drift_b = self.drift_b + np.cumsum(rng.normal(0.0, 0.005, n))
+        self.clk_r += float(np.sum(drift)) * h
+        self.clk_b += float(np.sum(drift_b)) * h
+        self.drift_r, self.drift_b = float(drift[-1]), float(drift_b[-1])
+        self.yaw_rate, self.speed, self.heading = float(yaw_rate[-1]), float(speed[-1]), float(heading[-1])
         self.t += dt
 
     def observe(self, rover_slip: np.ndarray, base_slip: np.ndarray, lli_r: np.ndarray, lli_b: np.ndarray):
@@ -133,22 +136,24 @@ class SlipSim:
         d = s - self.x
         rho = np.linalg.norm(d, axis=1)
         rate = np.einsum("ij,ij->i", d / rho[:, None], sv - v)
-        phase = (rho + self.clk_r - C_MPS * dts + rng.normal(0, self.phase_noise_m, n)) / self.lam + self.amb_r
-        dop = -(rate + self.drift_r - C_MPS * self.clk_a1 + rng.normal(0, self.doppler_noise_mps, n)) / self.lam
-        code = rho + self.clk_r - C_MPS * dts + rng.normal(0, 1.0, n)
         el, az = elevation_azimuth(s, self.x)
+        tropo = 2.3 / np.sin(el)
+        phase = (rho + self.clk_r - C_MPS * dts + tropo + rng.normal(0, self.phase_noise_m, n)) / self.lam + self.amb_r
+        dop = -(rate + self.drift_r - C_MPS * self.clk_a1 + rng.normal(0, self.doppler_noise_mps, n)) / self.lam
+        code = rho + self.clk_r - C_MPS * dts + tropo + rng.normal(0, 1.0, n)
         ep = GnssEpoch(
             t_gps_s=1.4e9 + t, sats=list(self.sats), systems=np.array(self.sys), bands=np.array(["L1"] * n),
             wavelength_m=self.lam.copy(), glo_freq_num=np.zeros(n, int), code_m=code, phase_cyc=phase,
             doppler_hz=dop, cn0_dbhz=np.full(n, 45.0), lli=lli_r.astype(np.int8), sat_pos_ecef_m=s,
             sat_vel_ecef_mps=sv, sat_clk_s=dts, sat_clk_drift_sps=self.clk_a1.copy(), el_rad=el, az_rad=az,
-            iono_m=np.zeros(n), tropo_m=np.zeros(n), sat_ok=np.ones(n, bool))
+            iono_m=np.zeros(n), tropo_m=tropo, sat_ok=np.ones(n, bool))
         if self.with_base:
             db = s - self.base_pos
             rho_b = np.linalg.norm(db, axis=1)
             ep.base_t_gps_s = ep.t_gps_s
             ep.base_age_s = 0.0
-            ep.base_phase_cyc = ((rho_b + self.clk_b - C_MPS * dts + rng.normal(0, self.phase_noise_m, n))
+            tropo_b = 2.3 / np.sin(elevation_azimuth(s, self.base_pos)[0])
+            ep.base_phase_cyc = ((rho_b + self.clk_b - C_MPS * dts + tropo_b + rng.normal(0, self.phase_noise_m, n))
                                  / self.lam + self.amb_b)
             ep.base_code_m = rho_b + self.clk_b - C_MPS * dts
             ep.base_cn0_dbhz = np.full(n, 45.0)
@@ -219,9 +224,10 @@ def run_campaign(seed: int, n_epochs: int, aiding: bool, *, n_sats: int = 12, dt
 def score(records):
     """Detection / false alarm / repair figures from (epoch, sd_slip, slipped, n_clean, decision)."""
     inj = det = fa = clean = exact = wrong = inj5 = det5 = exact5 = wrong5 = 0
-    for _k, sd, slipped, n_clean, d in records:
+    for _k, sd, _slipped, n_clean, d in records:
         plain = d.action == ARC_CONTINUE and d.slip_cycles == 0.0
-        if slipped:
+        # equal rover and base slips cancel in the single difference: nothing to detect there
+        if sd != 0:
             inj += 1
             hit = not plain
             det += hit
@@ -444,3 +450,69 @@ def test_params_validation():
         CycleSlipParams(method="magic")
     with pytest.raises(ConfigError, match="pfa_step1"):
         CycleSlipParams(pfa_step1=1.5)
+
+
+# ----------------------------------------------------------------------------------------------------
+# slip_report: scoring against an events.csv
+def _write_events(path, rows):
+    with open(path, "w") as fh:
+        fh.write("type,t_start_gps_s,t_end_gps_s,sat,receiver,band,size_cycles,lli_flagged\n")
+        for r in rows:
+            fh.write(",".join(str(v) for v in r) + "\n")
+
+
+def test_evaluate_against_events_counts(tmp_path):
+    from fgo_nav.records import SlipDecision
+    from fgo_nav.slip_report import evaluate_against_events, metrics_block
+
+    ev = tmp_path / "events.csv"
+    _write_events(ev, [
+        ("slip", "102.0000", "102.0000", "G01", "rover", "L1", 5, 1),      # repaired exactly
+        ("slip", "103.0000", "103.0000", "G02", "rover", "L1", -2, 0),     # missed
+        ("slip", "104.0000", "104.0000", "G03", "base", "L1", 3, 0),       # base: SD slip -3, float
+        ("slip", "104.0000", "104.0000", "G01", "rover", "L1", 7, 0),      # wrong integer
+        ("loss_of_lock", "101.0000", "103.0000", "G04", "rover", "L1", 11, 1),
+        ("nlos", "100.0000", "105.0000", "G02", "rover", "", 0, 0),
+        ("outage", "106.5000", "107.5000", "", "rover", "", 0, 0),
+    ])
+    C, F, N = ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW
+    plain = SlipDecision()
+    log = []
+    for t in (100.0, 101.0, 102.0, 103.0, 104.0, 105.0, 106.0, 107.0, 108.0):
+        d = {(s, "L1"): plain for s in ("G01", "G02", "G03")}
+        if t not in (101.0, 102.0):
+            d[("G04", "L1")] = plain if t != 103.0 else SlipDecision(C, 11.0, repaired_integer=True)
+        if t == 102.0:
+            d[("G01", "L1")] = SlipDecision(C, 5.0, detected=True, repaired_integer=True)
+        if t == 104.0:
+            d[("G03", "L1")] = SlipDecision(F, -3.2, 900.0, detected=True)
+            d[("G01", "L1")] = SlipDecision(C, 6.0, detected=True, repaired_integer=True)
+        if t == 105.0:
+            d[("G02", "L1")] = SlipDecision(F, 0.3, 900.0, detected=True)      # false alarm (NLOS)
+        if t == 106.0:
+            d[("G03", "L1")] = SlipDecision(N, detected=True)                  # false alarm
+        log.append((t, d))
+    rep = evaluate_against_events(log, ev)
+    assert rep["injected"] == 4
+    assert rep["detected"] == 3 and rep["missed"] == 1
+    assert rep["repaired_exact"] == 1
+    assert rep["repaired_wrong"] == 1
+    assert rep["false_alarms"] == 2 and rep["nlos_false_alarms"] == 1
+    # re-acquisitions, scored apart: G04 after its loss of lock (continued with the true +11) and the four
+    # channels at 107 and 108, whose intervals the outage 106.5-107.5 touches (nothing changed: exact)
+    assert rep["relocks"] == 9 and rep["relocks_repaired_exact"] == 9
+    # linked channel-epochs: 3 at 101, 3 at 102, 3 at 103, 4 at 104..106, none at 107-108 (outage)
+    assert rep["satellite_epochs"] == 3 + 3 + 3 + 4 * 3
+    assert set(metrics_block(rep)) == {"injected", "detected", "missed", "false_alarms", "satellite_epochs",
+                                       "repaired_exact"}
+    assert rep["cs_free_rate"]["G02"] == pytest.approx(8 / 9)
+
+
+def test_read_events_rejects_bad_header(tmp_path):
+    from fgo_nav.errors import InputFileError
+    from fgo_nav.slip_report import read_events
+
+    p = tmp_path / "events.csv"
+    p.write_text("a,b,c\n1,2,3\n")
+    with pytest.raises(InputFileError, match="expected header"):
+        read_events(p)

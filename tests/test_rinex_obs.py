@@ -704,3 +704,10 @@ def test_many_malformed_epochs_capped_warnings(tmp_path, caplog):
     assert len(obs.epochs) == 3
     assert len(obs.warnings) == 101 and "further warnings not listed" in obs.warnings[-1]
     assert "many_bad.obs: 300 malformed epoch(s) skipped" in caplog.text
+
+
+def test_rinex211_short_satellite_list(tmp_path):
+    text = RINEX211.replace(" 20  7 12  1 36 25.0000000  0  2G01R05", " 20  7 12  1 36 25.0000000  0  2G01")
+    obs = read_rinex_obs(write(tmp_path, text, "short.11o"))
+    assert [e.flag for e in obs.epochs] == [0, 1]
+    assert _malformed(obs, "short.11o", 43)

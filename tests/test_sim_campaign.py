@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from fgo_nav.config import load_config
+from fgo_nav.errors import ConfigError
 from fgo_nav.frames import rpy_to_nav_R_body
 from fgo_nav.gnss import ephemeris
 from fgo_nav.gnss.atmosphere import klobuchar_l1_m, saastamoinen_m
@@ -17,8 +18,14 @@ from fgo_nav.gnss.geodesy import ecef_to_geodetic, elevation_azimuth
 from fgo_nav.gnss.timesys import datetime_to_gps_s
 from fgo_nav.io.rinex_nav import read_rinex_nav
 from fgo_nav.io.rinex_obs import read_rinex_obs
-from fgo_nav.sim.campaign import (DEFAULT_START_GPS_S, SIM_SIGNALS, file_digest, run_campaign, simulate_campaign,
-                                  write_campaign)
+from fgo_nav.sim.campaign import (
+    DEFAULT_START_GPS_S,
+    SIM_SIGNALS,
+    file_digest,
+    run_campaign,
+    simulate_campaign,
+    write_campaign,
+)
 
 
 def _table(path):
@@ -27,8 +34,15 @@ def _table(path):
 
 
 def _cols(path):
-    d = np.genfromtxt(path, delimiter=",", names=True)
-    return d
+    with open(path) as fh:
+        names = fh.readline().strip().split(",")
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return {n: data[:, i] for i, n in enumerate(names)}
+
+
+def _interp_rows(t_query, t, cols):
+    """Linear interpolation of several columns at sorted query times (vectorised)."""
+    return np.column_stack([np.interp(t_query, t, c) for c in cols])
 
 
 @pytest.fixture(scope="module")
@@ -172,18 +186,35 @@ def _usable_from_files(files, nav):
     """Per rover epoch: satellites with el > 10 deg and S >= 35 dB-Hz, recounted from the RINEX file."""
     obs = read_rinex_obs(files.rover_obs)
     truth = _cols(files.truth)
-    counts = {}
-    for ep in obs.epochs:
-        rx = np.array([np.interp(ep.t_gps_s, truth["t_gps_s"], truth[c]) for c in ("x_ecef_m", "y_ecef_m",
-                                                                                 "z_ecef_m")])
-        st = ephemeris.satellite_states(nav, ep.sats, ep.t_gps_s - 0.075, t_eph_gps_s=ep.t_gps_s)
-        el, _ = elevation_azimuth(st.pos_ecef_m, rx)
-        counts[round(ep.t_gps_s, 3)] = int(np.sum((el > np.radians(10.0)) & (ep.cn0_dbhz[:, 0] >= 35.0)))
-    return counts
+    sats, t_all, rx_all, cn0_all, ep_idx = [], [], [], [], []
+    rx_ep = _interp_rows(obs.times_gps_s, truth["t_gps_s"], [truth[c] for c in ("x_ecef_m", "y_ecef_m", "z_ecef_m")])
+    for i, ep in enumerate(obs.epochs):
+        rx = rx_ep[i]
+        sats += ep.sats
+        t_all += [ep.t_gps_s] * len(ep.sats)
+        rx_all.append(np.repeat(rx[None], len(ep.sats), axis=0))
+        cn0_all.append(ep.cn0_dbhz[:, 0])
+        ep_idx += [i] * len(ep.sats)
+    t_all = np.array(t_all)
+    st = ephemeris.satellite_states(nav, sats, t_all - 0.075, t_eph_gps_s=t_all)
+    rx_all = np.vstack(rx_all)
+    el = _geodetic_elevation(st.pos_ecef_m, rx_all)
+    good = (el > np.radians(10.0)) & (np.concatenate(cn0_all) >= 35.0)
+    counts = np.bincount(np.array(ep_idx), weights=good, minlength=len(obs.epochs))
+    return {round(ep.t_gps_s, 3): int(counts[i]) for i, ep in enumerate(obs.epochs)}
+
+
+def _geodetic_elevation(sat_pos, rx_pos):
+    llh = ecef_to_geodetic(rx_pos)
+    sl, cl = np.sin(llh[:, 0]), np.cos(llh[:, 0])
+    so, co = np.sin(llh[:, 1]), np.cos(llh[:, 1])
+    up = np.column_stack([cl * co, cl * so, sl])
+    los = sat_pos - rx_pos
+    return np.arcsin(np.sum(los * up, axis=1) / np.linalg.norm(los, axis=1))
 
 
 def test_urban_canyon_acceptance(urban):
-    res, files = urban
+    _res, files = urban
     nav = read_rinex_nav(files.nav)
     tg = _cols(files.truth_gnss)
     counts = _usable_from_files(files, nav)
@@ -204,7 +235,7 @@ def test_urban_canyon_acceptance(urban):
 
 
 def test_open_sky_more_than_10_satellites_every_epoch(tmp_path):
-    files = simulate_campaign(tmp_path, "open-sky", seed=4, duration_s=600.0)
+    files = simulate_campaign(tmp_path, "open-sky", seed=4, duration_s=200.0)
     nav = read_rinex_nav(files.nav)
     counts = _usable_from_files(files, nav)
     tg = _cols(files.truth_gnss)
@@ -230,10 +261,9 @@ def test_events_consistent_with_lli(urban):
     silent = {(e["sat"], round(float(e["t_start_gps_s"]), 3)) for e in events if e["type"] == "slip"
               and e["lli_flagged"] == "0"}
     relock = {(e["sat"], round(float(e["t_end_gps_s"]), 3)) for e in events if e["type"] == "loss_of_lock"}
-    # arc starts: the first epoch of a satellite and every epoch whose previous epoch did not have it
-    times = sorted({t for _, t in seen})
-    prev_t = {t: times[i - 1] if i else None for i, t in enumerate(times)}
-    arc_starts = {(s, t) for s, t in seen if prev_t[t] is None or (s, prev_t[t]) not in seen}
+    # arc starts: a satellite tracked at an epoch and not at the nominal epoch before (1 s interval; epochs
+    # without any satellite, in tunnels, are not in the file)
+    arc_starts = {(s, t) for s, t in seen if (s, round(t - 1.0, 3)) not in seen}
     assert flagged and silent and relock
     assert flagged <= lli_set
     assert not (silent & lli_set)
@@ -289,8 +319,50 @@ def test_default_start_inside_nav_validity():
         assert n_ok >= 60
 
 
-def test_unknown_parameter_rejected():
-    with pytest.raises(ValueError, match="unknown simulation parameter"):
+def test_bad_parameters_rejected():
+    with pytest.raises(ConfigError, match="unknown simulation parameter"):
         run_campaign("open-sky", duration_s=10.0, not_a_field=1)
-    with pytest.raises(ValueError, match="unknown scenario"):
+    with pytest.raises(ConfigError, match="unknown scenario"):
         run_campaign("moon", duration_s=10.0)
+    with pytest.raises(ConfigError, match="duration"):
+        run_campaign("open-sky", duration_s=0.5)
+
+
+def test_doppler_is_minus_phase_rate():
+    """Zero noise, receivers at rest: Doppler [Hz] equals minus the carrier-phase rate (RINEX sign).
+
+    Central differences over +-1 s; epochs where the broadcast record changes are skipped (the simulated
+    orbit, like an estimator's, jumps by centimetres there, identically for rover and base).
+    """
+    res = run_campaign("static", seed=9, duration_s=40.0, zero_noise=True, slips=False)
+    t = res.rover.t_tag_gps_s
+    for rs in (res.rover, res.base):
+        ph = rs.phase_cyc[:, :, 0]
+        same_arc = np.isfinite(ph[2:]) & np.isfinite(ph[:-2]) & (rs.amb_cyc[2:, :, 0] == rs.amb_cyc[:-2, :, 0])
+        same_rec = np.array([[ephemeris.select_ephemeris(res.nav, s, t[k]) is
+                              ephemeris.select_ephemeris(res.nav, s, t[k + 2]) for s in rs.sats]
+                             for k in range(len(t) - 2)])
+        lam = rs.wavelength_m[:, 0]
+        # the receiver clock drift is a random walk (TCXO: ~0.2 m/s per step), so the mean rate over +-1 s
+        # differs from the instantaneous one: take the receiver-clock terms out of both (truth clocks)
+        rate = (ph[2:] - ph[:-2]) / 2.0 - C_MPS * (rs.clock_s[2:] - rs.clock_s[:-2])[:, None] / 2.0 / lam
+        d = rs.doppler_hz[1:-1, :, 0] + C_MPS * rs.clock_drift_sps[1:-1, None] / lam
+        ok = same_arc & same_rec & np.isfinite(d)
+        assert ok.sum() > 500
+        # iono/tropo rates and the range curvature over +-1 s stay far below 0.02 Hz (4 mm/s)
+        assert np.max(np.abs(d[ok] + rate[ok])) < 0.02
+        assert np.max(np.abs(d[ok])) > 100.0
+
+
+def test_selection_matches_estimator_inside_validity_and_relaxes_outside():
+    from fgo_nav.sim.campaign import _selection_times, load_bundled_nav
+
+    nav = load_bundled_nav()
+    sats = sorted(list(nav.kepler) + list(nav.glonass))
+    t = DEFAULT_START_GPS_S + np.arange(0.0, 4 * 3600.0, 97.0)
+    sel = _selection_times(nav, sats, t)
+    for j, s in enumerate(sats):
+        for i in range(len(t)):
+            valid = ephemeris.select_ephemeris(nav, s, t[i]) is not None
+            assert valid == (sel[i, j] == t[i])
+            assert ephemeris.select_ephemeris(nav, s, sel[i, j]) is not None

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -30,7 +30,7 @@ class PlanarSim:
     nav_R_body: np.ndarray
     speed_mps: np.ndarray
     imu: ImuData
-    accel_bias_mps2: np.ndarray
+    accel_bias_mps2: np.ndarray  # (n, 3) true bias per sample
     gyro_bias_radps: np.ndarray
 
     def every(self, step: int) -> np.ndarray:
@@ -40,7 +40,7 @@ class PlanarSim:
 def simulate_planar(segments, rate_hz: float = 100.0, t0_s: float = 1000.0, yaw0_rad: float = 0.3,
                     accel_bias_mps2=(0.0, 0.0, 0.0), gyro_bias_radps=(0.0, 0.0, 0.0), accel_noise_density=0.0,
                     gyro_noise_density=0.0, vibration_mps2: float = 0.0, idle_vibration_mps2: float = 0.0,
-                    vehicle_R_body=None, seed: int = 0) -> PlanarSim:
+                    vehicle_R_body=None, seed: int = 0, grade: str | None = None) -> PlanarSim:
     """Drive of constant-acceleration / constant-yaw-rate segments on flat ground.
 
     The truth is integrated with the same discrete scheme as GTSAM's preintegration (rotation at the start
@@ -52,6 +52,8 @@ def simulate_planar(segments, rate_hz: float = 100.0, t0_s: float = 1000.0, yaw0
         vibration_mps2: white specific-force noise per axis while moving (road) [m/s^2].
         idle_vibration_mps2: the same while stopped (engine idling) [m/s^2].
         vehicle_R_body: IMU mounting (body -> vehicle); the vehicle frame obeys the NHC.
+        grade: IMU grade of :mod:`fgo_nav.sim.imu_model` (``"mti"``: the paper's Xsens); replaces the simple
+            constant-bias + white-noise errors (vibration is still added).
     """
     rng = np.random.default_rng(seed)
     dt = 1.0 / rate_hz
@@ -86,12 +88,20 @@ def simulate_planar(segments, rate_hz: float = 100.0, t0_s: float = 1000.0, yaw0
     gyr_in[-1] = gyr_in[-2]
     moving = np.abs(speed) > 1e-6
     vib = np.where(moving, vibration_mps2, idle_vibration_mps2)[:, None]
-    acc = (acc_in + np.asarray(accel_bias_mps2) + rng.normal(size=(n, 3)) * accel_noise_density * np.sqrt(rate_hz)
-           + rng.normal(size=(n, 3)) * vib)
-    gyr = gyr_in + np.asarray(gyro_bias_radps) + rng.normal(size=(n, 3)) * gyro_noise_density * np.sqrt(rate_hz)
+    if grade is not None:
+        from fgo_nav.sim.imu_model import corrupt_imu
+
+        acc, gyr, err = corrupt_imu(acc_in, gyr_in, rate_hz, grade, rng)
+        acc = acc + rng.normal(size=(n, 3)) * vib
+        ba, bg = err.accel_bias_mps2, err.gyro_bias_radps
+    else:
+        ba = np.broadcast_to(np.asarray(accel_bias_mps2, float), (n, 3))
+        bg = np.broadcast_to(np.asarray(gyro_bias_radps, float), (n, 3))
+        acc = (acc_in + ba + rng.normal(size=(n, 3)) * accel_noise_density * np.sqrt(rate_hz)
+               + rng.normal(size=(n, 3)) * vib)
+        gyr = gyr_in + bg + rng.normal(size=(n, 3)) * gyro_noise_density * np.sqrt(rate_hz)
     t = t0_s + np.arange(n) * dt
-    return PlanarSim(t, p, v, R, speed, ImuData(t, acc, gyr), np.asarray(accel_bias_mps2, float),
-                     np.asarray(gyro_bias_radps, float))
+    return PlanarSim(t, p, v, R, speed, ImuData(t, acc, gyr), ba, bg)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -240,14 +250,16 @@ def test_container_outer_loop_matches_exact_customfactor_solution():
     assert dvel < 1e-3, dvel
 
 
-def test_zupt_zaru_keep_a_60s_stop_in_an_outage_under_20cm():
+@pytest.mark.parametrize("grade", [None, "mti"])
+def test_zupt_zaru_keep_a_60s_stop_in_an_outage_under_20cm(grade):
     from fgo_nav.estimators.loose import LooseParams, solve_causal
 
     # drive 20 s, stop 60 s (GNSS lost from the start of the stop), drive again
     segs = [(4, 2.5, 0.0), (12, 0.0, 0.05), (4, -2.5, 0.0), (60, 0.0, 0.0), (4, 2.0, 0.0), (6, 0.0, 0.0)]
-    sim = simulate_planar(segs, accel_bias_mps2=(0.04, -0.03, 0.02), gyro_bias_radps=(8e-4, -6e-4, 1e-3),
-                          accel_noise_density=2e-3, gyro_noise_density=2e-4, vibration_mps2=0.3,
-                          idle_vibration_mps2=0.004, seed=11)
+    errors = (dict(grade="mti") if grade else
+              dict(accel_bias_mps2=(0.04, -0.03, 0.02), gyro_bias_radps=(8e-4, -6e-4, 1e-3),
+                   accel_noise_density=2e-3, gyro_noise_density=2e-4))
+    sim = simulate_planar(segs, vibration_mps2=0.3, idle_vibration_mps2=0.004, seed=11, **errors)
     prob, idx, gaps = _problem(sim, 100, gaps=[20.0], gap_len_s=61.0)
     stop_end = gaps[0][-1]
     truth = sim.pos_nav_m[idx]
@@ -263,3 +275,116 @@ def test_zupt_zaru_keep_a_60s_stop_in_an_outage_under_20cm():
     assert drift["zupt_zaru"] < 0.2, drift
     assert drift["tie"] < 0.2, drift
     assert drift["none"] > 1.0, drift  # without the constraints the IMU alone drifts metres
+
+
+def test_relinearize_nhc_rebuilds_every_container_at_new_values():
+    rng = np.random.default_rng(9)
+    body_R_vehicle = gtsam.Rot3.Ypr(0.05, 0.1, 0.0).matrix()
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorVector(V(0), np.zeros(3), gtsam.noiseModel.Unit.Create(3)))  # slot 0: not NHC
+    slots = NhcSlots(graph, body_R_vehicle)
+    vals, vals2 = gtsam.Values(), gtsam.Values()
+    for k in range(5):
+        pose, vel = _random_state(rng)
+        vals.insert(X(k), pose)
+        vals.insert(V(k), vel)
+        vals2.insert(X(k), pose.retract(rng.normal(size=6) * 0.1))
+        vals2.insert(V(k), vel + rng.normal(size=3))
+    for k in range(5):
+        slots.add(X(k), V(k), 0.1 + k * 0.01, 0.2, vals, offset_body_mps=np.full(3, 0.01 * k))
+    assert slots.slots == [1, 2, 3, 4, 5]
+    relinearize_nhc(slots, vals2)
+    for k in range(5):
+        exact = nhc_factor(X(k), V(k), 0.1 + k * 0.01, 0.2, body_R_vehicle, np.full(3, 0.01 * k))
+        A1, b1 = exact.linearize(vals2).jacobian()
+        A2, b2 = graph.at(slots.slots[k]).linearize(vals2).jacobian()
+        assert np.allclose(A1, A2) and np.allclose(b1, b2)
+    total = sum(nhc_factor(X(k), V(k), 0.1 + k * 0.01, 0.2, body_R_vehicle, np.full(3, 0.01 * k)).error(vals2)
+                for k in range(5))
+    assert slots.exact_error(vals2) == pytest.approx(total, rel=1e-12)
+    assert isinstance(graph.at(0), gtsam.PriorFactorVector)
+
+
+def test_optimize_with_nhc_converges_on_a_single_state():
+    # a prior pulls the velocity sideways; NHC (exact vs outer loop) must give the same compromise
+    pose = gtsam.Pose3(gtsam.Rot3(rpy_to_nav_R_body(0, 0, 0.4)), np.zeros(3))
+    prior_v = pose.rotation().matrix() @ np.array([10.0, 1.0, 0.2])
+
+    def graph_with(nhc):
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Isotropic.Sigma(6, 0.05)))
+        g.add(gtsam.PriorFactorVector(V(0), prior_v, gtsam.noiseModel.Isotropic.Sigma(3, 0.3)))
+        if nhc:
+            g.add(nhc_factor(X(0), V(0), 0.1, 0.1))
+        return g
+
+    vals = gtsam.Values()
+    vals.insert(X(0), pose)
+    vals.insert(V(0), prior_v)
+    exact = gtsam.LevenbergMarquardtOptimizer(graph_with(True), vals).optimize()
+    g = graph_with(False)
+    slots = NhcSlots(g)
+    slots.add(X(0), V(0), 0.1, 0.1, vals)
+    fast, info = optimize_with_nhc(g, vals, slots, tol=1e-9, max_rounds=20)
+    assert info.converged and info.rounds > 1
+    assert np.allclose(fast.atVector(V(0)), exact.atVector(V(0)), atol=1e-6)
+    assert np.allclose(fast.atPose3(X(0)).rotation().matrix(), exact.atPose3(X(0)).rotation().matrix(), atol=1e-8)
+
+
+def test_epoch_constraints_hook():
+    from factors.vehicle import epoch_constraints
+
+    p = VehicleConstraintParams()
+    pose = gtsam.Pose3()
+    moving = epoch_constraints(X(3), V(3), B(3), pose, np.array([10.0, 0, 0]), False, params=p)
+    assert moving.factors == [] and isinstance(moving.nhc, gtsam.LinearContainerFactor)
+    assert moving.nhc_spec[2:4] == pytest.approx((0.4, 0.8))
+    stop = epoch_constraints(X(3), V(3), B(3), pose, np.zeros(3), True, prev_keys=(X(2), B(2)), prev_stationary=True,
+                             gyro_mean_radps=np.zeros(3), interval_s=1.0, gyro_noise_density=1e-3, params=p,
+                             stop_tie=True, exact_nhc=True)
+    assert stop.tied and isinstance(stop.nhc, gtsam.CustomFactor)
+    kinds = [type(f).__name__ for f in stop.factors]
+    assert kinds == ["BetweenFactorPose3", "PriorFactorVector", "BetweenFactorConstantBias",
+                     "PriorFactorConstantBias"]
+    # ZARU sigma floored by the gyro white noise over the 1 s interval
+    vals = gtsam.Values()
+    vals.insert(B(3), gtsam.imuBias.ConstantBias(np.zeros(3), np.array([0.0, 0.0, 1e-3])))
+    assert stop.factors[-1].whitenedError(vals)[5] == pytest.approx(1.0)
+    first = epoch_constraints(X(3), V(3), B(3), pose, np.zeros(3), True, params=p, nhc=False)
+    assert [type(f).__name__ for f in first.factors] == ["PriorFactorVector"] and first.nhc is None
+
+
+def test_provider_hook_for_the_graph_builder():
+    from types import SimpleNamespace
+
+    from factors.vehicle import VehicleConstraintProvider
+    from fgo_nav.immobility import ImmobilityParams
+
+    segs = [(10, 0.0, 0.0), (4, 2.5, 0.0), (10, 0.0, 0.1)]
+    sim = simulate_planar(segs, accel_noise_density=2e-3, gyro_noise_density=2e-4, vibration_mps2=0.3,
+                          idle_vibration_mps2=0.01, gyro_bias_radps=(0, 0, 1e-3), seed=3)
+    prov = VehicleConstraintProvider(immobility=ImmobilityParams(sigma_acc0_mps2=0.03), gyro_noise_density=2e-4)
+    builder = SimpleNamespace(imu=sim.imu)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k, i in enumerate(sim.every(100)):
+        keys = SimpleNamespace(x=X(k), v=V(k), b=B(k), pose=True)
+        pred = gtsam.Values()
+        pred.insert(X(k), gtsam.Pose3(gtsam.Rot3(sim.nav_R_body[i]), sim.pos_nav_m[i]))
+        pred.insert(V(k), sim.vel_nav_mps[i])
+        pred.insert(B(k), gtsam.imuBias.ConstantBias())
+        values.insert(pred)
+        graph.add(gtsam.PriorFactorVector(V(k), sim.vel_nav_mps[i], gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+        for f in prov(k, sim.t_s[i], keys, pred, builder):
+            graph.add(f)
+    flags = np.array(list(prov.stationary.values()))
+    # at rest until t = 10 s (epoch 0 has no IMU window before it; epoch 10's window [9, 10) is still at rest)
+    assert not flags[0] and flags[1:11].all() and not flags[11:].any()
+    kinds = [type(graph.at(j)).__name__ for j in range(graph.size())]
+    assert kinds.count("LinearContainerFactor") == len(sim.every(100))
+    assert kinds.count("PriorFactorConstantBias") == 10  # ZARU at every stationary epoch
+    assert kinds.count("PriorFactorVector") == len(sim.every(100)) + 10  # the test's priors + ZUPT
+    slots = prov.nhc_slots(graph)
+    assert len(slots) == len(sim.every(100))
+    # the truth satisfies NHC: the containers' exact error there is ~0 (mid-step lag of the simulator aside)
+    assert slots.exact_error(values) < 1e-3

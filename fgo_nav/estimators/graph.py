@@ -106,7 +106,8 @@ class GraphParams:
         amb_prior_sigma_cyc: prior of a new SD ambiguity arc [cycles] (pitfall 3).
         amb_same_key_sigma2_cyc2: an ARC_CONTINUE with zero slip and a tie variance at most this keeps the
             same ambiguity variable (a 1e-8 cycle^2 tie is equivalent); otherwise a new variable and a tie.
-        isb_prior_sigma_m: inter-system bias prior [m]; glo_*: GLONASS ICB model (Eq. 7-8) and an optional
+        isb_prior_sigma_m: inter-system bias prior [m]; estimate_isb: estimate a code inter-system bias per
+            system other than the clock's (off: assume zero, e.g. identical rover and base receivers); glo_*: GLONASS ICB model (Eq. 7-8) and an optional
             pre-calibration table {frequency number: code bias [m]} subtracted from the SD code.
         lever_arm_body_m: IMU to antenna in body FRD [m].
         imu_noise: Table 1 (``factors.motion.ImuNoise``); imu_earth_rotation: model the Earth rate.
@@ -139,6 +140,7 @@ class GraphParams:
     amb_prior_sigma_cyc: float = 20.0
     amb_same_key_sigma2_cyc2: float = 1e-6
     isb_prior_sigma_m: float = 10.0
+    estimate_isb: bool = True
     glo_icb_tie_sigma_m: float = 0.5
     glo_br_prior_sigma_m: float = 100.0
     glo_icb_prior_sigma_m: float = 5.0
@@ -401,6 +403,13 @@ class GraphBuilder:
             x0 = init_pos
             if x0 is None:
                 x0 = self._code_init_position(e, ok, use_base)
+            else:
+                # centre the first-epoch priors on this epoch's code fix (the weak priors would otherwise pull
+                # the poorly observed vertical by the initial solution's error times the prior weight)
+                try:
+                    x0 = self._code_init_position(e, ok, use_base, x0)
+                except ValueError:
+                    pass
             self._setup_origin(e, x0)
         factors = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -450,9 +459,7 @@ class GraphBuilder:
                     pred_pose, pred_vel = nav.pose(), np.asarray(nav.velocity(), float)
                     factors.add(gtsam.CombinedImuFactor(self.prev_keys.x, self.prev_keys.v, keys.x, keys.v,
                                                         self.prev_keys.b, keys.b, pim))
-                    cov = np.asarray(pim.preintMeasCov())
-                    proc[keys.x] = cov[:6, :6]
-                    proc[keys.v] = cov[6:9, 6:9]
+                    proc["imu"] = _imu_error_propagation(pim, prev.pose, pred_pose, dt)
                 else:
                     # no IMU samples in the interval: keep the chain determinate with loose ties
                     pred_pose, pred_vel = prev.pose, prev.vel
@@ -536,7 +543,7 @@ class GraphBuilder:
             factors.add(gtsam.PriorFactorDouble(keys.d, drift0, gtsam.noiseModel.Isotropic.Sigma(
                 1, p.drift_prior_sigma_mps / C_MPS)))
             values.insert(O_KEY, 0.0)
-            osig = p.base_drift_sigma_mps / C_MPS if self.differential else 1e-3 / C_MPS
+            osig = (p.base_drift_sigma_mps if self.differential else 0.01) / C_MPS
             factors.add(gtsam.PriorFactorDouble(O_KEY, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, osig)))
             self.constant_keys.add(O_KEY)
             proc[keys.c] = np.array([[(p.clock_prior_sigma_m / C_MPS) ** 2]])
@@ -560,6 +567,7 @@ class GraphBuilder:
                 factors.add(fm.clock_factor(self.prev_keys.c, self.prev_keys.d, keys.c, keys.d, dt, qclk, lp))
                 clk0 = clk_pred if clk0 is None else clk0
             drift0 = prev.drift
+            proc["clock_pred"] = clk_pred
             proc[keys.c] = np.array([[qclk[0, 0]]])
             proc[keys.d] = np.array([[qclk[1, 1]]])
             proc["clock"] = (dt, qclk)
@@ -613,15 +621,17 @@ class GraphBuilder:
         j = int(np.clip(np.searchsorted(self.imu.t_gps_s, t, side="right") - 1, 0, len(self.imu.t_gps_s) - 1))
         return np.asarray(self.imu.gyro_radps[j], float)
 
-    def _code_init_position(self, e: GnssEpoch, ok: np.ndarray, use_base: bool) -> np.ndarray:
-        x_guess = np.asarray(e.base_pos_ecef_m, float) if use_base else np.zeros(3)
-        meas, sig, sel = self._code_measurements(e, ok, use_base, rho_base_only=True)
-        if sel.sum() < 4:
+    def _code_init_position(self, e: GnssEpoch, ok: np.ndarray, use_base: bool, x_guess=None) -> np.ndarray:
+        if x_guess is None:
+            x_guess = np.asarray(e.base_pos_ecef_m, float) if use_base else np.zeros(3)
+        meas, sig, sel = self._code_measurements(e, ok, use_base)
+        sel = sel & (np.asarray(e.systems) != "R")
+        if sel.sum() < 5:
             raise ValueError(f"epoch at {e.t_gps_s}: no initial solution and fewer than 4 usable code measurements")
         x, _ = _code_fix(np.asarray(e.sat_pos_ecef_m)[sel], meas[sel], x_guess, 1.0 / sig[sel] ** 2)
         return x
 
-    def _code_measurements(self, e: GnssEpoch, ok: np.ndarray, use_base: bool, rho_base_only: bool = False):
+    def _code_measurements(self, e: GnssEpoch, ok: np.ndarray, use_base: bool):
         """Code 'measured' values as the factors take them (rho + c clock form) and their sigmas."""
         p = self.p
         n = e.n
@@ -660,7 +670,7 @@ class GraphBuilder:
             corr = None
             if s == "R":
                 corr = self._glonass_code_key(int(e.glo_freq_num[j]), values, factors)
-            elif s != clock_sys and clock_sys is not None:
+            elif s != clock_sys and clock_sys is not None and p.estimate_isb:
                 corr = I_KEY(s)
                 if corr not in self.constant_keys:
                     values.insert(corr, 0.0)
@@ -699,7 +709,7 @@ class GraphBuilder:
         los /= np.linalg.norm(los, axis=1)[:, None]
         rr = -np.asarray(e.wavelength_m)[sel] * np.asarray(e.doppler_hz)[sel]
         geo = np.einsum("ij,ij->i", los, np.asarray(e.sat_vel_ecef_mps)[sel] - vel_ecef0)
-        return float(np.median(rr - geo) / C_MPS + np.median(np.asarray(e.sat_clk_drift_sps)[sel]))
+        return float(np.median(rr - geo + C_MPS * np.asarray(e.sat_clk_drift_sps)[sel]) / C_MPS)
 
     def _add_doppler(self, e, ok, keys, rx0, vel_ecef0, omega_b, rows):
         p = self.p
@@ -798,6 +808,37 @@ class GraphBuilder:
 
 
 
+def _skew(u) -> np.ndarray:
+    return np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+
+
+def _imu_error_propagation(pim, pose0: gtsam.Pose3, pose1: gtsam.Pose3, dt: float):
+    """First-order map of (pose0 tangent, v0) errors to (pose1 tangent, v1) and the preintegration noise.
+
+    Pose3 tangents are [rotation, translation] in body axes (translation perturbation = R dt). With
+    v1 = v0 + g dt + R0 dV, p1 = p0 + v0 dt + g dt^2/2 + R0 dP and R1 = R0 dR, a perturbation R0 Exp(th)
+    gives dv = -R0 [dV x] th and dp = -R0 [dP x] th.
+    """
+    r0 = pose0.rotation().matrix()
+    r1 = pose1.rotation().matrix()
+    d_r = pim.deltaRij().matrix()
+    d_p = np.asarray(pim.deltaPij(), float)
+    d_v = np.asarray(pim.deltaVij(), float)
+    t = np.zeros((9, 9))
+    t[0:3, 0:3] = d_r.T
+    t[3:6, 0:3] = -r1.T @ r0 @ _skew(d_p)
+    t[3:6, 3:6] = r1.T @ r0
+    t[3:6, 6:9] = r1.T * dt
+    t[6:9, 0:3] = -r0 @ _skew(d_v)
+    t[6:9, 6:9] = np.eye(3)
+    cov = np.asarray(pim.preintMeasCov())[:9, :9]
+    rot = np.zeros((9, 9))
+    rot[0:3, 0:3] = np.eye(3)
+    rot[3:6, 3:6] = r1.T @ r0
+    rot[6:9, 6:9] = r0
+    return t, rot @ cov @ rot.T
+
+
 # ------------------------------------------------------------------------------------------------
 # Driver
 def _read_state(solver, keys: EpochKeys, builder: GraphBuilder) -> EpochState:
@@ -821,6 +862,10 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     keys = inc.keys
     # values: predicted new keys + current estimates of the existing keys the rows touch
     vals = gtsam.Values(inc.values)
+    if "clock_pred" in inc.process_cov:
+        # the initial clock comes from this epoch's code fix, which outliers contaminate: test against the
+        # clock PREDICTION, consistent with the predicted covariance
+        vals.update(keys.c, float(inc.process_cov["clock_pred"]))
     existing = []
     for row in inc.gnss:
         for k in row.factor.keys():
@@ -859,6 +904,13 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
         sl = np.r_[np.arange(*idx[keys.x]), np.arange(*idx[keys.v]), np.arange(*idx[keys.a])]
         t_mat = np.eye(n)
         t_mat[np.ix_(sl, sl)] = phi
+        pm = t_mat @ pm @ t_mat.T
+        pm[np.ix_(sl, sl)] += q
+    elif "imu" in inc.process_cov:
+        t_imu, q = inc.process_cov["imu"]
+        sl = np.r_[np.arange(*idx[keys.x]), np.arange(*idx[keys.v])]
+        t_mat = np.eye(n)
+        t_mat[np.ix_(sl, sl)] = t_imu
         pm = t_mat @ pm @ t_mat.T
         pm[np.ix_(sl, sl)] += q
     else:
@@ -975,7 +1027,7 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             full_values.insert(vals)
         elif on_epoch is not None:
             on_epoch(i, _row_dict(sol, i))
-    stats = {"outliers_rejected": rejected, "fde_rejections": fde_list}
+    stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "solver_fallbacks": online.fallbacks}
     if full_graph is not None:
         # refresh the ambiguity/constant initial values from the forward pass where still available
         for k in list(builder.constant_keys) + [a.key for a in builder.arcs.values()]:

@@ -25,8 +25,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from factors.vehicle import (NhcSlots, VehicleConstraintParams, nhc_offset_body_mps, nhc_sigmas,
-                             optimize_with_nhc, stationary_tie, zaru_factor, zupt_factor)
+from factors.vehicle import NhcSlots, VehicleConstraintParams, epoch_constraints, optimize_with_nhc
 
 from ..immobility import ImmobilityParams, detect_stationary
 from ..records import ImuData
@@ -204,7 +203,6 @@ class _Builder:
         self.body_R_vehicle = np.asarray(vp.vehicle_R_body, float).T
         self.nhc_slots = NhcSlots(self.graph, self.body_R_vehicle)
         self.lever = np.asarray(p.lever_arm_body_m, float)
-        self.nhc_lever = np.asarray(vp.nhc_lever_arm_body_m, float)
         self.floor = np.asarray(p.fix_sigma_floor_m, float)
         self.imu_flags = (detect_stationary(prob.imu, prob.t_gps_s, None, p.immobility)
                           if (p.zupt or p.zaru or p.stop_tie) else np.zeros(len(prob.t_gps_s), bool))
@@ -248,40 +246,32 @@ class _Builder:
             new.add(gtsam.PriorFactorConstantBias(B(0), bias_guess, gtsam.noiseModel.Diagonal.Sigmas(bsig)))
         stat = self._is_stationary(k, float(np.linalg.norm(vel_guess)))
         self.stationary[k] = stat
-        tied = False
-        if k > 0:
-            if p.stop_tie and stat and self.stationary[k - 1]:
-                for f in stationary_tie(X(k - 1), X(k), V(k), B(k - 1), B(k), p.vehicle):
-                    new.add(f)
-                tied = True
-            else:
-                pim = gtsam.PreintegratedCombinedMeasurements(self.pp, bias_guess)
-                _preintegrate(pim, prob.imu, t[k - 1], t[k])
-                new.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
+        gyro_mean = _segment_gyro_mean(prob.imu, t[k - 1], t[k]) if k > 0 else None
+        omega = None if gyro_mean is None else gyro_mean - bias_guess.gyroscope()
+        con = epoch_constraints(X(k), V(k), B(k), pose_guess, vel_guess, stat,
+                                prev_keys=(X(k - 1), B(k - 1)) if k > 0 else None,
+                                prev_stationary=bool(k > 0 and self.stationary[k - 1]), gyro_mean_radps=gyro_mean,
+                                interval_s=(t[k] - t[k - 1]) if k > 0 else None,
+                                gyro_noise_density=p.gyro_noise_density, params=p.vehicle, nhc=p.nhc,
+                                zupt=p.zupt, zaru=p.zaru and k > 0, stop_tie=p.stop_tie, omega_body_radps=omega)
+        if k > 0 and not con.tied:
+            pim = gtsam.PreintegratedCombinedMeasurements(self.pp, bias_guess)
+            _preintegrate(pim, prob.imu, t[k - 1], t[k])
+            new.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
         fix = prob.fix_pos_nav_m[k]
         if np.all(np.isfinite(fix)):
             std = None if prob.fix_std_nav_m is None else prob.fix_std_nav_m[k]
             model = _fix_model(std if std is not None else np.zeros(3), self.floor)
             new.add(gtsam.GPSFactorArm(X(k), fix, self.lever, model))
-        if stat and p.zupt and not tied:
-            new.add(zupt_factor(V(k), p.vehicle.zupt_sigma_mps))
-        if stat and p.zaru and k > 0:
-            # the mean of the gyro over the epoch interval is no better than its white noise allows
-            dt = t[k] - t[k - 1]
-            sig = np.maximum(np.asarray(p.vehicle.zaru_sigma_radps, float), p.gyro_noise_density / np.sqrt(dt))
-            new.add(zaru_factor(B(k), _segment_gyro_mean(prob.imu, t[k - 1], t[k]), sig))
+        for f in con.factors:
+            new.add(f)
         self.values.insert(vals)
         for i in range(new.size()):
             self.graph.add(new.at(i))
-        if p.nhc:
-            speed = float(np.linalg.norm(vel_guess))
-            sl, sv = nhc_sigmas(speed, p.vehicle.nhc_speed_factors, p.vehicle.nhc_floor_mps)
-            off = None
-            if np.any(self.nhc_lever != 0) and k > 0:
-                off = nhc_offset_body_mps(_segment_gyro_mean(prob.imu, t[k - 1], t[k]) - bias_guess.gyroscope(),
-                                          self.nhc_lever)
-            slot = self.nhc_slots.add(X(k), V(k), sl, sv, vals, off)
-            new.add(self.graph.at(slot))
+        if con.nhc is not None:
+            self.graph.add(con.nhc)
+            self.nhc_slots.register(self.graph.size() - 1, *con.nhc_spec)
+            new.add(con.nhc)
         return new, vals
 
 

@@ -26,13 +26,20 @@ log = logging.getLogger(__name__)
 LINEAR_KEY_CHARS = "CDONIGRK"
 
 
-def isam2_params(pose_threshold: float = 0.05, vel_threshold: float = 0.05, bias_threshold: float = 1e-3,
-                 relinearize_skip: int = 1, qr: bool = False) -> gtsam.ISAM2Params:
-    """ISAM2 parameters with per-variable relinearisation thresholds (pitfall 6)."""
+def isam2_params(rot_threshold: float = 5e-3, pos_threshold: float = 0.05, vel_threshold: float = 0.05,
+                 bias_threshold: float = 1e-3, relinearize_skip: int = 1, qr: bool = False,
+                 wildfire: float | None = None, partial_check: bool = False, relinearize: bool = True) -> gtsam.ISAM2Params:
+    """ISAM2 parameters with per-variable relinearisation thresholds (pitfall 6).
+
+    The attitude threshold must be small (5 mrad): with 0.05 rad the IMU factors stayed linearised at a
+    wrong initial yaw and the fixed-lag smoother raised IndeterminantLinearSystem when marginalising;
+    position/velocity thresholds of 2 cm / 1 cm/s tripled the update time (relinearisation cascades as the
+    float ambiguities converge) for no accuracy gain in the tests.
+    """
     p = gtsam.ISAM2Params()
     thr = gtsam.ISAM2ThresholdMap()
-    thr.insert(("X", np.full(6, pose_threshold)))
-    thr.insert(("P", np.full(3, pose_threshold)))
+    thr.insert(("X", np.r_[np.full(3, rot_threshold), np.full(3, pos_threshold)]))
+    thr.insert(("P", np.full(3, pos_threshold)))
     thr.insert(("V", np.full(3, vel_threshold)))
     thr.insert(("A", np.full(3, 1e9)))
     thr.insert(("B", np.full(6, bias_threshold)))
@@ -40,8 +47,12 @@ def isam2_params(pose_threshold: float = 0.05, vel_threshold: float = 0.05, bias
         thr.insert((ch, np.full(1, 1e9)))
     p.setRelinearizeThreshold(thr)
     p.relinearizeSkip = int(relinearize_skip)
+    p.enablePartialRelinearizationCheck = bool(partial_check)
+    p.enableRelinearization = bool(relinearize)
     if qr:
         p.setFactorization("QR")
+    if wildfire is not None:
+        p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(wildfire))
     return p
 
 
@@ -59,17 +70,46 @@ def _estimate(obj, key: int, kind: str):
     raise ValueError(kind)
 
 
+def _valid_factors(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+    out = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is not None:
+            out.add(f)
+    return out
+
+
 class Isam2Solver:
-    """Full-history incremental smoothing with ISAM2."""
+    """Full-history incremental smoothing with ISAM2.
+
+    Cholesky is the default factorisation (fast). When an update raises IndeterminantLinearSystem (seen with
+    weak geometry: the weak clock/ISB gauges and the tiny IMU noise make the normal equations very poorly
+    conditioned), the solver is rebuilt once from its own factors and linearisation point with QR, which
+    survives those cases, and continues with QR (``self.fallbacks`` counts the rebuilds).
+    """
 
     name = "isam2"
 
     def __init__(self, params: gtsam.ISAM2Params | None = None):
-        self.isam = gtsam.ISAM2(params or isam2_params())
+        self._params = params or isam2_params()
+        self.isam = gtsam.ISAM2(self._params)
         self.max_key_age_s = np.inf
+        self.fallbacks = 0
 
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, timestamps: dict) -> None:
-        self.isam.update(factors, values)
+        try:
+            self.isam.update(factors, values)
+        except RuntimeError as err:
+            if "Indeterminant" not in str(err) and "ndeterminate" not in str(err):
+                raise
+            log.warning("iSAM2 (%s) failed: %s; rebuilding with QR", self._params.getFactorization(),
+                        str(err).strip().splitlines()[0])
+            graph = _valid_factors(self.isam.getFactorsUnsafe())
+            lin = self.isam.getLinearizationPoint()
+            self._params.setFactorization("QR")
+            self.isam = gtsam.ISAM2(self._params)
+            self.isam.update(graph, lin)
+            self.fallbacks += 1
 
     def estimate(self, key: int, kind: str):
         return _estimate(self.isam, key, kind)
@@ -94,13 +134,29 @@ class FixedLagSolver(Isam2Solver):
     name = "fixed-lag"
 
     def __init__(self, lag_s: float, params: gtsam.ISAM2Params | None = None):
-        self.smoother = gtsam.IncrementalFixedLagSmoother(float(lag_s), params or isam2_params())
+        self._params = params or isam2_params()
+        self.smoother = gtsam.IncrementalFixedLagSmoother(float(lag_s), self._params)
         self.lag_s = float(lag_s)
         # keys older than this may already be marginalised: the builder must not reuse them
         self.max_key_age_s = 0.8 * float(lag_s)
+        self.fallbacks = 0
 
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, timestamps: dict) -> None:
-        self.smoother.update(factors, values, timestamps)
+        try:
+            self.smoother.update(factors, values, timestamps)
+        except RuntimeError as err:
+            if "Indeterminant" not in str(err) and "ndeterminate" not in str(err):
+                raise
+            log.warning("fixed-lag smoother (%s) failed: %s; rebuilding with QR", self._params.getFactorization(),
+                        str(err).strip().splitlines()[0])
+            # the failed update already holds the new factors and values (measured)
+            graph = _valid_factors(self.smoother.getFactors())
+            lin = self.smoother.getLinearizationPoint()
+            stamps = {k: float(v) for k, v in dict(self.smoother.timestamps()).items()}
+            self._params.setFactorization("QR")
+            self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
+            self.smoother.update(graph, lin, stamps)
+            self.fallbacks += 1
 
     def estimate(self, key: int, kind: str):
         return _estimate(self.smoother, key, kind)
@@ -127,7 +183,7 @@ class BatchInfo:
 
 
 def batch_optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int = 100,
-                   relative_error_tol: float = 1e-7) -> tuple[gtsam.Values, BatchInfo]:
+                   relative_error_tol: float = 1e-7, ordering: str = "COLAMD") -> tuple[gtsam.Values, BatchInfo]:
     """Levenberg-Marquardt (METIS ordering) over the whole graph.
 
     Logs a warning when LM stops after 0 iterations with a non-negligible error (GTSAM_NOTES pitfall 3:
@@ -138,7 +194,7 @@ def batch_optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max
     p.setRelativeErrorTol(relative_error_tol)
     p.setAbsoluteErrorTol(1e-9)
     try:
-        p.setOrderingType("METIS")
+        p.setOrderingType(ordering)
     except Exception:  # pragma: no cover - depends on the wheel
         pass
     opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, p)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gzip
 import logging
 import struct
+import zlib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -41,7 +42,7 @@ def read_text(path) -> str:
     if raw[:2] == b"\x1f\x8b":
         try:
             raw = gzip.decompress(raw)
-        except (OSError, EOFError) as err:
+        except (OSError, EOFError, zlib.error) as err:
             raise InputFileError(path, f"corrupt gzip file: {err}") from None
     try:
         return raw.decode("utf-8-sig")  # drops a byte-order mark that spreadsheet exports put first
@@ -88,7 +89,10 @@ def read_rtklib_timetag(path) -> RtklibTimeTag:
     except OSError as err:
         raise InputFileError(path, f"cannot read time-tag file: {err.strerror or err}") from None
     if raw[:2] == b"\x1f\x8b":
-        raw = gzip.decompress(raw)
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError, zlib.error) as err:
+            raise InputFileError(path, f"corrupt gzip file: {err}") from None
     if not raw.startswith(b"TIMETAG RTKLIB"):
         raise InputFileError(path, f"not an RTKLIB time-tag file: expected a header starting 'TIMETAG RTKLIB', "
                                    f"found {raw[:20]!r}")
@@ -213,6 +217,9 @@ def read_imu(path, fmt: ImuFormat | None = None, t_ref_gps_s: float | None = Non
                                        f"{data.shape[1]} columns", line_nos[0])
 
     t_raw = data[:, idx["time"]]
+    if not np.isfinite(t_raw).all():
+        i = int(np.flatnonzero(~np.isfinite(t_raw))[0])
+        raise InputFileError(path, f"non-finite time stamp {t_raw[i]!r}", line_nos[i])
     accel = data[:, [idx["ax"], idx["ay"], idx["az"]]]
     gyro = data[:, [idx["gx"], idx["gy"], idx["gz"]]]
     if fmt.accel_unit == "g":

@@ -135,6 +135,15 @@ def _detect(path: Path, lines: list[str]) -> str:
     return "csv"
 
 
+def _require_finite(path: Path, values, line_nos: list[int], what: str) -> None:
+    """Raise naming the first row whose ``values`` (n or n x k) are not all finite ("nan", "inf", overflow)."""
+    v = np.asarray(values, float)
+    ok = np.isfinite(v) if v.ndim == 1 else np.isfinite(v).all(axis=1)
+    if not ok.all():
+        i = int(np.flatnonzero(~ok)[0])
+        raise InputFileError(path, f"non-finite {what}: {v[i].tolist()}", line_nos[i])
+
+
 def _is_float(s: str) -> bool:
     try:
         float(s)
@@ -155,8 +164,8 @@ def _read_pos(path: Path, lines: list[str]) -> Trajectory:
             continue
         if s.startswith("%"):
             body = s[1:].strip()
-            if body.startswith(("GPST", "UTC", "JST")):
-                col_line = (i, body.split())
+            if body.startswith(("GPST", "UTC", "JST")) and col_line is None:
+                col_line = (i, body.split())      # the first one: a stray later line must not relabel all rows
             continue
         data_rows.append(s.split())
         line_nos.append(i)
@@ -195,7 +204,7 @@ def _read_pos(path: Path, lines: list[str]) -> Trajectory:
                 t[k] = day + int(hh) * 3600.0 + int(mm) * 60.0 + float(ss)
             else:
                 t[k] = int(row[0]) * SECONDS_PER_WEEK + float(row[1])
-        except ValueError:
+        except (ValueError, OverflowError):       # OverflowError: a year or hour too large for datetime
             raise InputFileError(path, f"cannot read the time {row[0]} {row[1]!r}: expected "
                                        f"'yyyy/mm/dd hh:mm:ss.sss' or 'week tow'", ln) from None
     try:
@@ -206,16 +215,28 @@ def _read_pos(path: Path, lines: list[str]) -> Trajectory:
                 if not _is_float(v):
                     raise InputFileError(path, f"expected a number, found {v!r}", ln) from None
         raise  # pragma: no cover
+    _require_finite(path, t, line_nos, "time")
+    _require_finite(path, num[:, :4], line_nos, "position or Q")
+    if not ecef:
+        bad = np.flatnonzero((np.abs(num[:, 0]) > 90.0) | (np.abs(num[:, 1]) > 360.0))
+        if bad.size:
+            raise InputFileError(path, f"latitude/longitude {num[bad[0], :2].tolist()} out of range",
+                                 line_nos[bad[0]])
     if time_sys == "UTC":
         t = t + np.array([leap_seconds(x + 20.0) for x in t])
+    bad = np.flatnonzero(~(np.abs(num[:, 3]) < 2.0 ** 31))
+    if bad.size:
+        raise InputFileError(path, f"quality flag Q {num[bad[0], 3]!r} is not an integer", line_nos[bad[0]])
     quality = num[:, 3].astype(int)
     if ecef:
         pos = num[:, 0:3]
     else:
         pos = geodetic_to_ecef(np.deg2rad(num[:, 0]), np.deg2rad(num[:, 1]), num[:, 2])
+    _require_finite(path, pos, line_nos, "position")
     std = None
     if num.shape[1] >= 11:
         sd = num[:, 5:11]
+        _require_finite(path, sd, line_nos, "standard deviation")
         if ecef:
             std = _ecef_std_to_enu(sd, pos)
         else:
@@ -228,6 +249,8 @@ def _read_pos(path: Path, lines: list[str]) -> Trajectory:
             vel = num[:, [idx["ve"], idx["vn"], idx["vu"]]].copy()
         elif all(k in idx for k in ("vx", "vy", "vz")) and num.shape[1] > max(idx["vx"], idx["vy"], idx["vz"]):
             vel = _ecef_vel_to_enu(num[:, [idx["vx"], idx["vy"], idx["vz"]]], pos)
+        if vel is not None:
+            _require_finite(path, vel, line_nos, "velocity")
     return Trajectory(t_gps_s=t, pos_ecef_m=pos, vel_enu_mps=vel, quality=quality, std_enu_m=std, path=str(path))
 
 
@@ -328,6 +351,10 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
                 if nm in low_header:
                     idx[role] = low_header.index(nm)
                     break
+        for role, j in idx.items():
+            if j >= n_cols:
+                raise InputFileError(path, f"column {header[j]!r} (for {role}) is beyond the {n_cols} columns of "
+                                           f"the rows", line_nos[0])
 
     def column(role: str) -> np.ndarray:
         j = idx[role]
@@ -345,6 +372,14 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
         t = column("time")
     elif "tow" in idx:
         tow = column("tow")
+        _require_finite(path, tow, line_nos, "time of week")
+        if not np.all(tow > SECONDS_PER_WEEK):
+            # A time of week outside the week is a damaged row, not a week rollover that would move every
+            # later row by a week.
+            bad = np.flatnonzero((tow < 0.0) | (tow > SECONDS_PER_WEEK))
+            if bad.size:
+                raise InputFileError(path, f"time of week {tow[bad[0]]!r} s outside 0..{SECONDS_PER_WEEK:.0f} s",
+                                     line_nos[bad[0]])
         if "week" in idx:
             t = column("week") * SECONDS_PER_WEEK + tow
         elif np.all(tow > SECONDS_PER_WEEK):
@@ -361,17 +396,24 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
         raise InputFileError(path, "no time column: expected t_gps_s, or gps_week and tow_s, or tow_s"
                              + (f"; header: {', '.join(header)}" if header else ""), header_line)
 
+    _require_finite(path, t, line_nos, "time")
     # position: ECEF preferred (geodetic columns are often rounded to ~1 cm)
     if all(r in idx for r in ("x", "y", "z")):
         pos = np.stack([column("x"), column("y"), column("z")], 1)
     elif all(r in idx for r in ("lat", "lon", "height")):
-        pos = geodetic_to_ecef(np.deg2rad(column("lat")), np.deg2rad(column("lon")), column("height"))
+        lat, lon = column("lat"), column("lon")
+        bad = np.flatnonzero(~(np.abs(lat) <= 90.0) | ~(np.abs(lon) <= 360.0))
+        if bad.size:
+            raise InputFileError(path, f"latitude/longitude {[lat[bad[0]], lon[bad[0]]]} out of range",
+                                 line_nos[bad[0]])
+        pos = geodetic_to_ecef(np.deg2rad(lat), np.deg2rad(lon), column("height"))
     else:
         raise InputFileError(path, "no position columns: expected x_ecef_m, y_ecef_m, z_ecef_m or lat_deg, "
                                    "lon_deg, height_m" + (f"; header: {', '.join(header)}" if header else ""),
                              header_line)
-    if np.any(np.linalg.norm(pos, axis=1) < 6.0e6) or np.any(np.linalg.norm(pos, axis=1) > 7.0e6):
-        i = int(np.flatnonzero((np.linalg.norm(pos, axis=1) < 6.0e6) | (np.linalg.norm(pos, axis=1) > 7.0e6))[0])
+    radius = np.linalg.norm(pos, axis=1)
+    if not np.all((radius >= 6.0e6) & (radius <= 7.0e6)):     # written so that NaN fails too
+        i = int(np.flatnonzero(~((radius >= 6.0e6) & (radius <= 7.0e6)))[0])
         raise InputFileError(path, f"position {pos[i].tolist()} is not near the Earth's surface (ECEF radius "
                                    f"{np.linalg.norm(pos[i]):.0f} m): wrong columns or units?", line_nos[i])
 
@@ -383,7 +425,16 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
     vel = optional3(("vel_e", "vel_n", "vel_u"))
     rpy = optional3(("roll", "pitch", "yaw"), np.pi / 180.0)
     std = optional3(("std_e", "std_n", "std_u"))
-    quality = column("quality").astype(int) if "quality" in idx else None
+    for what, a in (("velocity", vel), ("attitude", rpy), ("standard deviation", std)):
+        if a is not None:
+            _require_finite(path, a, line_nos, what)
+    quality = None
+    if "quality" in idx:
+        q = column("quality")
+        bad = np.flatnonzero(~(np.abs(q) < 2.0 ** 31))
+        if bad.size:
+            raise InputFileError(path, f"quality flag {q[bad[0]]!r} is not an integer", line_nos[bad[0]])
+        quality = q.astype(int)
     return Trajectory(t_gps_s=t, pos_ecef_m=pos, vel_enu_mps=vel, rpy_rad=rpy, quality=quality, std_enu_m=std,
                       path=str(path))
 

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import gzip
 import logging
+import math
 import re
+import zlib
 from pathlib import Path
 from typing import Iterable
 
@@ -50,7 +52,7 @@ def _read_text(path: Path) -> str:
     if raw[:2] == b"\x1f\x8b":
         try:
             raw = gzip.decompress(raw)
-        except (OSError, EOFError) as err:
+        except (OSError, EOFError, zlib.error) as err:
             raise InputFileError(path, f"corrupt gzip data: {err}") from err
     elif raw[:2] == b"\x1f\x9d":
         raise InputFileError(path, "Unix-compressed (.Z) files are not supported: decompress the file first")
@@ -69,17 +71,20 @@ def _fields(line: str, starts: Iterable[int], width: int = 19) -> list[float]:
     """Values at fixed columns; blank fields are 0 (RTKLIB's convention). Falls back to free-form tokens."""
     starts = list(starts)
     try:
-        return [_num(line[s:s + width]) for s in starts]
+        vals = [_num(line[s:s + width]) for s in starts]
     except ValueError:
-        pass
-    # Misaligned writer: take the numbers in order if there are enough of them.
-    tokens = _NUM_RE.findall(line[starts[0]:].replace("d", "D"))
-    if len(tokens) < len(starts):
-        raise _Malformed(f"cannot read numbers from {line.rstrip()!r}")
-    try:
-        return [float(t.replace("D", "E")) for t in tokens[:len(starts)]]
-    except ValueError as err:  # pragma: no cover - the regex only matches numbers
-        raise _Malformed(str(err)) from err
+        # Misaligned writer: take the numbers in order if there are enough of them.
+        tokens = _NUM_RE.findall(line[starts[0]:].replace("d", "D"))
+        if len(tokens) < len(starts):
+            raise _Malformed(f"cannot read numbers from {line.rstrip()!r}") from None
+        try:
+            vals = [float(t.replace("D", "E")) for t in tokens[:len(starts)]]
+        except ValueError as err:  # pragma: no cover - the regex only matches numbers
+            raise _Malformed(str(err)) from err
+    # "nan", "inf" and overflowing exponents parse as floats but are never broadcast values.
+    if not all(math.isfinite(v) for v in vals):
+        raise _Malformed(f"non-finite number in {line.rstrip()!r}")
+    return vals
 
 
 def _resolve_week(t_gps_s: float, t_ref_gps_s: float) -> float:
@@ -210,6 +215,8 @@ def _kepler_record(sat: str, ep, head: list[float], orb: list[list[float]]) -> K
     o1, o2, o3, o4, o5, o6 = orb[:6]
     o7 = orb[6] if len(orb) > 6 else [0.0, 0.0]
     week = int(round(o5[2]))
+    if not 0 <= week <= 99999:      # beyond this, week * 604800 + toes loses the seconds of week
+        raise _Malformed(f"implausible week number {o5[2]!r}")
     toes = o3[0]
     if not 0.0 <= toes <= timesys.SECONDS_PER_WEEK:
         raise _Malformed(f"toe {toes!r} s is not a time of week")
@@ -260,6 +267,8 @@ def _glonass_record(sat: str, ep, head: list[float], orb: list[list[float]]) -> 
     freq = int(round(o2[3]))
     if freq > 128:          # some writers store the channel as an unsigned byte
         freq -= 256
+    if not -7 <= freq <= 13:
+        raise _Malformed(f"GLONASS frequency number {o2[3]!r} outside -7..13")
     pos = (o1[0] * 1e3, o2[0] * 1e3, o3[0] * 1e3)
     r = float(np.sqrt(pos[0] ** 2 + pos[1] ** 2 + pos[2] ** 2))
     if not 1.0e7 < r < 5.0e7:
@@ -274,7 +283,11 @@ def _glonass_record(sat: str, ep, head: list[float], orb: list[list[float]]) -> 
 def _read_one(path: Path, nav: NavData) -> tuple[int, int]:
     """Parse one file into ``nav``; returns (records read, records skipped)."""
     text = _read_text(path)
-    lines = text.splitlines()
+    # Split on LF only, dropping every CR (CRLF, CR CR LF): str.splitlines() would also break lines at
+    # form feeds, \x1c-\x1e and the Latin-1 NEL byte 0x85 that stray bytes and comments can hold.
+    lines = text.replace("\r", "").split("\n")
+    if lines and not lines[-1]:
+        lines.pop()
     hdr = _parse_header(path, lines)
     v3 = hdr.version >= 3.0
     if hdr.ion_alpha is not None and nav.ion_alpha is None:
@@ -315,6 +328,13 @@ def _read_one(path: Path, nav: NavData) -> tuple[int, int]:
             if sys_ == "R" and hdr.version >= 3.05:
                 n_orb = 4
         else:
+            if not line[:2].strip():
+                # RINEX 2 records start with the PRN in columns 1-2; orbit lines start with 3 blanks.
+                skip(line_no, f"expected a satellite number in columns 1-2, found {line[:22]!r}")
+                i += 1
+                while i < n and not lines[i][:2].strip():   # resynchronise on the next record
+                    i += 1
+                continue
             sys_ = line[0].upper() if line[0].isalpha() else hdr.system
             n_orb = 3 if sys_ in ("R", "S") else 7
         # The record's lines: the epoch line and its continuation lines. A new record starting early
@@ -323,19 +343,28 @@ def _read_one(path: Path, nav: NavData) -> tuple[int, int]:
         j = i + 1
         while j < n and len(body) < n_orb:
             nxt = lines[j]
-            if v3 and nxt[:1] not in (" ", "") :
+            if (v3 and nxt[:1] not in (" ", "")) or (not v3 and nxt[:2].strip()):
                 break
             body.append(nxt)
             j += 1
         if v3:
             # Tolerate an extra continuation line (e.g. a 3.05-style GLONASS line in an older file).
+            j0 = j
             while j < n and lines[j][:1] == " " and lines[j].strip():
                 j += 1
+            if j - j0 > 1:           # more than that: a record whose first line is lost
+                msg = f"{path}, line {j0 + 1}: {j - j0} continuation line(s) outside any record skipped"
+                log.warning(msg)
+                nav.warnings.append(msg)
         i = j
         if sys_ not in _SUPPORTED_SYSTEMS:
-            continue  # SBAS / IRNSS: not used by fgo_nav
+            if sys_ not in ("S", "I"):          # SBAS / IRNSS are skipped silently: not used by fgo_nav
+                skip(line_no, f"unknown satellite system {sys_!r}")
+            continue
         need = 6 if sys_ not in ("R", "S") else 3
-        if len(body) < need:
+        # Every orbit line must be there (the last may be blank or short): with one missing, the values of
+        # the following lines would land in the wrong fields.
+        if len(body) < need + (sys_ not in ("R", "S")):
             skip(line_no, f"{len(body)} of {n_orb} broadcast-orbit lines")
             continue
         try:
@@ -362,7 +391,7 @@ def _read_one(path: Path, nav: NavData) -> tuple[int, int]:
                 rec = _kepler_record(sat, ep, head, orb)
                 nav.kepler.setdefault(sat, []).append(rec)
             n_ok += 1
-        except (_Malformed, ValueError, IndexError) as err:
+        except (_Malformed, ValueError, IndexError, OverflowError) as err:
             skip(line_no, str(err))
     if n_bad:
         msg = f"{path}: {n_bad} malformed navigation record(s) skipped, {n_ok} read"

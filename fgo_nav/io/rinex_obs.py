@@ -66,6 +66,7 @@ _V2_SYSTEMS = ("G", "R", "E", "S", "C", "J")
 
 _V2_EPOCH_RE = re.compile(
     rb"^ [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d[ \d]{2}\d\.\d{7}  [0-6](?:  \d| \d\d|\d\d\d)")
+_V2_SAT_RE = re.compile(rb"^[A-Z ][ \d]\d$")
 _V2_EVENT_RE = re.compile(rb"^ {28}[2-5](?:  \d| \d\d|\d\d\d)")
 
 _TIME_SYSTEMS = {"GPS": "GPS", "GLO": "GLO", "GAL": "GAL", "BDT": "BDT", "QZS": "GPS", "IRN": "GPS"}
@@ -179,7 +180,7 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
     vtext = first[:9].strip()
     try:
         vkey = int(round(float(vtext) * 100))
-    except ValueError:
+    except (ValueError, OverflowError):     # OverflowError: "inf"
         vkey = -1
     if vkey not in _SUPPORTED_VERSIONS:
         raise InputFileError(path, f"unsupported RINEX version {vtext or '(blank)'}; expected 2.10-2.11 or 3.02-3.05", 1)
@@ -187,6 +188,7 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
         "version": _SUPPORTED_VERSIONS[vkey], "file_system": first[40:41].strip() or "G",
         "marker_name": "", "approx_pos": None, "delta_hen": np.zeros(3), "obs_types": {}, "interval": None,
         "time_system": "", "glonass_slots": {}, "receiver_type": "", "scale": {}, "v2_types": [],
+        "warnings": [],
     }
     v3 = hdr["version"] >= 3.0
     cur_sys = None          # continuation of SYS / # / OBS TYPES
@@ -218,16 +220,22 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict, int]:
         elif label == "APPROX POSITION XYZ":
             xyz = np.array([_f(s[k:k + 14], path, i + 1, "APPROX POSITION XYZ") for k in (0, 14, 28)])
             hdr["approx_pos"] = None if not np.any(xyz) else xyz
+            if not (np.isfinite(xyz).all() and np.all(np.abs(xyz) < 1e8)):     # beyond any orbit: unusable
+                hdr["approx_pos"] = None
+                hdr["warnings"].append((i + 1, f"APPROX POSITION XYZ {s[:42].strip()!r} ignored (not a position)"))
         elif label == "ANTENNA: DELTA H/E/N":
             hdr["delta_hen"] = np.array([_f(s[k:k + 14] or "0", path, i + 1, "ANTENNA: DELTA H/E/N")
                                          for k in (0, 14, 28)])
+            if not (np.isfinite(hdr["delta_hen"]).all() and np.all(np.abs(hdr["delta_hen"]) < 1e4)):
+                hdr["delta_hen"] = np.zeros(3)
+                hdr["warnings"].append((i + 1, f"ANTENNA: DELTA H/E/N {s[:42].strip()!r} ignored (taken as 0)"))
         elif label == "REC # / TYPE / VERS":
             hdr["receiver_type"] = s[20:40].strip()
         elif label == "INTERVAL":
             txt = s[:10].strip()
             if txt:
                 val = _f(txt, path, i + 1, "INTERVAL")
-                hdr["interval"] = val if val > 0 else None
+                hdr["interval"] = val if 0 < val < 1e7 else None       # also drops nan and inf
         elif label == "TIME OF FIRST OBS":
             hdr["time_system"] = s[48:51].strip()
         elif label == "SYS / # / OBS TYPES":
@@ -400,6 +408,8 @@ def _scan_v3(lines, start, path, time_system, warn: _Warnings) -> list[_Epoch]:
             t = _epoch_time(y, mo, d, h, mi, s[18:29], time_system, day_cache)
             rest = s[35:].split()
             clk = float(rest[0]) if rest else 0.0
+            if not math.isfinite(clk):
+                raise ValueError("receiver clock offset not finite")
         except (ValueError, OverflowError):
             warn.malformed(i + 1, f"bad epoch line {s.rstrip()!r}")
             i += 1
@@ -476,7 +486,7 @@ def _scan_v2(lines, start, path, n_types, time_system, warn: _Warnings) -> list[
             if i + k < n:
                 sat_txt += lines[i + k].decode("latin-1")[32:68].ljust(36)
         if flag == 6:
-            i = _skip_records(lines, i + n_sat_lines, nrec * nl_per_sat, is_epoch)
+            i = _skip_records(lines, i + 1, n_sat_lines - 1 + nrec * nl_per_sat, is_epoch)
             continue
         try:
             y2, mo, d, h, mi = (int(v) for v in s[1:15].split())
@@ -484,6 +494,8 @@ def _scan_v2(lines, start, path, n_types, time_system, warn: _Warnings) -> list[
             t = _epoch_time(y, mo, d, h, mi, s[15:26], time_system, day_cache)
             clk_txt = s[68:80].strip()
             clk = float(clk_txt) if clk_txt else 0.0
+            if not math.isfinite(clk):
+                raise ValueError("receiver clock offset not finite")
         except (ValueError, OverflowError):
             warn.malformed(i + 1, f"bad epoch line {s.rstrip()!r}")
             i += 1
@@ -494,11 +506,18 @@ def _scan_v2(lines, start, path, n_types, time_system, warn: _Warnings) -> list[
         bad = None
         if j > n:
             bad = "file ends inside the satellite list"
+        elif not all(_V2_SAT_RE.match(sat) for sat in sats):
+            bad = f"satellite list {sat_txt.rstrip()!r} does not hold {nrec} satellites"
         else:
             for k in range(1, n_sat_lines):
                 if is_epoch(lines[i + k]):
                     bad = f"satellite list of {nrec} satellites is incomplete"
                     break
+        if bad is not None:
+            # A wrong satellite count: the next epoch may lie inside the lines it announced.
+            warn.malformed(i + 1, bad)
+            i += 1
+            continue
         need = nrec * nl_per_sat
         if bad is None:
             while j < n and len(ep.rec_lines) < need:
@@ -597,7 +616,7 @@ def read_rinex_obs(path, bands=("L1",), systems=None, signal_priority=None) -> O
         ValueError: unknown band or system requested.
     """
     path = Path(path)
-    bands = tuple(dict.fromkeys(bands))
+    bands = tuple(dict.fromkeys((bands,) if isinstance(bands, str) else bands))
     for b in bands:
         if b not in constants.BANDS:
             raise ValueError(f"unknown band {b!r}; expected a subset of {constants.BANDS}")
@@ -635,6 +654,8 @@ def read_rinex_obs(path, bands=("L1",), systems=None, signal_priority=None) -> O
     time_system = _TIME_SYSTEMS[ts]
 
     warn = _Warnings(str(path))
+    for line_no, msg in hdr["warnings"]:
+        warn.add(line_no, msg)
     if v3:
         epochs = _scan_v3(lines, data_start, path, time_system, warn)
     else:

@@ -11,7 +11,7 @@ true reception time ``t_tag - dt_r``, the receiver at its true position at that 
 
     code    = rho + c (dt_r - dt_s) + I + T + icb_code + mp_code + nlos + e_code
     phase   = (rho + c (dt_r - dt_s) - I + T + icb_phase + mp_phase + nlos + e_phase) / lambda + N   [cycles]
-    doppler = -(rho_dot + c (ddt_r - ddt_s)) / lambda + e_doppler                                [Hz]
+    doppler = -(rho_dot + c (ddt_r - ddt_s) + dT/dt - dI/dt) / lambda + e_doppler                [Hz]
 
 * ``dt_s`` = broadcast clock incl. relativity minus ``gamma * TGD`` (``gamma = (f_L1/f)^2`` for GPS/QZSS, 1
   otherwise), exactly the satellite clock :mod:`fgo_nav.gnss.pairing` applies.
@@ -31,7 +31,27 @@ true reception time ``t_tag - dt_r``, the receiver at its true position at that 
 * The receiver clocks: bias and drift by the two-state model with Table 2's h-parameters (TCXO rover, OCXO
   base) and a large initial bias (rover 50-100 us, base 10-30 us). Because the clock bias is not steered,
   the epoch tags are receiver time: the true reception time is ``t_tag - dt_r``; truth.csv is in true GPS
-  time, so an estimator solving for the position "at the tag" is off by ``v dt_r`` (below 2 mm here).
+  time, so an estimator solving for the position "at the tag" is off by ``v dt_r`` (|dt_r| stays below
+  about 3e-4 s in an hour, i.e. below 5 mm at 15 m/s).
+
+Files (all times ``t_gps_s``; one row per line, comma separated, a header line):
+
+* ``truth.csv`` (IMU rate): ``t_gps_s, gps_week, tow_s, x/y/z_ecef_m`` (ANTENNA), ``lat_deg, lon_deg,
+  height_m`` (antenna), ``vel_e/n/u_mps`` (antenna velocity, ENU), ``roll/pitch/yaw_deg`` (body FRD w.r.t.
+  NED, aviation), ``imu_x/y/z_ecef_m`` and ``imu_vel_e/n/u_mps`` (the IMU point).
+* ``truth_gnss.csv`` (GNSS epochs): receiver clock bias [m] and drift [m/s] of rover and base, the GLONASS
+  code ICB per frequency number and the phase ICB slope (rover minus base), satellites visible (above the
+  5 deg simulation mask, healthy), tracked and usable (el > 10 deg, C/N0 >= 35 dB-Hz, not in an outage) at
+  the rover, tracked at the base, and the stationary flag.
+* ``ambiguities.csv``: ``sat, receiver, band, arc_start_gps_s, arc_end_gps_s, N_cycles``: one row per interval
+  of constant true ambiguity (a new row after each re-acquisition and each cycle slip).
+* ``events.csv``: ``type, t_start_gps_s, t_end_gps_s, sat, receiver, band, size_cycles, lli_flagged`` with
+  types ``slip`` (at one epoch, size in cycles), ``loss_of_lock`` (from the first epoch without the signal to
+  its re-acquisition epoch, where the LLI is set; size = new minus old ambiguity), ``outage`` (a tunnel: no
+  satellite at all; these epochs are absent from rover.obs) and ``nlos`` (a run of reflected-only reception).
+* ``config.toml``: every section in full (``config_to_toml``), inputs relative to the folder, the simulated
+  IMU noise, lever arm, gravity and clock h-parameters, ``[simulation]`` with the scenario, seed, the
+  nav-frame origin, ``earth_rotation`` and the realised turn-on biases.
 
 Default time and place: 2024-06-24 08:10 GPST (within the bundled navigation file, see
 fgo_nav/data/brdc/PROVENANCE.md), in Nagoya (35.17 N, 136.90 E).
@@ -50,11 +70,17 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ConfigError
 from ..gnss import constants as K
 from ..gnss import ephemeris
 from ..gnss.atmosphere import klobuchar_l1_m, saastamoinen_m
-from ..gnss.geodesy import ecef_to_enu_rotation, ecef_to_geodetic, geodetic_to_ecef, sagnac_rotate
-from ..gnss.timesys import datetime_to_gps_s, gps_s_to_week_tow
+from ..gnss.geodesy import (
+    ecef_to_enu_rotation,
+    ecef_to_geodetic,
+    geodetic_to_ecef,
+    sagnac_rotate,
+)
+from ..gnss.timesys import datetime_to_gps_s
 from ..records import ObsData, ObsEpoch, ObsHeader, Trajectory
 from . import environment as env
 from .imu_model import corrupt_imu, get_grade, write_imu_csv
@@ -89,14 +115,18 @@ class ScenarioParams:
         epoch_interval_s: GNSS epoch interval [s]; imu_rate_hz: IMU rate [Hz].
         systems, frequencies: constellations and bands simulated.
         elevation_mask_deg: signals below are not tracked.
-        grade: IMU grade; imu_bias_model: "gauss-markov" or "flicker" (see imu_model).
+        grade: IMU grade; imu_bias_model: "gauss-markov" or "flicker" (see imu_model). Default
+            "gauss-markov" (the estimator's model), except in the ``static`` scenario, which is meant for
+            Allan-variance analysis and uses "flicker" so that the Allan deviation shows the flat floor
+            0.664 B that Table 1 was read from.
         lever_arm_body_m: IMU -> antenna, body FRD [m]; earth_rotation: Earth rate/Coriolis in the IMU.
         trajectory: driving parameters.
         buildings: building rows on (True) or open sky; building_height_m, building_setback_m,
             building_block_m: (min, max) ranges; building_gap_prob: share of gaps.
         p_nlos: probability that a masked satellite is received by reflection.
         outages_per_10min, outage_s: tunnels (count rate, (min, max) duration).
-        slip_rate: base slip probability per tracked epoch (scaled up at low C/N0, low elevation, NLOS).
+        slip_rate: rover slip probability per tracked epoch (scaled up at low C/N0, low elevation, NLOS).
+        base_slip_rate: the same for the base station.
         p_slip_lli: share of slips flagged by the LLI.
         cn0_min_dbhz, cn0_max_dbhz: C/N0 at horizon and zenith; track_cn0_dbhz: tracking threshold.
         reacquisition_s: a lost signal must be receivable this long before it is tracked again.
@@ -134,6 +164,7 @@ class ScenarioParams:
     outages_per_10min: float = 2.0
     outage_s: tuple[float, float] = (5.0, 30.0)
     slip_rate: float = 0.0025
+    base_slip_rate: float = 5e-5
     p_slip_lli: float = 0.6
     cn0_min_dbhz: float = 30.0
     cn0_max_dbhz: float = 50.0
@@ -178,8 +209,9 @@ def _scenario(name: str) -> ScenarioParams:
     if name == "static":
         return dataclasses.replace(
             base, name=name, trajectory=TrajectoryParams(static=True), buildings=False, p_nlos=0.0,
-            outages_per_10min=0.0, slip_rate=0.0, multipath_code_m=0.1, multipath_phase_m=0.001)
-    raise ValueError(f"unknown scenario {name!r}; expected one of {SCENARIO_NAMES}")
+            outages_per_10min=0.0, slip_rate=0.0, multipath_code_m=0.1, multipath_phase_m=0.001,
+            imu_bias_model="flicker")
+    raise ConfigError(f"unknown scenario {name!r}; expected one of {', '.join(SCENARIO_NAMES)}", key="scenario")
 
 
 SCENARIO_NAMES = ("open-sky", "suburban", "urban-canyon", "static")
@@ -193,8 +225,9 @@ def scenario_params(scenario: str = "urban-canyon", **overrides) -> ScenarioPara
     traj_over = {k: v for k, v in overrides.items() if k in traj_fields and k not in scen_fields}
     bad = [k for k in overrides if k not in traj_fields and k not in scen_fields]
     if bad:
-        raise ValueError(f"unknown simulation parameter(s) {bad}; expected fields of ScenarioParams or "
-                         f"TrajectoryParams")
+        raise ConfigError(f"unknown simulation parameter(s) {', '.join(bad)}; expected fields of "
+                          f"fgo_nav.sim.campaign.ScenarioParams or fgo_nav.sim.trajectory.TrajectoryParams",
+                          section="simulation")
     scen_over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in overrides.items() if k in scen_fields}
     p = dataclasses.replace(p, **scen_over)
     if traj_over:
@@ -283,57 +316,66 @@ def load_bundled_nav():
 
 
 def _selection_times(nav, sats: list, t_tag: np.ndarray) -> np.ndarray:
-    """Per (epoch, sat) ephemeris-selection time: the tag, or inside the nearest record's window."""
+    """Per (epoch, sat) ephemeris-selection time: the tag where a record is valid (what an estimator
+    selects), else a time inside the validity window of the nearest record (relaxed validity)."""
     out = np.empty((len(t_tag), len(sats)))
     for j, sat in enumerate(sats):
         recs = nav.glonass.get(sat) if sat[0] == "R" else nav.kepler.get(sat)
-        toes = np.array([r.toe_gps_s for r in recs]) if recs else np.array([np.nan])
-        ok = np.array([ephemeris.select_ephemeris(nav, sat, t) is not None for t in
-                       (t_tag[0], t_tag[len(t_tag) // 2], t_tag[-1])])
-        if ok.all():
-            # window covers the ends; check every epoch only if the middle could fall outside
-            sel = np.array([ephemeris.select_ephemeris(nav, sat, t) is not None for t in t_tag[::60]])
-            if sel.all():
-                out[:, j] = t_tag
-                continue
-        for i, t in enumerate(t_tag):
-            if ephemeris.select_ephemeris(nav, sat, t) is not None:
-                out[i, j] = t
-            else:
-                k = int(np.nanargmin(np.abs(toes - t))) if np.isfinite(toes).any() else 0
-                out[i, j] = toes[k] + (1.0 if sat[0] == "E" else 0.0)
+        tmax = ephemeris.MAX_DTOE_S.get(sat[0])
+        if not recs or tmax is None:
+            out[:, j] = t_tag
+            continue
+        toes = np.array([r.toe_gps_s for r in recs])
+        dt = t_tag[:, None] - toes[None, :]
+        if sat[0] == "E":  # select_ephemeris: Galileo records with toe before t only
+            valid = np.any((dt > 0) & (dt <= tmax), axis=1)
+        else:
+            valid = np.any(np.abs(dt) <= tmax, axis=1)
+        nearest = toes[np.argmin(np.abs(dt), axis=1)] + (1.0 if sat[0] == "E" else 0.0)
+        out[:, j] = np.where(valid, t_tag, nearest)
     return out
 
 
 def _sat_states_light_time(nav, sats: list, t_true: np.ndarray, t_sel: np.ndarray, rx_ecef: np.ndarray):
     """Transmit-time satellite states for all (epoch, sat), rotated to the reception frame (vectorised).
 
-    Same iteration as :func:`fgo_nav.gnss.ephemeris.transmit_states` with the selection time given.
+    The light-time iteration of :func:`fgo_nav.gnss.ephemeris.transmit_states` with the selection time given:
+    from tau = 75 ms each step shrinks the error by about |range rate| / c (3e-6), so two steps reach 1e-13 s.
+    Satellites more than 5 deg below the horizon after the first step are not iterated further.
     """
     n_ep, n_sat = t_sel.shape
-    flat_sats = sats * n_ep
+    n = n_ep * n_sat
+    flat_sats = np.array(sats * n_ep, dtype=object)
     tt = np.repeat(t_true, n_sat)
     ts = t_sel.reshape(-1)
     rx = np.repeat(rx_ecef, n_sat, axis=0)
-    tau = np.full(n_ep * n_sat, 0.075)
-    for _ in range(3):
-        st = ephemeris.satellite_states(nav, flat_sats, tt - tau, t_eph_gps_s=ts)
-        rot = sagnac_rotate(st.pos_ecef_m, tau)
-        new_tau = np.linalg.norm(rot - rx, axis=1) / K.C_MPS
-        tau = np.where(np.isfinite(new_tau), new_tau, tau)
-    for _ in range(5):
-        st = ephemeris.satellite_states(nav, flat_sats, tt - tau, t_eph_gps_s=ts)
-        rot = sagnac_rotate(st.pos_ecef_m, tau)
-        new_tau = np.linalg.norm(rot - rx, axis=1) / K.C_MPS
-        done = np.all(~np.isfinite(new_tau) | (np.abs(new_tau - tau) < 1e-13))
-        tau = np.where(np.isfinite(new_tau), new_tau, tau)
-        if done:
-            break
-    st = ephemeris.satellite_states(nav, flat_sats, tt - tau, t_eph_gps_s=ts)
-    pos = sagnac_rotate(st.pos_ecef_m, tau).reshape(n_ep, n_sat, 3)
-    vel = sagnac_rotate(st.vel_ecef_mps, tau).reshape(n_ep, n_sat, 3)
-    return (pos, vel, st.clk_s.reshape(n_ep, n_sat), st.clk_drift_sps.reshape(n_ep, n_sat),
-            st.tgd_s.reshape(n_ep, n_sat), st.ok.reshape(n_ep, n_sat) & np.isfinite(pos[..., 0]))
+    tau = np.full(n, 0.075)
+    st = ephemeris.satellite_states(nav, list(flat_sats), tt - tau, t_eph_gps_s=ts)
+    rot = sagnac_rotate(st.pos_ecef_m, tau)
+    los = rot - rx
+    dist = np.linalg.norm(los, axis=1)
+    up = rx / np.linalg.norm(rx, axis=1)[:, None]
+    sin_el = np.sum(los * up, axis=1) / dist
+    keep = np.nonzero(np.isfinite(dist) & (sin_el > np.sin(np.radians(-5.0))))[0]
+    tau_k = dist[keep] / K.C_MPS
+    sats_k = list(flat_sats[keep])
+    for _ in range(2):
+        st_k = ephemeris.satellite_states(nav, sats_k, tt[keep] - tau_k, t_eph_gps_s=ts[keep])
+        new_tau = np.linalg.norm(sagnac_rotate(st_k.pos_ecef_m, tau_k) - rx[keep], axis=1) / K.C_MPS
+        tau_k = np.where(np.isfinite(new_tau), new_tau, tau_k)
+    st_k = ephemeris.satellite_states(nav, sats_k, tt[keep] - tau_k, t_eph_gps_s=ts[keep])
+    pos = np.full((n, 3), np.nan)
+    vel = np.full((n, 3), np.nan)
+    clk = np.full(n, np.nan)
+    drift = np.full(n, np.nan)
+    tgd = np.zeros(n)
+    ok = np.zeros(n, bool)
+    pos[keep] = sagnac_rotate(st_k.pos_ecef_m, tau_k)
+    vel[keep] = sagnac_rotate(st_k.vel_ecef_mps, tau_k)
+    clk[keep], drift[keep], tgd[keep], ok[keep] = st_k.clk_s, st_k.clk_drift_sps, st_k.tgd_s, st_k.ok
+    pos = pos.reshape(n_ep, n_sat, 3)
+    return (pos, vel.reshape(n_ep, n_sat, 3), clk.reshape(n_ep, n_sat), drift.reshape(n_ep, n_sat),
+            tgd.reshape(n_ep, n_sat), ok.reshape(n_ep, n_sat) & np.isfinite(pos[..., 0]))
 
 
 def _simulate_receiver(name: str, p: ScenarioParams, nav, sats: list, glo_k: dict, t_tag: np.ndarray,
@@ -392,8 +434,9 @@ def _simulate_receiver(name: str, p: ScenarioParams, nav, sats: list, glo_k: dic
     mask = np.radians(p.elevation_mask_deg)
     visible = sok & (el > mask)
     cn0_sat = vis.cn0_dbhz
-    receivable = visible & vis.received & (np.nan_to_num(cn0_sat, nan=0.0) >= p.track_cn0_dbhz) & ~in_outage[:, None]
-    tracked = _reacquisition(receivable, int(round(p.reacquisition_s / p.epoch_interval_s)))
+    strong = np.nan_to_num(cn0_sat, nan=0.0) >= p.track_cn0_dbhz
+    receivable = visible & vis.received & strong & ~in_outage[:, None]
+    tracked = _reacquisition(receivable, round(p.reacquisition_s / p.epoch_interval_s))
     usable = tracked & (el > np.radians(10.0)) & (np.nan_to_num(cn0_sat, nan=0.0) >= 35.0)
     # band C/N0: L2/L5 a little weaker
     band_loss = np.array([{"L1": 0.0, "L2": 3.0, "L5": 1.0}[b] for b in bands])
@@ -402,7 +445,8 @@ def _simulate_receiver(name: str, p: ScenarioParams, nav, sats: list, glo_k: dic
     # slips and arcs (per band channel)
     slips_on = p.slips if p.slips is not None else True
     low_cn0 = np.clip((40.0 - np.nan_to_num(cn0_sat, nan=40.0)) / 10.0, 0.0, 2.0)
-    slip_prob = (p.slip_rate * p.epoch_interval_s * (1.0 + 3.0 * low_cn0) * (1.0 + 2.0 * (el < np.radians(15.0)))
+    rate0 = p.slip_rate if name == "rover" else p.base_slip_rate
+    slip_prob = (rate0 * p.epoch_interval_s * (1.0 + 3.0 * low_cn0) * (1.0 + 2.0 * (el < np.radians(15.0)))
                  * np.where(vis.nlos, 3.0, 1.0))
     arc_rng = _rng(seed, f"{name}-arcs")
     arcs = [make_arcs(ch_ok[..., b], slip_prob, p.p_slip_lli, arc_rng, enable_slips=slips_on) for b in range(n_b)]
@@ -419,7 +463,13 @@ def _simulate_receiver(name: str, p: ScenarioParams, nav, sats: list, glo_k: dic
     geo = rng_m[..., None] + clk_term
     code_model = geo + iono + tropo[..., None] + icb_c[None]
     phase_model = (geo - iono + tropo[..., None] + icb_p[None]) / lam[None] + amb
-    dopp_model = -(rate[..., None] + K.C_MPS * (ddt_r[:, None, None] - sdrift[..., None])) / lam[None]
+    # the Doppler is the carrier-phase rate, so it also carries the (slow) atmospheric rates
+    if n_ep > 1:
+        atm_rate = np.gradient(tropo, p.epoch_interval_s, axis=0)[..., None] - np.gradient(
+            iono, p.epoch_interval_s, axis=0)
+    else:
+        atm_rate = np.zeros_like(iono)
+    dopp_model = -(rate[..., None] + K.C_MPS * (ddt_r[:, None, None] - sdrift[..., None]) + atm_rate) / lam[None]
     # errors
     is_rover = name == "rover"
     sig_c = p.rover_code_sigma_m if is_rover else p.base_code_sigma_m
@@ -449,8 +499,9 @@ def _simulate_receiver(name: str, p: ScenarioParams, nav, sats: list, glo_k: dic
         phase += nl / lam[None]
         if is_rover:
             mapf = 1.0 / np.sin(np.maximum(el, np.radians(5.0)))
-            d_iono = baseline_km * 1e-3 * p.iono_residual_mm_per_km * mapf * (1.0 + atm[:, 0]) * 0.5
-            d_tropo = baseline_km * 1e-3 * p.tropo_residual_mm_per_km * mapf * (1.0 + atm[:, 1]) * 0.5
+            # a part growing with the baseline plus a slow random part of the same size (GM, 10 min)
+            d_iono = baseline_km * 1e-3 * p.iono_residual_mm_per_km * mapf * (1.0 + atm[:, 0])
+            d_tropo = baseline_km * 1e-3 * p.tropo_residual_mm_per_km * mapf * (1.0 + atm[:, 1])
             d_iono_b = d_iono[..., None] * (K.FREQ_L1 / f)[None] ** 2
             code += d_iono_b + d_tropo[..., None]
             phase += (-d_iono_b + d_tropo[..., None]) / lam[None]
@@ -499,6 +550,11 @@ def run_campaign(scenario: str = "urban-canyon", seed: int = 0, duration_s: floa
                  params: ScenarioParams | None = None, **overrides) -> CampaignResult:
     """Simulate a campaign in memory (see :func:`simulate_campaign` for the files)."""
     p = params if params is not None else scenario_params(scenario, **overrides)
+    if int(seed) != seed or seed < 0:
+        raise ConfigError(f"seed {seed!r}: expected a non-negative integer", key="seed")
+    if not duration_s >= 2.0 * p.epoch_interval_s or not np.isfinite(duration_s):
+        raise ConfigError(f"duration {duration_s} s: expected at least two epoch intervals "
+                          f"({2.0 * p.epoch_interval_s} s)", key="duration_s")
     nav = load_bundled_nav()
     lat0, lon0, h0 = np.radians(p.origin_llh[0]), np.radians(p.origin_llh[1]), p.origin_llh[2]
     origin = geodetic_to_ecef(lat0, lon0, h0)
@@ -637,8 +693,7 @@ def _write_ambiguities(path: Path, res: CampaignResult) -> None:
                 rows.append((rs.sats[ch], rs.name, band, rs.t_tag_gps_s[a], rs.t_tag_gps_s[e], n))
     with open(path, "w", newline="\n") as fh:
         fh.write("sat,receiver,band,arc_start_gps_s,arc_end_gps_s,N_cycles\n")
-        for r in rows:
-            fh.write(f"{r[0]},{r[1]},{r[2]},{r[3]:.4f},{r[4]:.4f},{r[5]:d}\n")
+        fh.writelines(f"{r[0]},{r[1]},{r[2]},{r[3]:.4f},{r[4]:.4f},{r[5]:d}\n" for r in rows)
 
 
 def _runs(mask: np.ndarray):
@@ -666,8 +721,7 @@ def _write_events(path: Path, res: CampaignResult) -> None:
     rows.sort(key=lambda r: (r[1], r[0], r[3], r[4], r[5]))
     with open(path, "w", newline="\n") as fh:
         fh.write("type,t_start_gps_s,t_end_gps_s,sat,receiver,band,size_cycles,lli_flagged\n")
-        for r in rows:
-            fh.write(f"{r[0]},{r[1]:.4f},{r[2]:.4f},{r[3]},{r[4]},{r[5]},{r[6]:d},{r[7]:d}\n")
+        fh.writelines(f"{r[0]},{r[1]:.4f},{r[2]:.4f},{r[3]},{r[4]},{r[5]},{r[6]:d},{r[7]:d}\n" for r in rows)
 
 
 def _config_dict(res: CampaignResult, files: dict) -> dict:
@@ -707,15 +761,10 @@ def _config_dict(res: CampaignResult, files: dict) -> dict:
 
 
 def _config_toml(res: CampaignResult, files: dict, out_dir: Path) -> str:
-    d = _config_dict(res, files)
-    try:
-        from ..config import config_from_dict, config_to_toml
-    except ImportError:  # pragma: no cover - config module is part of the package
-        config_from_dict = None
-    if config_from_dict is not None:
-        cfg = config_from_dict(d, base_dir=out_dir, check_files=False)
-        return config_to_toml(cfg, relative_to=out_dir, only_changed=False)
-    raise RuntimeError("fgo_nav.config is required to write config.toml")
+    from ..config import config_from_dict, config_to_toml
+
+    cfg = config_from_dict(_config_dict(res, files), base_dir=out_dir, check_files=False)
+    return config_to_toml(cfg, relative_to=out_dir, only_changed=False)
 
 
 def write_campaign(res: CampaignResult, out_dir) -> CampaignFiles:
@@ -728,7 +777,6 @@ def write_campaign(res: CampaignResult, out_dir) -> CampaignFiles:
              "truth": "truth.csv", "truth_gnss": "truth_gnss.csv", "ambiguities": "ambiguities.csv",
              "events": "events.csv", "config": "config.toml"}
     paths = {k: out / v for k, v in names.items()}
-    lat0, lon0 = np.radians(res.params.origin_llh[0]), np.radians(res.params.origin_llh[1])
     write_rinex_obs(paths["rover_obs"], _obsdata(res.rover, res.params, dict(res.nav.glonass_freq_num), "ROVER",
                                                  res.rover.pos_ecef_m[0]))
     write_rinex_obs(paths["base_obs"], _obsdata(res.base, res.params, dict(res.nav.glonass_freq_num), "BASE",
@@ -741,7 +789,6 @@ def write_campaign(res: CampaignResult, out_dir) -> CampaignFiles:
     _write_ambiguities(paths["ambiguities"], res)
     _write_events(paths["events"], res)
     paths["config"].write_text(_config_toml(res, names, out))
-    del lat0, lon0
     return CampaignFiles(out, **paths)
 
 

@@ -22,7 +22,7 @@ Measured specific force and angular rate in the body frame (FRD)::
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -133,7 +133,8 @@ def gm_allan_variance(tau_s, sigma: float, corr_time_s: float):
     tau = np.asarray(tau_s, float)
     x = tau / corr_time_s
     q = 2.0 * sigma * sigma / corr_time_s
-    return q * corr_time_s ** 2 / tau * (1.0 - (corr_time_s / (2.0 * tau)) * (3.0 - 4.0 * np.exp(-x) + np.exp(-2.0 * x)))
+    shape = 3.0 - 4.0 * np.exp(-x) + np.exp(-2.0 * x)
+    return q * corr_time_s ** 2 / tau * (1.0 - corr_time_s / (2.0 * tau) * shape)
 
 
 # Correlation times of the Gauss-Markov bank that imitates flicker (bias-instability) noise: a flat Allan
@@ -232,3 +233,27 @@ def normal_gravity_mps2(lat_rad: float, h_m: float) -> float:
     g0 = 9.7803253359 * (1 + 0.00193185265241 * s2) / np.sqrt(1 - 0.00669437999013 * s2)
     return float(g0 * (1 - 2 * h_m / 6378137.0 * (1 + 1 / 298.257223563 + 0.00344978600308 - 2 / 298.257223563 * s2)
                        + 3 * h_m * h_m / 6378137.0 ** 2))
+
+
+def overlapping_adev(rate_samples, rate_hz: float, taus_s) -> tuple[np.ndarray, np.ndarray]:
+    """Overlapping Allan deviation of rate-type samples (allantools' ``oadev`` with ``data_type="freq"``).
+
+    Args:
+        rate_samples: (n,) samples (e.g. a static accelerometer axis) [unit].
+        rate_hz: sampling rate [Hz].
+        taus_s: wanted cluster times [s] (rounded to whole samples, duplicates dropped).
+
+    Returns:
+        (cluster times [s], Allan deviation [unit]).
+    """
+    y = np.asarray(rate_samples, float)
+    x = np.concatenate([[0.0], np.cumsum(y)]) / rate_hz
+    n = len(x)
+    ms = np.unique(np.round(np.asarray(taus_s, float) * rate_hz).astype(int))
+    ms = ms[(ms >= 1) & (2 * ms < n)]
+    out = np.empty(len(ms))
+    for i, m in enumerate(ms):
+        d = x[2 * m:] - 2.0 * x[m:n - m] + x[:n - 2 * m]
+        tau = m / rate_hz
+        out[i] = np.sqrt(np.sum(d * d) / (2.0 * tau * tau * len(d)))
+    return ms / rate_hz, out

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,7 +117,7 @@ def make_arcs(tracked: np.ndarray, slip_prob: np.ndarray, p_lli: float, rng: np.
             amb[a:b + 1, ch] = n0 + np.cumsum(steps)
             arc_id[a:b + 1, ch] = a_i
             cuts = [a] + [int(k) for k in np.nonzero(steps)[0] + a] + [b + 1]
-            for c0, c1 in zip(cuts[:-1], cuts[1:]):
+            for c0, c1 in itertools.pairwise(cuts):
                 segments.append((ch, c0, c1 - 1, int(amb[c0, ch])))
             for k in np.nonzero(steps)[0] + a:
                 slips.append((ch, int(k), int(size[k, ch]), bool(flagged[k, ch])))

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..frames import ENU_R_NED
 from ..gnss.constants import OMEGA_E_RADPS
-from ..gnss.geodesy import ecef_to_geodetic, ecef_to_enu_rotation
+from ..gnss.geodesy import ecef_to_enu_rotation, ecef_to_geodetic
 
 log = logging.getLogger(__name__)
 
@@ -262,9 +262,9 @@ def generate_trajectory(t0_gps_s: float, duration_s: float, rate_hz: float, orig
     from .imu_model import normal_gravity_mps2
 
     origin = np.asarray(origin_ecef_m, float)
-    lat, lon, h = ecef_to_geodetic(origin)
+    lat, _lon, h = ecef_to_geodetic(origin)
     g = normal_gravity_mps2(lat, h) if gravity_mps2 is None else float(gravity_mps2)
-    n = int(round(duration_s * rate_hz)) + 1
+    n = round(duration_s * rate_hz) + 1
     dt = 1.0 / rate_hz
     tr = np.arange(n) * dt  # relative time
     if params.static:
@@ -273,7 +273,7 @@ def generate_trajectory(t0_gps_s: float, duration_s: float, rate_hz: float, orig
         acc_p, yaw_p, stops, yaw0 = _plan(duration_s, params, rng)
     pa = _Pulses(*zip(*acc_p)) if acc_p else _Pulses([], [], [])
     py = _Pulses(*zip(*yaw_p)) if yaw_p else _Pulses([], [], [])
-    a_long, jerk, v, s = pa.evaluate(tr)
+    a_long, _jerk, v, s = pa.evaluate(tr)
     v = np.maximum(v, 0.0)  # rounding of exact zeros
     r, r_dot, dpsi, _ = py.evaluate(tr)
     yaw = yaw0 + dpsi

@@ -1,0 +1,91 @@
+"""Speed of the factor-graph estimator on a synthetic campaign (not a test: prints its figures).
+
+Usage:
+    python3 benchmarks/bench_graph.py [--duration 3600] [--sats 20] [--mode float-rtk-ins]
+                                      [--solvers batch,isam2,fixed-lag] [--qr]
+
+Synthetic 1 Hz GNSS with ~20 satellites (GPS/Galileo/BeiDou, L1), 100 Hz IMU, float-rtk-ins, light noise,
+one cycle slip (LLI) every 30 s. Reports wall time end to end, per-epoch latency percentiles of the online
+solvers and the peak resident memory growth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import synthetic as syn  # noqa: E402
+from fgo_nav.estimators import graph as G  # noqa: E402
+from fgo_nav.estimators import solvers as S  # noqa: E402
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return float(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=3600.0)
+    ap.add_argument("--sats", type=int, default=20)
+    ap.add_argument("--mode", default="float-rtk-ins")
+    ap.add_argument("--solvers", default="batch,isam2,fixed-lag")
+    ap.add_argument("--qr", action="store_true", help="ISAM2 with QR instead of Cholesky")
+    ap.add_argument("--no-fde", action="store_true")
+    a = ap.parse_args()
+
+    t0 = time.perf_counter()
+    sky = syn.random_sky(a.sats, seed=3)
+    n_ep = int(a.duration) + 1
+    sats = [f"{s}{prn:02d}" for s, prn, _, _ in sky]
+    slips = {(k, sats[(k // 30) % len(sats)]): 3 for k in range(30, n_ep, 30)}
+    epochs, imu, truth = syn.generate(duration_s=a.duration, sky=sky, systems=("G", "E", "C"), code_sigma_m=0.3,
+                                      phase_sigma_m=0.003, doppler_sigma_mps=0.05, slips=slips, seed=1)
+    init = syn.noisy_init(truth, 1.0)
+    print(f"generated {len(epochs)} epochs, {len(imu.t_gps_s)} IMU samples, "
+          f"{np.mean([e.n for e in epochs]):.1f} channels/epoch in {time.perf_counter() - t0:.1f} s")
+    if a.qr:
+        orig = S.isam2_params
+        G.isam2_params = lambda: orig(qr=True)
+    p = G.GraphParams(lever_arm_body_m=tuple(truth.lever_arm_body_m), imu_earth_rotation=False, fde=not a.no_fde)
+    for solver in a.solvers.split(","):
+        m0 = rss_mb()
+        mem = []
+
+        def on_epoch(i, row):
+            if i % 300 == 0:
+                mem.append(rss_mb())
+
+        t = time.perf_counter()
+        sol = G.solve_graph(epochs, imu, p, a.mode, solver, init=init, on_epoch=on_epoch)
+        wall = time.perf_counter() - t
+        err = syn.enu_errors(sol, truth)
+        h = np.hypot(err[:, 0], err[:, 1])
+        line = (f"{a.mode:14s} {solver:9s} wall {wall:7.2f} s  horiz p95 {np.percentile(h, 95):.3f} m  "
+                f"rss +{rss_mb() - m0:.0f} MB")
+        if sol.epoch_latency_s is not None:
+            lat = sol.epoch_latency_s * 1e3
+            line += (f"  epoch ms median {np.median(lat):.1f} p99 {np.percentile(lat, 99):.1f} "
+                     f"max {lat.max():.1f}")
+        if "lm_iterations" in sol.stats:
+            line += f"  LM iterations {sol.stats['lm_iterations']}"
+        print(line, flush=True)
+        if mem:
+            print("   rss every 300 epochs [MB]:", " ".join(f"{x:.0f}" for x in mem))
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,887 @@
+"""Closed-loop tightly coupled extended Kalman filter (paper sections 2-4), for comparison with the graph.
+
+One filter, every mode:
+
+* IMU modes (``gnss-ins``, ``float-rtk-ins`` and ``dgnss``/``standalone`` when an IMU is given): the INS of
+  :mod:`fgo_nav.estimators.ins` (mechanisation at the IMU rate in the local ENU frame, Eq. 12) with the
+  21-state error model (position, velocity, attitude, accelerometer/gyro biases as Gauss-Markov processes,
+  accelerometer/gyro scale factors, Eq. 13-20), estimated errors fed back and reset after every update.
+* ``float-rtk`` (and the code modes without IMU): the constant-acceleration model of section 2 with the
+  paper's [0.7, 0.7, 0.2] (m/s^2)^2 ENU PSD (:func:`factors.motion.ca_process_noise`), states in ECEF.
+* Always: two-state receiver clock (bias, drift; Table 2 rover TCXO + base OCXO, section 4.1), and the
+  "constant" states the graph has: minus the base drift ``O``, inter-system biases ``I(s)``, the GLONASS
+  ICB model ``R``, ``K`` and per-frequency code corrections ``G(k)`` (tied as in the graph), and the float
+  single-difference ambiguities ``N(j)`` (cycles, GLONASS in metres), one per arc.
+
+Measurements are NOT re-derived here. The graph's :class:`~fgo_nav.estimators.graph.GraphBuilder` builds
+each epoch's GNSS factors (same selection, masks, weighting, reference satellites, ambiguity arcs from the
+slip decisions and GLONASS ties as the factor graph) and :mod:`factors.vehicle` the ZUPT/NHC/ZARU factors;
+every factor is linearised at the predicted state with ``factor.linearize(values)``, whose whitened
+Jacobian ``A`` and right-hand side ``b`` are the EKF's ``H`` and innovation (``A dx = b`` with
+``b = -whitened error``, i.e. measured minus predicted; ``R = I``). The GTSAM tangent of the ``Pose3``
+nav_T_body key is ``[dtheta_body, dt_body]`` with ``R' = R Exp(dtheta)`` and ``t' = t + R dt``; with the
+filter's nav-frame attitude error ``C_true = (I + [phi x]) C`` and position error in local ENU metres,
+``dtheta = C^T phi`` and ``dt = C^T dp`` (the flat graph frame and the local-level frame differ by a
+constant rotation that cancels), so ``H_phi = A_rot C^T``, ``H_p = A_t C^T``; the graph's nav velocity is the
+local one rotated into the graph frame. Clock variables are seconds in GTSAM and metres in the filter
+(columns scaled by 1/c), for conditioning.
+
+Ambiguity arcs follow the builder's decisions: a new arc is a new state with the graph's prior (20 cycles);
+a tie ``N_new = N_old + slip`` (ARC_CONTINUE_FLOAT or a repaired slip) replaces the old state by the new one
+with the tie variance added (900 cycle^2 float, 1e-8 repaired); an ARC_CONTINUE that keeps the same
+variable gets the process noise ``amb_tight_sigma2_cyc2``; arcs unused for ``amb_max_gap_s`` are removed.
+
+Innovation test (section 4.3): :func:`fgo_nav.estimators.fde.innovation_test` on all GNSS rows of the epoch
+(global chi-square pfa 0.2, local pfa 0.03, largest rejected until the global test passes); adaptation: a
+channel whose phase fails in ``amb_reset_after`` consecutive epochs gets its ambiguity re-opened (an
+undetected slip). Cycle-slip detection gets the filter's INS prediction (antenna displacement and clock
+change with their covariances) through ``slip_source(epoch, prediction, rover_pos_ecef_m)``.
+
+Vehicle constraints (IMU modes, after the GNSS update): ZUPT and ZARU at epochs flagged by
+:func:`fgo_nav.immobility.detect_stationary` (IMU test) with a filter speed below the paper's 0.5 m/s, NHC
+while moving; each is gated by a chi-square test on its own innovation (a stop detector firing while the car
+creeps off is caught there).
+
+Known simplifications: the gyro-bias/scale-factor terms of the lever-arm velocity (Eq. 22, second part) are
+left out of the Doppler rows (the native ``DopplerFactorArm`` takes the body rate as a constant); the
+position-dependent terms F_rr, F_vr, F_er of the Annex are neglected (ins module). In the differential modes
+the modelled differential atmosphere is applied to the rover measurements (:func:`correct_epochs`), which the
+graph builder does not do at the time of writing.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from factors import motion as fm
+from factors import vehicle as fv
+from fgo_nav.errors import ConfigError
+from fgo_nav.frames import nav_R_body_to_rpy
+from fgo_nav.gnss.constants import C_MPS
+from fgo_nav.immobility import ImmobilityParams, detect_stationary
+from fgo_nav.records import GnssEpoch, ImuData, MotionPrediction, Solution
+from fgo_nav.estimators import fde as fde_mod
+from fgo_nav.estimators import ins
+from fgo_nav.estimators.graph import (MODES, O_KEY, QUALITY, EpochState, GraphBuilder, GraphParams, LliSlipSource,
+                                      IMU_REQUIRED)
+
+log = logging.getLogger(__name__)
+
+SOLVER_NAME = "ekf"
+_TIME_KEYS_CHR = {"C", "D", "O"}       # variables in seconds (s/s) in GTSAM, metres (m/s) in the filter
+
+
+@dataclass(frozen=True)
+class EkfParams:
+    """EKF-specific settings (the shared ones come from :class:`~fgo_nav.estimators.graph.GraphParams`).
+
+    Attributes:
+        earth_model: ``"wgs84"`` (paper: local-level frame, transport rate, normal gravity at the position) or
+            ``"flat"`` (fixed ENU at the first position: the simulator's and the graph's model).
+        substep_s: sub-step of the error-state transition within a GNSS interval [s].
+        accel_scale_prior, gyro_scale_prior: initial sigma of the scale-factor errors [-].
+        scale_q_per_s, scale_tau_s: scale-factor Gauss-Markov driving noise [1/s] and correlation time [s].
+        amb_tight_sigma2_cyc2: process noise of an ambiguity that continues (ARC_CONTINUE) [cycle^2].
+        amb_max_gap_s: an ambiguity state unused for longer is removed (and the builder opens a new arc) [s].
+        constant_prior_sigma_m: initial sigma of a constant without a prior of its own (GLONASS G(k)) [m].
+        zupt, nhc, zaru: vehicle constraints (IMU modes).
+        zupt_sigma_mps: ZUPT sigma per axis [m/s] (a filter repeats it every stationary epoch).
+        zaru_sigma_radps: ZARU sigmas (body x, y, z) [rad/s].
+        nhc_min_speed_mps: NHC applied above this speed (below it ZUPT/nothing) [m/s].
+        vehicle: NHC sigmas and mounting (:class:`factors.vehicle.VehicleConstraintParams`).
+        immobility: stop detector (:class:`fgo_nav.immobility.ImmobilityParams`).
+        gap_pos_sigma_mps, gap_vel_sigma_mps2: random-walk noise when an interval has no IMU sample
+            (dead reckoning at constant velocity) [m/sqrt(s)], [m/s/sqrt(s)].
+        first_epoch_iterations: iterated update at the first epoch (the attitude prior is wide).
+        amb_reset_after: a channel whose phase is rejected by the innovation test in this many consecutive
+            epochs gets its ambiguity variance re-inflated to the new-arc prior (adaptation step of section
+            4.3: an undetected slip would otherwise be rejected for the rest of the arc).
+        constraint_pfa: ZUPT/ZARU/NHC updates whose normalised innovation fails a chi-square test at this
+            false-alarm probability are skipped (a stop detector that fires while the car creeps off).
+        diff_atmosphere: in the differential modes, subtract the modelled differential atmosphere from the
+            rover code and phase before the builder forms the single differences (see :func:`correct_epochs`).
+        keep_covariance: store the per-epoch IMU/antenna position-velocity covariance and the IMU position in
+            ``Solution.stats`` (``cov_pv_enu``, ``imu_pos_ecef_m``, ``imu_vel_enu_mps``) for consistency checks.
+    """
+
+    earth_model: str = "wgs84"
+    substep_s: float = 0.1
+    accel_scale_prior: float = 2e-3
+    gyro_scale_prior: float = 2e-3
+    scale_q_per_s: float = 1e-14
+    scale_tau_s: float = 10800.0
+    amb_tight_sigma2_cyc2: float = 1e-8
+    amb_max_gap_s: float = 10.0
+    constant_prior_sigma_m: float = 100.0
+    zupt: bool = True
+    nhc: bool = True
+    zaru: bool = True
+    zupt_sigma_mps: float = 0.02
+    zaru_sigma_radps: tuple = (1.0e-3, 1.0e-3, 3.0e-4)
+    nhc_min_speed_mps: float = 1.0
+    vehicle: fv.VehicleConstraintParams = field(default_factory=fv.VehicleConstraintParams)
+    immobility: ImmobilityParams = field(default_factory=ImmobilityParams)
+    gap_pos_sigma_mps: float = 1.0
+    gap_vel_sigma_mps2: float = 1.0
+    first_epoch_iterations: int = 3
+    amb_reset_after: int = 2
+    constraint_pfa: float = 0.01
+    diff_atmosphere: bool = True
+    keep_covariance: bool = False
+
+
+class _SlipSourceAdapter:
+    """What the builder calls: forwards the EKF's own prediction and rover position to the slip source."""
+
+    def __init__(self, source):
+        self.source = source or LliSlipSource()
+        try:
+            n = len([p for p in inspect.signature(self.source).parameters.values()
+                     if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)])
+        except (TypeError, ValueError):
+            n = 3
+        self.three_args = n >= 3
+        self.prediction: MotionPrediction | None = None
+        self.rover_pos_ecef_m: np.ndarray | None = None
+
+    def __call__(self, epoch, prediction=None):
+        if self.three_args:
+            return self.source(epoch, self.prediction, self.rover_pos_ecef_m)
+        return self.source(epoch, self.prediction)
+
+
+class _SingleThreadBlas:
+    """Run numpy's OpenBLAS single-threaded inside the filter.
+
+    The filter's matrices are small (tens to a few hundred rows); with GTSAM's TBB workers spinning on the same
+    cores, multi-threaded OpenBLAS calls were measured 10-30 times slower than single-threaded ones here.
+    Best effort: without the bundled OpenBLAS symbols nothing is changed.
+    """
+
+    def __init__(self):
+        self._lib = None
+        self._prev = None
+        try:
+            import ctypes
+            import glob
+            import os
+
+            libdir = os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs")
+            for path in glob.glob(os.path.join(libdir, "libscipy_openblas*.so*")):
+                lib = ctypes.CDLL(path)
+                if hasattr(lib, "scipy_openblas_set_num_threads64_") and hasattr(lib, "scipy_openblas_get_num_threads64_"):
+                    self._lib = lib
+                    break
+        except OSError:
+            self._lib = None
+
+    def __enter__(self):
+        if self._lib is not None:
+            self._prev = int(self._lib.scipy_openblas_get_num_threads64_())
+            self._lib.scipy_openblas_set_num_threads64_(1)
+        return self
+
+    def __exit__(self, *exc):
+        if self._lib is not None and self._prev is not None:
+            self._lib.scipy_openblas_set_num_threads64_(self._prev)
+        return False
+
+
+def correct_epochs(epochs: list[GnssEpoch]) -> list[GnssEpoch]:
+    """Rover measurements with the modelled differential atmosphere removed (differential modes).
+
+    :class:`~fgo_nav.records.GnssEpoch` says differenced estimators subtract
+    ``(iono + tropo) - (base_iono + base_tropo)`` from the code (``-iono + tropo`` for the phase); the graph
+    builder forms ``rover - base`` without it (1-7 cm on a 3 km, 25 m height-difference baseline, a 1-2 cm
+    position bias in zero-noise simulations). This adapter applies it to the rover side, where it cancels
+    the base-side model exactly as intended, without touching the builder. Epochs without base models are
+    returned unchanged.
+    """
+    import dataclasses
+
+    out = []
+    for e in epochs:
+        if e.base_iono_m is None or e.base_tropo_m is None or not e.has_base:
+            out.append(e)
+            continue
+        iono = np.nan_to_num(np.asarray(e.iono_m, float))
+        tropo = np.nan_to_num(np.asarray(e.tropo_m, float))
+        biono = np.nan_to_num(np.asarray(e.base_iono_m, float))
+        btropo = np.nan_to_num(np.asarray(e.base_tropo_m, float))
+        d_code = (iono + tropo) - (biono + btropo)
+        d_phase = (-iono + tropo) - (-biono + btropo)
+        lam = np.asarray(e.wavelength_m, float)
+        out.append(dataclasses.replace(e, code_m=np.asarray(e.code_m, float) - d_code,
+                                       phase_cyc=np.asarray(e.phase_cyc, float) - d_phase / lam))
+    return out
+
+
+def _sym(key: int) -> tuple[str, int]:
+    s = gtsam.Symbol(key)
+    return chr(s.chr()), int(s.index())
+
+
+class _Filter:
+    """State, covariance and key mapping of the EKF."""
+
+    def __init__(self, params: GraphParams, ep: EkfParams, builder: GraphBuilder):
+        self.p = params
+        self.ep = ep
+        self.b = builder
+        self.use_imu = builder.use_imu
+        self.n_core = ins.INS_DIM + 2 if self.use_imu else 11
+        self.ic = self.n_core - 2           # clock [m]
+        self.id = self.n_core - 1           # drift [m/s]
+        self.extra: dict[int, int] = {}     # key -> index
+        self.val = np.zeros(self.n_core)    # additive states (INS part unused: error state, always reset)
+        self.P = np.zeros((self.n_core, self.n_core))
+        self.ins: ins.InsState | None = None
+        self.earth: ins.EarthModel | None = None
+        self.lever = np.asarray(params.lever_arm_body_m, float) if self.use_imu else np.zeros(3)
+        self.inoise = ins.InsNoise(params.imu_noise.accel_n, params.imu_noise.gyro_n, params.imu_noise.accel_b,
+                                   params.imu_noise.gyro_b, params.imu_noise.tau_s, ep.scale_q_per_s,
+                                   ep.scale_tau_s)
+        self.amb_last_t: dict[int, float] = {}
+        self.omega_b = np.zeros(3)
+        self._zero_tpl = gtsam.Values()
+        self._tpl_keys: set = set()
+
+    # ------------------------------------------------------------------ state bookkeeping
+    @property
+    def n(self) -> int:
+        return self.P.shape[0]
+
+    def add_state(self, key: int, mean: float, var: float) -> int:
+        n = self.n
+        P = np.zeros((n + 1, n + 1))
+        P[:n, :n] = self.P
+        P[n, n] = var
+        self.P = P
+        self.val = np.append(self.val, mean)
+        self.extra[key] = n
+        return n
+
+    def remove_states(self, keys) -> None:
+        idx = [self.extra[k] for k in keys if k in self.extra]
+        if not idx:
+            return
+        keep = np.setdiff1d(np.arange(self.n), idx)
+        self.P = self.P[np.ix_(keep, keep)]
+        self.val = self.val[keep]
+        remap = {old: new for new, old in enumerate(keep)}
+        self.extra = {k: remap[i] for k, i in self.extra.items() if i in remap}
+        for k in keys:
+            self.amb_last_t.pop(k, None)
+
+    # ------------------------------------------------------------------ frames
+    def nav_R_body(self) -> np.ndarray:
+        return self.ins.nav_R_body
+
+    def graph_C_local(self) -> np.ndarray:
+        """Rotation local nav frame of the filter -> the builder's (flat, origin) nav frame."""
+        return self.b.R_en.T @ self.earth.ecef_R_nav(self.ins.pos_ecef_m)
+
+    def pose_flat(self) -> gtsam.Pose3:
+        c = self.graph_C_local()
+        p_flat = self.b.R_en.T @ (self.ins.pos_ecef_m - self.b.origin)
+        return gtsam.Pose3(gtsam.Rot3(c @ self.nav_R_body()), p_flat)
+
+    def antenna_ecef(self) -> np.ndarray:
+        if not self.use_imu:
+            return self.val[0:3].copy()
+        r_en = self.earth.ecef_R_nav(self.ins.pos_ecef_m)
+        return self.ins.pos_ecef_m + r_en @ (self.nav_R_body() @ self.lever)
+
+    def antenna_jacobian(self) -> np.ndarray:
+        """(3, n_core) d antenna position (local ENU for the INS, ECEF for CA) / d core error state (Eq. 22)."""
+        j = np.zeros((3, self.n_core))
+        j[:, 0:3] = np.eye(3)
+        if self.use_imu:
+            j[:, ins.IA] = -ins.skew(self.nav_R_body() @ self.lever)
+        return j
+
+    def antenna_vel_jacobian(self) -> np.ndarray:
+        j = np.zeros((3, self.n_core))
+        j[:, 3:6] = np.eye(3)
+        if self.use_imu:
+            r = self.nav_R_body()
+            j[:, ins.IA] = -ins.skew(r @ np.cross(self.omega_b, self.lever))
+        return j
+
+    # ------------------------------------------------------------------ GTSAM values and Jacobian mapping
+    def values(self, keys, needed=None) -> gtsam.Values:
+        """GTSAM values of the current estimate: epoch keys and every scalar state.
+
+        ``Values.insert`` of a Python float costs about 45 us (pybind11 tries the double overload after two dozen
+        others), so the scalars are produced by retracting a persistent all-zero template by a
+        ``VectorValues`` (vector inserts are fast): about 0.1 ms for 60 scalars instead of 3 ms.
+        """
+        v = gtsam.Values()
+        if self.use_imu:
+            v.insert(keys.x, self.pose_flat())
+            v.insert(keys.v, self.graph_C_local() @ self.ins.vel_nav_mps)
+            v.insert(keys.b, gtsam.imuBias.ConstantBias(self.ins.accel_bias_mps2, self.ins.gyro_bias_radps))
+        else:
+            v.insert(keys.x, self.val[0:3].copy())
+            v.insert(keys.v, self.val[3:6].copy())
+            v.insert(keys.a, self.val[6:9].copy())
+        scal = {keys.c: self.val[self.ic] / C_MPS, keys.d: self.val[self.id] / C_MPS}
+        for k, j in self.extra.items():
+            scal[k] = self.val[j] / C_MPS if k == O_KEY else self.val[j]
+        tpl = self._zero_tpl
+        for k in list(self._tpl_keys):
+            if k not in scal:
+                tpl.erase(k)
+                self._tpl_keys.discard(k)
+        delta = gtsam.VectorValues()
+        for k, x in scal.items():
+            if k not in self._tpl_keys:
+                tpl.insert(k, 0.0)
+                self._tpl_keys.add(k)
+            delta.insert(k, np.array([float(x)]))
+        v.insert(tpl.retract(delta))
+        return v
+
+    def map_rows(self, keys, jf_list) -> tuple[np.ndarray, np.ndarray]:
+        """Stack linearised factors into (H, r) over the filter state."""
+        ab = [jf.jacobian() for jf in jf_list]
+        m = sum(a.shape[0] for a, _ in ab)
+        H = np.zeros((m, self.n))
+        r = np.zeros(m)
+        row = 0
+        if self.use_imu:
+            rt = self.nav_R_body().T
+            cvel = self.graph_C_local()
+        for jf, (a, b) in zip(jf_list, ab):
+            k_rows = a.shape[0]
+            sl = slice(row, row + k_rows)
+            r[sl] = b
+            col = 0
+            for k in jf.keys():
+                if k == keys.x:
+                    if self.use_imu:
+                        H[sl, ins.IA] += a[:, col:col + 3] @ rt
+                        H[sl, ins.IP] += a[:, col + 3:col + 6] @ rt
+                        col += 6
+                    else:
+                        H[sl, 0:3] += a[:, col:col + 3]
+                        col += 3
+                elif k == keys.v:
+                    H[sl, 3:6] += a[:, col:col + 3] @ (cvel if self.use_imu else np.eye(3))
+                    col += 3
+                elif keys.b is not None and k == keys.b:
+                    H[sl, ins.IBA] += a[:, col:col + 3]
+                    H[sl, ins.IBG] += a[:, col + 3:col + 6]
+                    col += 6
+                elif keys.a is not None and k == keys.a:
+                    H[sl, 6:9] += a[:, col:col + 3]
+                    col += 3
+                elif k == keys.c:
+                    H[sl, self.ic] += a[:, col] / C_MPS
+                    col += 1
+                elif k == keys.d:
+                    H[sl, self.id] += a[:, col] / C_MPS
+                    col += 1
+                else:
+                    j = self.extra[k]
+                    H[sl, j] += a[:, col] / (C_MPS if k == O_KEY else 1.0)
+                    col += 1
+            row += k_rows
+        return H, r
+
+    # ------------------------------------------------------------------ Kalman update and feedback
+    def update(self, H: np.ndarray, r: np.ndarray) -> np.ndarray:
+        if H.shape[0] == 0:
+            return np.zeros(self.n)
+        P = self.P
+        PHt = P @ H.T
+        S = H @ PHt + np.eye(H.shape[0])
+        try:
+            cf = np.linalg.cholesky(S)
+            K = np.linalg.solve(cf.T, np.linalg.solve(cf, PHt.T)).T
+        except np.linalg.LinAlgError:
+            K = PHt @ np.linalg.pinv(S)
+        dx = K @ r
+        ikh = np.eye(self.n) - K @ H
+        self.P = ikh @ P @ ikh.T + K @ K.T
+        self.P = 0.5 * (self.P + self.P.T)
+        self.feedback(dx)
+        return dx
+
+    def feedback(self, dx: np.ndarray) -> None:
+        if self.use_imu:
+            self.ins.apply_correction(dx[:ins.INS_DIM], self.earth)
+            self.val[ins.INS_DIM:] += dx[ins.INS_DIM:]
+        else:
+            self.val += dx
+
+    def epoch_state(self, keys) -> EpochState:
+        """The posterior in the builder's terms (what it predicts the next epoch's geometry from)."""
+        offset = float(self.val[self.extra[O_KEY]] / C_MPS) if O_KEY in self.extra else 0.0
+        clk, drift = float(self.val[self.ic] / C_MPS), float(self.val[self.id] / C_MPS)
+        if self.use_imu:
+            pose = self.pose_flat()
+            return EpochState(pose, self.antenna_ecef(), self.graph_C_local() @ self.ins.vel_nav_mps, clk, drift,
+                              bias=gtsam.imuBias.ConstantBias(self.ins.accel_bias_mps2, self.ins.gyro_bias_radps),
+                              offset=offset)
+        return EpochState(None, self.val[0:3].copy(), self.val[3:6].copy(), clk, drift,
+                          accel=self.val[6:9].copy(), offset=offset)
+
+
+# --------------------------------------------------------------------------------------------------
+def _factor_lists(graph: gtsam.NonlinearFactorGraph):
+    priors_d, between_d, linear, pose_priors = {}, {}, [], []
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is None:
+            continue
+        if isinstance(f, gtsam.PriorFactorDouble):
+            priors_d[f.keys()[0]] = f
+        elif isinstance(f, gtsam.BetweenFactorDouble):
+            between_d[f.keys()[1]] = f
+        elif isinstance(f, gtsam.LinearContainerFactor):
+            linear.append(f)
+        elif isinstance(f, gtsam.PriorFactorPose3):
+            pose_priors.append(f)
+    return priors_d, between_d, linear, pose_priors
+
+
+def _sigma_of(f) -> float:
+    return float(np.asarray(f.noiseModel().sigmas(), float)[0])
+
+
+def solve_ekf(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParams, mode: str,
+              init: Solution | None = None, slip_source=None, on_epoch=None,
+              ekf_params: EkfParams | None = None) -> Solution:
+    """Run the tightly coupled EKF over a campaign.
+
+    Args:
+        epochs: paired GNSS epochs in time order.
+        imu: IMU samples (body FRD) or None.
+        params: the graph's :class:`~fgo_nav.estimators.graph.GraphParams` (noise, masks, priors, lever arm,
+            IMU noise, clock model, FDE settings).
+        mode: one of :data:`fgo_nav.estimators.graph.MODES`.
+        init: initial trajectory (DGNSS/standalone) used for the first state and the initial heading, as the
+            graph uses it; computed here (code solution) when None in an IMU mode.
+        slip_source: ``callable(epoch, prediction, rover_pos_ecef_m) -> {(sat, band): SlipDecision}`` (two-
+            argument sources such as the graph's ``LliSlipSource`` are accepted); default LLI rule.
+        on_epoch: ``callable(i, row: dict)`` after each epoch.
+        ekf_params: :class:`EkfParams`.
+
+    Returns:
+        :class:`fgo_nav.records.Solution` (solver ``"ekf"``).
+    """
+    if mode not in MODES:
+        raise ConfigError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}", key="mode")
+    if mode in IMU_REQUIRED and imu is None:
+        raise ConfigError(f"mode {mode!r} needs IMU data", key="mode")
+    with _SingleThreadBlas():
+        return _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ekf_params or EkfParams())
+
+
+def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams) -> Solution:
+    t_start = time.perf_counter()
+    use_imu = imu is not None and mode != "float-rtk"
+    if ep.diff_atmosphere and mode != "standalone":
+        epochs = correct_epochs(epochs)
+    if init is None and use_imu and epochs:
+        from fgo_nav.estimators import spp
+
+        sp = spp.SppParams(elevation_mask_deg=params.elevation_mask_deg, cn0_mask_dbhz=params.cn0_mask_dbhz)
+        diff = mode != "standalone" and any(e.has_base for e in epochs)
+        init = spp.solve_dgnss(epochs, sp) if diff else spp.solve_standalone(epochs, sp)
+    adapter = _SlipSourceAdapter(slip_source)
+    builder = GraphBuilder(params, mode, imu, init, adapter, providers=None)
+    builder.max_key_age_s = ep.amb_max_gap_s
+    flt = _Filter(params, ep, builder)
+    n = len(epochs)
+    sol = Solution.empty(n, mode, SOLVER_NAME)
+    latency = np.full(n, np.nan)
+    n_sats = np.zeros(n, int)
+    has_gnss = np.zeros(n, bool)
+    rejected = {"code": 0, "phase": 0, "doppler": 0}
+    fde_list: list[dict] = []
+    counts = {"zupt": 0, "nhc": 0, "zaru": 0, "rejected": 0, "clock_resets": 0, "ambiguity_resets": 0}
+    reject_run: dict = {}
+    cov_pv = np.full((n, 6, 6), np.nan) if ep.keep_covariance else None
+    imu_pos = np.full((n, 3), np.nan) if ep.keep_covariance else None
+    imu_vel = np.full((n, 3), np.nan) if ep.keep_covariance else None
+    t_epochs = np.array([e.t_gps_s for e in epochs], float)
+    stationary = np.zeros(n, bool)
+    if use_imu and (ep.zupt or ep.zaru) and n:
+        stationary = detect_stationary(imu, t_epochs, None, ep.immobility)
+    prev_state: EpochState | None = None
+    prev_t = None
+    for i, e in enumerate(epochs):
+        t0 = time.perf_counter()
+        t = float(e.t_gps_s)
+        first = prev_state is None
+        if not first:
+            pred = _predict(flt, imu, prev_t, t, builder)
+            adapter.prediction = pred
+            adapter.rover_pos_ecef_m = flt.antenna_ecef()
+        inc = builder.build_epoch(i, e, prev_state)
+        keys = inc.keys
+        priors_d, between_d, linear, pose_priors = _factor_lists(inc.factors)
+        if first:
+            _initialise(flt, inc, priors_d, pose_priors, builder)
+        else:
+            _clock_jump_check(flt, inc, counts)
+        _ambiguities(flt, inc, e, priors_d, between_d, t)
+        _constants(flt, inc, keys, priors_d, linear)
+        # ---------------- GNSS rows, linearised at the predicted state
+        rows = inc.gnss
+        needed = set()
+        for row in rows:
+            needed.update(row.factor.keys())
+        for k in list(needed):
+            if k not in (keys.x, keys.v, keys.b, keys.a, keys.c, keys.d) and k not in flt.extra:
+                log.warning("epoch %d: factor key %s not in the filter state; rows dropped", i, gtsam.Symbol(k))
+                rows = [r for r in rows if k not in r.factor.keys()]
+        n_iter = ep.first_epoch_iterations if first else 1
+        used_rows = list(range(len(rows)))
+        if rows:
+            vals = flt.values(keys, needed)
+            jfs = [row.factor.linearize(vals) for row in rows]
+            H, r = flt.map_rows(keys, jfs)
+            if params.fde and not first:
+                rej = fde_mod.innovation_test(H, r, flt.P, params.fde_pfa_global, params.fde_pfa_local,
+                                              min_keep=params.fde_min_keep)
+                for j in rej:
+                    rejected[rows[j].kind] += 1
+                    fde_list.append({"t_gps_s": t, "sat": rows[j].sat, "band": rows[j].band, "kind": rows[j].kind})
+                used_rows = [j for j in range(len(rows)) if j not in set(rej)]
+            if log.isEnabledFor(logging.DEBUG):
+                kinds = np.array([row.kind for row in rows])
+                log.debug("epoch %d: innovations rms code %.3f doppler %.3f phase %.3f (sigma units)", i,
+                          *(float(np.sqrt(np.mean(r[kinds == k] ** 2))) if np.any(kinds == k) else float("nan")
+                            for k in ("code", "doppler", "phase")))
+            if n_iter == 1:
+                flt.update(H[used_rows], r[used_rows])
+            else:
+                _iterated_update(flt, keys, [rows[j] for j in used_rows], needed, n_iter)
+            _adapt_ambiguities(flt, rows, set(range(len(rows))) - set(used_rows), reject_run, counts)
+        used_sats = {rows[j].sat for j in used_rows if rows[j].kind != "doppler"}
+        n_sats[i] = len(used_sats)
+        has_gnss[i] = len(used_sats) > 0
+        # ---------------- vehicle constraints
+        if use_imu:
+            _constraints(flt, keys, imu, t, bool(stationary[i]), counts)
+        prev_state = flt.epoch_state(keys)
+        prev_t = t
+        _write(sol, i, t, flt)
+        if cov_pv is not None:
+            _keep_cov(flt, i, cov_pv, imu_pos, imu_vel)
+        latency[i] = time.perf_counter() - t0
+        if on_epoch is not None:
+            on_epoch(i, {"t_gps_s": t, "pos_ecef_m": sol.pos_ecef_m[i].copy(), "vel_enu_mps": sol.vel_enu_mps[i].copy(),
+                         "rpy_rad": sol.rpy_rad[i].copy(), "clock_m": float(sol.clock_m[i]),
+                         "std_enu_m": sol.std_enu_m[i].copy()})
+    sol.n_sats = n_sats
+    q = QUALITY[mode]
+    sol.quality = np.where(has_gnss, q, 6 if use_imu else q).astype(int)
+    sol.epoch_latency_s = latency
+    sol.runtime_s = time.perf_counter() - t_start
+    sol.stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "constraints": counts,
+                 "earth_model": ep.earth_model if use_imu else None}
+    if cov_pv is not None:
+        sol.stats.update(cov_pv_enu=cov_pv, imu_pos_ecef_m=imu_pos, imu_vel_enu_mps=imu_vel)
+    return sol
+
+
+# --------------------------------------------------------------------------------------------------
+def _initialise(flt: _Filter, inc, priors_d, pose_priors, builder: GraphBuilder) -> None:
+    p, ep = flt.p, flt.ep
+    keys = inc.keys
+    vals = inc.values
+    nc = flt.n_core
+    P = np.zeros((nc, nc))
+    if flt.use_imu:
+        flt.earth = ins.EarthModel(ep.earth_model, builder.origin, p.imu_earth_rotation)
+        pose = vals.atPose3(keys.x)
+        r_flat = pose.rotation().matrix()
+        pos = builder.origin + builder.R_en @ pose.translation()
+        r_local_T_flat = flt.earth.ecef_R_nav(pos).T @ builder.R_en     # flat -> local
+        r_local = r_local_T_flat @ r_flat
+        vel = r_local_T_flat @ np.asarray(vals.atVector(keys.v), float)
+        flt.ins = ins.InsState(pos, vel, ins.dcm_to_quat(r_local))
+        if pose_priors:
+            cov = np.asarray(pose_priors[0].noiseModel().covariance(), float)
+        else:
+            cov = np.diag(np.r_[np.full(3, np.deg2rad(p.roll_pitch_prior_deg)), np.full(3, p.init_pos_sigma_m)] ** 2)
+        t6 = np.zeros((6, 6))
+        t6[:3, :3] = t6[3:, 3:] = r_local                              # [phi; dp] = blockdiag(C, C) [dtheta; dt]
+        c6 = t6 @ cov @ t6.T
+        P[ins.IA, ins.IA] = c6[:3, :3]
+        P[ins.IP, ins.IP] = c6[3:, 3:]
+        P[ins.IA, ins.IP] = c6[:3, 3:]
+        P[ins.IP, ins.IA] = c6[3:, :3]
+        P[ins.IV, ins.IV] = np.eye(3) * p.init_vel_sigma_mps ** 2
+        P[ins.IBA, ins.IBA] = np.eye(3) * p.accel_bias_prior_mps2 ** 2
+        P[ins.IBG, ins.IBG] = np.eye(3) * p.gyro_bias_prior_radps ** 2
+        P[ins.ISA, ins.ISA] = np.eye(3) * ep.accel_scale_prior ** 2
+        P[ins.ISG, ins.ISG] = np.eye(3) * ep.gyro_scale_prior ** 2
+    else:
+        flt.val[0:3] = np.asarray(vals.atPoint3(keys.x), float)
+        flt.val[3:6] = np.asarray(vals.atVector(keys.v), float)
+        flt.val[6:9] = np.asarray(vals.atVector(keys.a), float)
+        P[0:3, 0:3] = np.eye(3) * p.init_pos_sigma_m ** 2
+        P[3:6, 3:6] = np.eye(3) * p.init_vel_sigma_mps ** 2
+        P[6:9, 6:9] = np.eye(3) * 9.0
+    flt.val[flt.ic] = vals.atDouble(keys.c) * C_MPS
+    flt.val[flt.id] = vals.atDouble(keys.d) * C_MPS
+    P[flt.ic, flt.ic] = p.clock_prior_sigma_m ** 2
+    P[flt.id, flt.id] = p.drift_prior_sigma_mps ** 2
+    flt.P = P
+
+
+def _predict(flt: _Filter, imu: ImuData | None, t_prev: float, t: float, builder: GraphBuilder) -> MotionPrediction:
+    """Time update of state and covariance; returns the antenna/clock prediction for the slip detector."""
+    p, ep = flt.p, flt.ep
+    dt = t - t_prev
+    nc = flt.n_core
+    P0 = flt.P[:nc, :nc].copy()
+    j0 = flt.antenna_jacobian()
+    if flt.use_imu:
+        r0 = flt.earth.ecef_R_nav(flt.ins.pos_ecef_m)
+    ant0 = flt.antenna_ecef()
+    phi = np.eye(nc)
+    q = np.zeros((nc, nc))
+    if flt.use_imu:
+        pr = ins.propagate(flt.ins, imu.t_gps_s, imu.accel_mps2, imu.gyro_radps, t_prev, t, flt.earth, flt.inoise,
+                           ep.substep_s)
+        if pr.n_samples == 0:
+            r_en = flt.earth.ecef_R_nav(flt.ins.pos_ecef_m)
+            flt.ins.pos_ecef_m = flt.ins.pos_ecef_m + r_en @ (flt.ins.vel_nav_mps * dt)
+            phi[ins.IP, ins.IV] = np.eye(3) * dt
+            q[ins.IP, ins.IP] = np.eye(3) * ep.gap_pos_sigma_mps ** 2 * dt
+            q[ins.IV, ins.IV] = np.eye(3) * ep.gap_vel_sigma_mps2 ** 2 * dt
+            q[ins.IA, ins.IA] = np.eye(3) * 1e-6 * dt
+        else:
+            phi[:ins.INS_DIM, :ins.INS_DIM] = pr.phi
+            q[:ins.INS_DIM, :ins.INS_DIM] = pr.q
+            flt.omega_b = pr.gyro_last_radps
+    else:
+        phi[:9, :9] = fm.ca_transition(dt)
+        q[:9, :9] = fm.ca_process_noise(dt, p.ca_jerk_psd_enu, builder.R_en)
+        flt.val[:9] = phi[:9, :9] @ flt.val[:9]
+    ic, id_ = flt.ic, flt.id
+    phi[ic, id_] = dt
+    q[np.ix_([ic, id_], [ic, id_])] = (fm.clock_process_noise(dt, p.clock_h) +
+                                       fm.clock_process_noise(dt, p.base_clock_h)) * C_MPS ** 2
+    flt.val[ic] += flt.val[id_] * dt
+    P = flt.P
+    P[:nc, :nc] = phi @ P0 @ phi.T + q
+    P[:nc, nc:] = phi @ P[:nc, nc:]
+    P[nc:, :nc] = P[:nc, nc:].T
+    # prediction for the slip detector: antenna displacement and clock change with their covariance
+    j1 = flt.antenna_jacobian()
+    if flt.use_imu:
+        r1 = flt.earth.ecef_R_nav(flt.ins.pos_ecef_m)
+        m = r1 @ j1 @ phi - r0 @ j0
+        cov_d = m @ P0 @ m.T + (r1 @ j1) @ q @ (r1 @ j1).T
+    else:
+        m = j1 @ phi - j0
+        cov_d = m @ P0 @ m.T + j1 @ q @ j1.T
+    e_c = np.zeros(nc)
+    e_c[ic] = 1.0
+    mc = e_c @ phi - e_c
+    var_c = float(mc @ P0 @ mc + q[ic, ic])
+    return MotionPrediction(flt.antenna_ecef() - ant0, cov_d, float(flt.val[id_] * dt), var_c)
+
+
+def _clock_jump_check(flt: _Filter, inc, counts) -> None:
+    """A code clock far from the prediction (receiver millisecond jump): restart the clock bias state."""
+    keys = inc.keys
+    clk_code_m = inc.values.atDouble(keys.c) * C_MPS
+    if abs(clk_code_m - flt.val[flt.ic]) > flt.p.clock_jump_m:
+        log.info("t=%.1f: receiver clock jump of %.0f m, clock state restarted", inc.t_gps_s,
+                 clk_code_m - flt.val[flt.ic])
+        ic = flt.ic
+        flt.P[ic, :] = 0.0
+        flt.P[:, ic] = 0.0
+        flt.P[ic, ic] = flt.p.clock_prior_sigma_m ** 2
+        flt.val[ic] = clk_code_m
+        counts["clock_resets"] += 1
+
+
+def _ambiguities(flt: _Filter, inc, e: GnssEpoch, priors_d, between_d, t: float) -> None:
+    """Apply the builder's arc decisions to the ambiguity states (module docstring)."""
+    new_keys = set(inc.new_amb_sigma)
+    for key, (prev_key, sig) in inc.new_amb_sigma.items():
+        if prev_key is not None and prev_key in flt.extra:
+            tie = between_d.get(key)
+            slip = float(tie.measured()) if tie is not None else 0.0
+            j = flt.extra.pop(prev_key)
+            flt.amb_last_t.pop(prev_key, None)
+            flt.extra[key] = j
+            flt.val[j] += slip
+            flt.P[j, j] += sig * sig
+        else:
+            pr = priors_d.get(key)
+            mean = float(pr.prior()) if pr is not None else float(inc.values.atDouble(key))
+            s = _sigma_of(pr) if pr is not None else sig
+            flt.add_state(key, mean, s * s)
+        flt.amb_last_t[key] = t
+    lam = {(s, str(b)): float(w) for s, b, w in zip(e.sats, e.bands, e.wavelength_m)}
+    tight = flt.ep.amb_tight_sigma2_cyc2
+    for ch, arc in flt.b.arcs.items():
+        if arc.last_t == t and arc.key not in new_keys and arc.key in flt.extra:
+            unit2 = lam.get(ch, 0.19) ** 2 if arc.metres else 1.0
+            j = flt.extra[arc.key]
+            flt.P[j, j] += tight * unit2
+            flt.amb_last_t[arc.key] = t
+    stale = [k for k, tl in flt.amb_last_t.items() if t - tl > flt.ep.amb_max_gap_s]
+    live = {a.key for a in flt.b.arcs.values()}
+    stale += [k for k in flt.amb_last_t if k not in live and k not in stale]
+    if stale:
+        flt.remove_states(stale)
+
+
+def _constants(flt: _Filter, inc, keys, priors_d, linear) -> None:
+    """New constant variables (O, I(s), R, K, G(k)) with their priors, then their exact linear ties."""
+    epoch_keys = {keys.x, keys.v, keys.b, keys.a, keys.c, keys.d}
+    added = []
+    for k in inc.values.keys():
+        if k in epoch_keys or k in flt.extra or _sym(k)[0] == "N":
+            continue
+        pr = priors_d.get(k)
+        scale = C_MPS if k == O_KEY else 1.0
+        if pr is not None:
+            flt.add_state(k, float(pr.prior()) * scale, (_sigma_of(pr) * scale) ** 2)
+        else:
+            flt.add_state(k, float(inc.values.atDouble(k)) * scale, flt.ep.constant_prior_sigma_m ** 2)
+        added.append(k)
+    if not added:
+        return
+    ties = [f for f in linear if all(k in flt.extra for k in f.keys()) and any(k in added for k in f.keys())]
+    if ties:
+        vals = flt.values(keys, {k for f in ties for k in f.keys()})
+        H, r = flt.map_rows(keys, [f.linearize(vals) for f in ties])
+        flt.update(H, r)
+
+
+def _iterated_update(flt: _Filter, keys, rows, needed, n_iter: int) -> None:
+    """Iterated EKF update (Gauss-Newton on prior + measurements) for the first epoch's wide priors."""
+    if not rows:
+        return
+    P0 = flt.P.copy()
+    acc = np.zeros(flt.n)            # accumulated correction from the prior mean
+    for it in range(n_iter):
+        vals = flt.values(keys, needed)
+        H, r = flt.map_rows(keys, [row.factor.linearize(vals) for row in rows])
+        # x_{i+1} - x_prior = K (r + H (x_i - x_prior)); apply the difference to the current state
+        PHt = P0 @ H.T
+        S = H @ PHt + np.eye(H.shape[0])
+        K = np.linalg.solve(S, PHt.T).T
+        target = K @ (r + H @ acc)
+        step = target - acc
+        flt.feedback(step)
+        acc = target
+        if np.max(np.abs(step[:3])) < 1e-4:
+            break
+    ikh = np.eye(flt.n) - K @ H
+    flt.P = ikh @ P0 @ ikh.T + K @ K.T
+    flt.P = 0.5 * (flt.P + flt.P.T)
+
+
+def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> None:
+    """Re-open the ambiguity of a channel whose phase keeps failing the innovation test."""
+    phase_ch = {(rows[j].sat, rows[j].band) for j in range(len(rows)) if rows[j].kind == "phase"}
+    bad = {(rows[j].sat, rows[j].band) for j in rejected if rows[j].kind == "phase"}
+    for ch in list(run):
+        if ch not in bad:
+            run.pop(ch)
+    sig2 = flt.p.amb_prior_sigma_cyc ** 2
+    for ch in bad:
+        run[ch] = run.get(ch, 0) + 1
+        if run[ch] >= flt.ep.amb_reset_after:
+            arc = flt.b.arcs.get(ch)
+            if arc is not None and arc.key in flt.extra:
+                j = flt.extra[arc.key]
+                unit2 = 1.0
+                if arc.metres:
+                    unit2 = 0.19 ** 2
+                flt.P[j, :] = 0.0
+                flt.P[:, j] = 0.0
+                flt.P[j, j] = sig2 * unit2
+                counts["ambiguity_resets"] += 1
+                log.info("ambiguity of %s re-opened after %d rejected epochs", ch, run[ch])
+            run.pop(ch)
+    del phase_ch
+
+
+def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, counts) -> None:
+    ep = flt.ep
+    speed = float(np.linalg.norm(flt.ins.vel_nav_mps))
+    facs = []
+    if stationary and speed < ep.immobility.speed_threshold_mps:
+        if ep.zupt:
+            facs.append(fv.zupt_factor(keys.v, ep.zupt_sigma_mps))
+            counts["zupt"] += 1
+        if ep.zaru:
+            sel = (imu.t_gps_s >= t - ep.immobility.window_s) & (imu.t_gps_s < t)
+            if sel.sum() >= 2:
+                w_ie = flt.earth.rates(flt.ins.pos_ecef_m, np.zeros(3))[0]
+                expected = flt.nav_R_body().T @ w_ie
+                # the builder's bias is that of uncorrected-for-scale rates; the scale part is negligible at rest
+                facs.append(fv.zaru_factor(keys.b, imu.gyro_radps[sel].mean(0), ep.zaru_sigma_radps, expected))
+                counts["zaru"] += 1
+    elif ep.nhc and speed > ep.nhc_min_speed_mps:
+        sig = fv.nhc_sigmas(speed, ep.vehicle.nhc_speed_factors, ep.vehicle.nhc_floor_mps)
+        body_R_vehicle = np.asarray(ep.vehicle.vehicle_R_body, float).T
+        off = fv.nhc_offset_body_mps(flt.omega_b, ep.vehicle.nhc_lever_arm_body_m)
+        facs.append(fv.nhc_factor(keys.x, keys.v, float(sig[0]), float(sig[1]), body_R_vehicle, off))
+        counts["nhc"] += 1
+    if not facs:
+        return
+    vals = flt.values(keys)
+    for f in facs:
+        H, r = flt.map_rows(keys, [f.linearize(vals)])
+        s_mat = H @ flt.P @ H.T + np.eye(H.shape[0])
+        if float(r @ np.linalg.solve(s_mat, r)) > chi2.ppf(1.0 - ep.constraint_pfa, H.shape[0]):
+            counts["rejected"] += 1
+            continue
+        flt.update(H, r)
+        vals = flt.values(keys)
+
+
+def _write(sol: Solution, i: int, t: float, flt: _Filter) -> None:
+    sol.t_gps_s[i] = t
+    sol.pos_ecef_m[i] = flt.antenna_ecef()
+    sol.clock_m[i] = flt.val[flt.ic]
+    nc = flt.n_core
+    j = flt.antenna_jacobian()
+    cov = j @ flt.P[:nc, :nc] @ j.T
+    if flt.use_imu:
+        r = flt.nav_R_body()
+        sol.vel_enu_mps[i] = flt.ins.vel_nav_mps + r @ np.cross(flt.omega_b, flt.lever)
+        sol.rpy_rad[i] = nav_R_body_to_rpy(r)
+    else:
+        r_en = flt.b.R_en
+        sol.vel_enu_mps[i] = r_en.T @ flt.val[3:6]
+        cov = r_en.T @ cov @ r_en
+    sol.std_enu_m[i] = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+
+def _keep_cov(flt: _Filter, i: int, cov_pv, imu_pos, imu_vel) -> None:
+    nc = flt.n_core
+    if flt.use_imu:
+        imu_pos[i] = flt.ins.pos_ecef_m
+        imu_vel[i] = flt.ins.vel_nav_mps
+        cov_pv[i] = flt.P[:6, :6]
+    else:
+        r_en = flt.b.R_en
+        imu_pos[i] = flt.val[0:3]
+        imu_vel[i] = r_en.T @ flt.val[3:6]
+        t6 = np.zeros((6, 6))
+        t6[:3, :3] = t6[3:, 3:] = r_en.T
+        cov_pv[i] = t6 @ flt.P[:6, :6] @ t6.T

@@ -1,0 +1,208 @@
+"""Score cycle-slip decisions against a simulation's truth (``events.csv`` of :mod:`fgo_nav.sim.campaign`).
+
+``events.csv`` columns: ``type,t_start_gps_s,t_end_gps_s,sat,receiver,band,size_cycles,lli_flagged`` with
+types ``slip`` (the ambiguity of a tracked channel jumps by ``size_cycles`` at ``t_start``),
+``loss_of_lock`` (the channel is lost from ``t_start`` and re-acquired at ``t_end`` with a new ambiguity,
+``size_cycles`` = new minus old), ``outage`` (receiver-wide) and ``nlos`` (ignored here).
+
+Scoring, per channel (sat, band) and decision epoch, against the single-difference truth jump = rover
+jumps minus base jumps since the channel's previous decision:
+
+* a channel-epoch is *linked* when the channel had a decision at the previous decision epoch, not more
+  than ``max_gap_s`` before, and no loss of lock or outage touched it in between; only linked
+  channel-epochs are scored (``satellite_epochs``); a channel back after missing epochs or a loss of
+  lock (within ``max_gap_s``) is a *re-acquisition*, scored apart (``relocks*``: exact when the decision
+  continues the arc with the true ambiguity change); the rest are new arcs by nature;
+* *plain* decision = ``ARC_CONTINUE`` with zero slip; *injected* = linked with a nonzero SD jump from
+  ``slip`` events; *detected* = injected and not plain; *false alarm* = linked, zero jump, not plain;
+* *repaired_exact* = injected, ``ARC_CONTINUE`` and slip equal to the truth; *repaired_wrong* = any
+  linked channel-epoch decided ``ARC_CONTINUE`` with a slip different from the truth, other than zero
+  (a zero on a slipped channel is a miss);
+* ``nlos_*``: the same restricted to channel-epochs whose satellite was received by reflection (the
+  simulated NLOS excess path changes the phase but not the Doppler: no slip, yet an inconsistent phase).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Iterable, Mapping
+
+from fgo_nav.errors import InputFileError
+from fgo_nav.records import ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW, SlipDecision
+
+EVENT_COLUMNS = ("type", "t_start_gps_s", "t_end_gps_s", "sat", "receiver", "band", "size_cycles", "lli_flagged")
+
+
+def read_events(path) -> list[dict]:
+    """Rows of an ``events.csv`` as dicts with typed values (times [s], size [cycles])."""
+    path = Path(path)
+    try:
+        fh = open(path, newline="")
+    except OSError as err:
+        raise InputFileError(path, f"cannot open: {err}") from err
+    rows = []
+    with fh:
+        rd = csv.reader(fh)
+        header = next(rd, None)
+        if header is None or tuple(h.strip() for h in header[:len(EVENT_COLUMNS)]) != EVENT_COLUMNS:
+            raise InputFileError(path, f"expected header {','.join(EVENT_COLUMNS)}, found {header}", 1)
+        for ln, r in enumerate(rd, start=2):
+            if not r:
+                continue
+            try:
+                rows.append({"type": r[0], "t_start": float(r[1]), "t_end": float(r[2]), "sat": r[3],
+                             "receiver": r[4], "band": r[5], "size": int(float(r[6])), "lli": int(float(r[7]))})
+            except (ValueError, IndexError) as err:
+                raise InputFileError(path, f"malformed event row {r}: {err}", ln) from err
+    return rows
+
+
+def _plain(d: SlipDecision) -> bool:
+    return d.action == ARC_CONTINUE and d.slip_cycles == 0.0
+
+
+def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_times: list | None = None,
+                            max_gap_s: float = 5.0, time_tol_s: float = 1e-3) -> dict:
+    """Detection, false alarms and repair of cycle-slip decisions against the simulated truth.
+
+    Args:
+        decisions_log: ``(t_gps_s, {(sat, band): SlipDecision})`` per epoch in time order (or a mapping
+            from time to decisions).
+        events_csv_path: the simulation's events.csv.
+        base_times: base epoch time per log entry (``GnssEpoch.base_t_gps_s``) for the base's events;
+            default: the rover time.
+        max_gap_s: the detector's ``max_gap_s`` (longer intervals start new arcs, not scored).
+        time_tol_s: tolerance when comparing event and epoch times [s].
+
+    Returns:
+        The metrics.json ``cycle_slips`` block (``injected``, ``detected``, ``missed``, ``false_alarms``,
+        ``satellite_epochs``, ``repaired_exact``) plus ``repaired_wrong``, ``detection_rate``,
+        ``false_alarm_rate``, the same figures on epochs with >= 5 slip-free satellites (``ge5_*``),
+        decision counts, re-acquisitions after a loss of lock (``relocks``, ``relocks_repaired_exact``),
+        and ``cs_free_rate`` per satellite (share of its decision epochs with every channel plain).
+    """
+    if isinstance(decisions_log, Mapping):
+        log = sorted(decisions_log.items())
+    else:
+        log = list(decisions_log)
+    events = read_events(events_csv_path)
+    if base_times is not None and len(base_times) != len(log):
+        raise ValueError(f"base_times has {len(base_times)} entries, the log {len(log)}")
+    times = [float(t) for t, _ in log]
+    btimes = [float(b) if b is not None else t for b, t in zip(base_times or times, times)]
+
+    # truth jumps and disturbances per channel: lists of (time, size) and (t0, t1)
+    jumps = {"rover": defaultdict(list), "base": defaultdict(list)}
+    cuts = {"rover": defaultdict(list), "base": defaultdict(list)}
+    relock_at = {"rover": defaultdict(list), "base": defaultdict(list)}
+    outages = {"rover": [], "base": []}
+    nlos = {"rover": defaultdict(list), "base": defaultdict(list)}
+    for ev in events:
+        rx = ev["receiver"] if ev["receiver"] in ("rover", "base") else None
+        if rx is None:
+            continue
+        key = (ev["sat"], ev["band"])
+        if ev["type"] == "slip":
+            jumps[rx][key].append((ev["t_start"], ev["size"]))
+        elif ev["type"] == "loss_of_lock":
+            cuts[rx][key].append((ev["t_start"], ev["t_end"]))
+            relock_at[rx][key].append((ev["t_end"], ev["size"]))
+        elif ev["type"] == "outage":
+            outages[rx].append((ev["t_start"], ev["t_end"]))
+        elif ev["type"] == "nlos":
+            nlos[rx][ev["sat"]].append((ev["t_start"], ev["t_end"]))
+
+    def _sum(lst, t0, t1):
+        return sum(s for t, s in lst if t0 + time_tol_s < t <= t1 + time_tol_s)
+
+    def _touched(rx, key, t0, t1):
+        for a, b in cuts[rx].get(key, ()):
+            if a <= t1 + time_tol_s and b > t0 + time_tol_s:
+                return True
+        for a, b in outages[rx]:
+            if a <= t1 + time_tol_s and b > t0 + time_tol_s:
+                return True
+        return False
+
+    def _nlos(sat, t0, t1):
+        return any(a <= t1 + time_tol_s and b >= t0 - time_tol_s for a, b in nlos["rover"].get(sat, ()))
+
+    out = dict(injected=0, detected=0, missed=0, false_alarms=0, satellite_epochs=0, repaired_exact=0,
+               nlos_satellite_epochs=0, nlos_false_alarms=0,
+               repaired_wrong=0, ge5_detected=0, ge5_repaired_exact=0, ge5_repaired_wrong=0, relocks=0,
+               relocks_repaired_exact=0, relocks_new_arc=0, relocks_wrong=0,
+               decisions={ARC_CONTINUE: 0, ARC_CONTINUE_FLOAT: 0, ARC_NEW: 0})
+    sat_n: dict[str, int] = defaultdict(int)
+    sat_free: dict[str, int] = defaultdict(int)
+    last_seen: dict = {}
+    prev_t = None
+    prev_tb = None
+    for j, (t, dec) in enumerate(log):
+        tb = btimes[j]
+        per_sat: dict[str, bool] = {}
+        scored = []
+        for key, d in dec.items():
+            out["decisions"][d.action] = out["decisions"].get(d.action, 0) + 1
+            per_sat[key[0]] = per_sat.get(key[0], True) and _plain(d) and not d.detected
+            last = last_seen.get(key)
+            last_seen[key] = (t, tb)
+            if last is None or t - last[0] > max_gap_s + time_tol_s:
+                continue
+            t0, tb0 = last
+            touched = (t0 != prev_t or _touched("rover", key, t0, t) or _touched("base", key, tb0, tb))
+            if touched:
+                # a short outage or loss of lock that the detector may bridge: score the re-acquisition
+                dn = _sum(relock_at["rover"].get(key, ()), t0, t) - _sum(relock_at["base"].get(key, ()), tb0, tb)
+                dn += _sum(jumps["rover"].get(key, ()), t0, t) - _sum(jumps["base"].get(key, ()), tb0, tb)
+                out["relocks"] += 1
+                if d.action == ARC_CONTINUE and d.slip_cycles == dn:
+                    out["relocks_repaired_exact"] += 1
+                elif d.action == ARC_NEW:
+                    out["relocks_new_arc"] += 1
+                elif d.action == ARC_CONTINUE:
+                    out["relocks_wrong"] += 1
+                continue
+            sd = _sum(jumps["rover"].get(key, ()), prev_t, t) - _sum(jumps["base"].get(key, ()), prev_tb, tb)
+            scored.append((key, d, sd, _nlos(key[0], prev_t, t)))
+        n_clean = len({k[0] for k, _d, sd, _n in scored if sd == 0})
+        for key, d, sd, is_nlos in scored:
+            out["satellite_epochs"] += 1
+            out["nlos_satellite_epochs"] += is_nlos
+            plain = _plain(d)
+            wrong = d.action == ARC_CONTINUE and d.slip_cycles != sd and d.slip_cycles != 0.0
+            out["repaired_wrong"] += wrong
+            if sd != 0:
+                out["injected"] += 1
+                if plain:
+                    out["missed"] += 1
+                else:
+                    out["detected"] += 1
+                exact = d.action == ARC_CONTINUE and d.slip_cycles == sd
+                out["repaired_exact"] += exact
+                if n_clean >= 5 and not plain:
+                    out["ge5_detected"] += 1
+                    out["ge5_repaired_exact"] += exact
+                    out["ge5_repaired_wrong"] += wrong
+            elif not plain:
+                out["false_alarms"] += 1
+                out["nlos_false_alarms"] += is_nlos
+        for sat, free in per_sat.items():
+            sat_n[sat] += 1
+            sat_free[sat] += free
+        prev_t, prev_tb = t, tb
+    clean = out["satellite_epochs"] - out["injected"]
+    out["detection_rate"] = out["detected"] / out["injected"] if out["injected"] else math.nan
+    out["false_alarm_rate"] = out["false_alarms"] / clean if clean else math.nan
+    out["ge5_exact_rate"] = out["ge5_repaired_exact"] / out["ge5_detected"] if out["ge5_detected"] else math.nan
+    out["ge5_wrong_rate"] = out["ge5_repaired_wrong"] / out["ge5_detected"] if out["ge5_detected"] else math.nan
+    out["cs_free_rate"] = {s: sat_free[s] / sat_n[s] for s in sorted(sat_n)}
+    return out
+
+
+def metrics_block(report: dict) -> dict:
+    """The ``cycle_slips`` block of metrics.json (INTERFACE.md) from :func:`evaluate_against_events`."""
+    return {k: int(report[k]) for k in ("injected", "detected", "missed", "false_alarms", "satellite_epochs",
+                                        "repaired_exact")}
