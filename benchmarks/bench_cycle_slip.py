@@ -1,7 +1,8 @@
 """Time the cycle-slip detector per epoch at 20 satellites (rover + base), with and without slips.
 
 Run: ``cd /work/main && python3 benchmarks/bench_cycle_slip.py``. Prints the median and 95th percentile
-of the wall time of ``CycleSlipDetector.process`` per epoch [ms]; the target is < 2 ms (median).
+of the wall time and of the thread CPU time (immune to other processes sharing the cores) of
+``CycleSlipDetector.process`` per epoch [ms]; the target is < 2 ms (median).
 """
 
 from __future__ import annotations
@@ -39,12 +40,13 @@ def bench(n_sats: int = 20, n_epochs: int = 600, aiding: bool = True, p_slip: fl
         ep = sim.observe(rs, bs, lli, zi)
         pred = MotionPrediction(sim.x - x0 + rng.normal(0, 0.03, 3), np.eye(3) * 0.03**2) if aiding else None
         epochs.append((ep, pred, sim.x + rng.normal(0, 2.0, 3)))
-    times = []
+    times, cpu = [], []
     for ep, pred, x in epochs:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         det.process(ep, pred, x if give_position else None)
         times.append(time.perf_counter() - t0)
-    return np.array(times[1:]) * 1e3
+        cpu.append(time.thread_time() - c0)
+    return np.array(times[1:]) * 1e3, np.array(cpu[1:]) * 1e3
 
 
 def main() -> None:
@@ -52,9 +54,9 @@ def main() -> None:
                       ("20 sats, unaided", dict(aiding=False)),
                       ("20 sats, aided, no slips", dict(aiding=True, p_slip=0.0, p_burst=0.0)),
                       ("20 sats, aided, code position fallback", dict(aiding=True, give_position=False))]:
-        ms = bench(**kw)
-        print(f"{label:45s} median {np.median(ms):.3f} ms  p95 {np.percentile(ms, 95):.3f} ms  "
-              f"max {ms.max():.3f} ms")
+        ms, cpu_ms = bench(**kw)
+        print(f"{label:42s} wall median {np.median(ms):.3f} ms  p95 {np.percentile(ms, 95):.3f} ms | "
+              f"CPU median {np.median(cpu_ms):.3f} ms  p95 {np.percentile(cpu_ms, 95):.3f} ms")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ Exit status 1 when any case failed.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 import tempfile
 import time
@@ -44,7 +43,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="seed of the case generator (CI uses 20261213)")
     ap.add_argument("--readers", default=",".join(RUNNERS), help="comma-separated subset of " + ",".join(RUNNERS))
     args = ap.parse_args(argv)
-    logging.disable(logging.CRITICAL)        # the readers' warnings are captured per case, not printed
+    # The readers' log messages are captured per case by fuzz_util.run_guarded (the obs test checks the count
+    # of malformed epochs in them): do not disable logging here.
     n_fail = 0
     t_all = time.perf_counter()
     for name in args.readers.split(","):

@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fgo_nav.ambiguity import ArParams, lambda_ils, resolve  # noqa: E402
+from fgo_nav.ambiguity import ArParams, lambda_ils, resolve
 
 LAM_L1_M = 299_792_458.0 / 1575.42e6
 
@@ -83,9 +83,9 @@ def main() -> None:
                 else:
                     q = gnss_cov(n, float(case.split()[1]), rng)
                 a = rng.integers(-1000, 1000, n) + rng.multivariate_normal(np.zeros(n), q)
-                ts.append(median_ms(lambda: lambda_ils(a, q), 3))
+                ts.append(median_ms(lambda a=a, q=q: lambda_ils(a, q), 3))
                 if case != "random":
-                    tr.append(median_ms(lambda: resolve(a, q, ArParams()), 1))
+                    tr.append(median_ms(lambda a=a, q=q: resolve(a, q, ArParams()), 1))
                 if have_rtk:
                     tc.append(1e3 * min(rtklib_call(a, q) for _ in range(3)))
             r = f"{statistics.median(tr):12.2f}" if tr else f"{'-':>12}"

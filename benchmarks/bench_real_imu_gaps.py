@@ -133,7 +133,8 @@ def main(argv=None) -> None:
     for n in names:
         extra = ""
         if not args.no_batch:
-            extra = f", batch LM iterations {res[n]['batch_info'].get('lm_iterations')}, fit rms {res[n]['fit_rms_m']:.3f} m"
+            extra = (f", batch LM iterations {res[n]['batch_info'].get('lm_iterations')}, "
+                     f"fit rms {res[n]['fit_rms_m']:.3f} m")
         print(f"{n}: causal {res[n]['causal_runtime_s']:.1f} s, total {res[n]['runtime_s']:.1f} s, "
               f"stationary epochs {res[n]['stationary_epochs']}{extra}")
 

@@ -144,7 +144,9 @@ def run_fixed_lag(bld, lag_s: float = 10.0, exact: bool = True):
             j = nhc_at[i]
             f = nhc_factor(s.x_keys[j], s.v_keys[j], *s.sigmas[j], bld.body_R_vehicle, s.offsets[j])
         per_epoch.setdefault(k, []).append(f)
-    smoother = gtsam.IncrementalFixedLagSmoother(lag_s)
+    isam_p = gtsam.ISAM2Params()
+    isam_p.setFactorization("QR")  # Cholesky fails in the outages (GTSAM_NOTES pitfall 4)
+    smoother = gtsam.IncrementalFixedLagSmoother(lag_s, isam_p)
     t = bld.prob.t_gps_s
     lat = []
     for k in range(len(t)):
@@ -337,20 +339,23 @@ def main(argv=None) -> None:
             print(f"  {name} run: {dt:.2f} s {info}", flush=True)
         rows[name] = (times, info)
         ests[name] = est
-    g_exact = exact_graph(bld)
-    times = []
-    for _ in range(exact_runs):
-        dt, est, info = run_exact(g_exact, bld.values)
-        times.append(dt)
-        print(f"  exact run: {dt:.1f} s", flush=True)
-    rows["exact CustomFactor"] = (times, info)
-    ests["exact CustomFactor"] = est
+    if exact_runs > 0:
+        g_exact = exact_graph(bld)
+        times = []
+        for _ in range(exact_runs):
+            dt, est, info = run_exact(g_exact, bld.values)
+            times.append(dt)
+            print(f"  exact run: {dt:.1f} s", flush=True)
+        rows["exact CustomFactor"] = (times, info)
+        ests["exact CustomFactor"] = est
 
     print("\nLevenberg-Marquardt, median of runs [s]")
     for name, (times, info) in rows.items():
         print(f"{name:>26}: {np.median(times):8.2f}  (runs {', '.join(f'{x:.2f}' for x in times)}; {info})")
-    dp, dv = max_diff(ests["container + outer loop"], ests["exact CustomFactor"], args.epochs)
-    print(f"container vs exact solution: max position difference {dp * 1e3:.5f} mm, velocity {dv * 1e3:.5f} mm/s")
+    if "exact CustomFactor" in ests:
+        dp, dv = max_diff(ests["container + outer loop"], ests["exact CustomFactor"], args.epochs)
+        print(f"container vs exact solution: max position difference {dp * 1e3:.5f} mm, "
+              f"velocity {dv * 1e3:.5f} mm/s")
     truth = sim.pos_nav_m[idx]
     for name, est in ests.items():
         e = np.array([est.atPose3(X(k)).translation() for k in range(args.epochs)]) - truth

@@ -211,12 +211,15 @@ def nhc_linear_factor(x_key: int, v_key: int, nav_T_body: gtsam.Pose3, vel_nav_m
 _UNIT2 = gtsam.noiseModel.Unit.Create(2)
 
 
-def _container(x_key, v_key, pose, vel, A_pose, A_vel, b) -> gtsam.LinearContainerFactor:
+def _container(x_key, v_key, pose, vel, A_pose, A_vel, b, values: gtsam.Values | None = None
+               ) -> gtsam.LinearContainerFactor:
     jf = gtsam.JacobianFactor(x_key, A_pose, v_key, A_vel, b, _UNIT2)
-    lin = gtsam.Values()
-    lin.insert(x_key, pose)
-    lin.insert(v_key, vel)
-    return gtsam.LinearContainerFactor(jf, lin)
+    if values is None:
+        values = gtsam.Values()
+        values.insert(x_key, pose)
+        values.insert(v_key, vel)
+    # the container copies only its own keys out of ``values`` (1 us, against 28 us for a fresh Values)
+    return gtsam.LinearContainerFactor(jf, values)
 
 
 class NhcSlots:
@@ -247,7 +250,8 @@ class NhcSlots:
         vel = values.atVector(v_key)
         e, Hp, Hv = nhc_error_and_jacobians(pose.rotation().matrix(), vel, self.vehicle_R_body, off)
         w = 1.0 / np.array([sigma_lat_mps, sigma_vert_mps], float)
-        self.graph.add(_container(x_key, v_key, pose, vel, w[:, None] * Hp[0], w[:, None] * Hv[0], -w * e[0]))
+        self.graph.add(_container(x_key, v_key, pose, vel, w[:, None] * Hp[0], w[:, None] * Hv[0], -w * e[0],
+                                  values))
         slot = self.graph.size() - 1
         self.slots.append(slot)
         self.x_keys.append(x_key)
@@ -278,8 +282,8 @@ class NhcSlots:
 def relinearize_nhc(graph_slots: NhcSlots, values: gtsam.Values) -> None:
     """Rebuild every NHC container of ``graph_slots`` at ``values`` (in place, ``graph.replace``).
 
-    The Jacobians of all epochs are computed in one vectorised numpy call; only the construction of the
-    ``JacobianFactor``/``LinearContainerFactor`` objects loops in Python (about 10 us an epoch).
+    The Jacobians of all epochs are computed in one vectorised numpy call; only reading the states and
+    constructing the ``JacobianFactor``/``LinearContainerFactor`` objects loops in Python.
     """
     s = graph_slots
     if not s.slots:
@@ -293,7 +297,7 @@ def relinearize_nhc(graph_slots: NhcSlots, values: gtsam.Values) -> None:
     Av = w[:, :, None] * Hv
     b = -w * e
     for i, slot in enumerate(s.slots):
-        s.graph.replace(slot, _container(s.x_keys[i], s.v_keys[i], poses[i], vels[i], Ap[i], Av[i], b[i]))
+        s.graph.replace(slot, _container(s.x_keys[i], s.v_keys[i], poses[i], vels[i], Ap[i], Av[i], b[i], values))
 
 
 @dataclass
@@ -309,30 +313,44 @@ class NhcSolveInfo:
 def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, slots: NhcSlots,
                       lm_params: gtsam.LevenbergMarquardtParams | None = None, max_rounds: int = 6,
                       tol: float = 1.0e-4) -> tuple[gtsam.Values, NhcSolveInfo]:
-    """Outer loop: LM solve, re-linearise the NHC containers at the solution, until the states settle.
+    """Outer loop: solve, re-linearise the NHC containers at the solution, until the states settle.
+
+    Round 1 is a full Levenberg-Marquardt solve; later rounds start at a converged point of a nearly identical
+    problem, so each is one Gauss-Newton step (one linearisation and one elimination), with a fall-back to LM
+    if that step does not lower the error. The rounds contract by about 100x each (measured: 2.3 m, 2.2 mm,
+    0.02 mm, 0.3 um on a simulated drive).
 
     Args:
         graph: the graph holding the containers of ``slots``.
         initial: initial values.
         slots: the NHC containers (re-linearised at ``initial`` first).
-        lm_params: Levenberg-Marquardt parameters (default GTSAM's).
-        max_rounds: upper bound on LM solves.
-        tol: stop when no pose/velocity tangent component changed by more than this between two rounds
+        lm_params: Levenberg-Marquardt parameters of round 1 and of fall-backs (default GTSAM's).
+        max_rounds: upper bound on rounds.
+        tol: stop when no pose/velocity tangent component changed by more than this in a round
             (metres, metres/second and radians alike).
 
     Returns:
-        (solution, info).
+        (solution, info); ``info.lm_iterations`` holds LM iterations (round 1, fall-backs) or 1 per GN step.
     """
     params = lm_params or gtsam.LevenbergMarquardtParams()
     info = NhcSolveInfo()
     keys = list(slots.x_keys) + list(slots.v_keys)
     current = initial
-    for _ in range(max_rounds):
+    for r in range(max_rounds):
         relinearize_nhc(slots, current)
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, current, params)
-        new = opt.optimize()
+        new = None
+        if r > 0:
+            gn = gtsam.GaussNewtonOptimizer(graph, current, gtsam.GaussNewtonParams())
+            gn.iterate()
+            cand = gn.values()
+            if graph.error(cand) <= graph.error(current) * (1.0 + 1e-9):
+                new = cand
+                info.lm_iterations.append(1)
+        if new is None:
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, current, params)
+            new = opt.optimize()
+            info.lm_iterations.append(int(opt.iterations()))
         info.rounds += 1
-        info.lm_iterations.append(int(opt.iterations()))
         change = _values_change(current, new, keys)
         info.max_change_m.append(change)
         current = new

@@ -92,7 +92,10 @@ def allan_deviation(x: np.ndarray, rate_hz: float, n_taus: int = 80, max_tau_s: 
         n_taus: number of log-spaced cluster times.
         max_tau_s: largest cluster time (default: a quarter of the duration).
     """
-    import allantools
+    try:
+        import allantools
+    except ImportError:
+        raise FgoNavError("the Allan analysis needs the allantools package: pip install allantools") from None
 
     x = np.asarray(x, float)
     dur = len(x) / rate_hz

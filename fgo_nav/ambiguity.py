@@ -345,9 +345,10 @@ class ArParams:
     partial: bool = True
 
     @classmethod
-    def from_config(cls, cfg, **overrides) -> "ArParams":
+    def from_config(cls, cfg, **overrides) -> ArParams:
         """From a :class:`fgo_nav.config.AmbiguityConfig`."""
-        kw = dict(ratio_nominal=cfg.ratio_threshold, min_success_rate=cfg.min_success_rate, min_fix=cfg.min_fix_sats)
+        kw = {"ratio_nominal": cfg.ratio_threshold, "min_success_rate": cfg.min_success_rate,
+              "min_fix": cfg.min_fix_sats}
         kw.update(overrides)
         return cls(**kw)
 
@@ -393,7 +394,7 @@ def validate_set(a_float, q, params: ArParams) -> tuple[bool, IlsResult | None, 
     zmat, lmat, d = decorrelate(0.5 * (q + q.T))
     ps = bootstrap_success_rate(d)
     thr = ratio_threshold(n, params.ratio_rule, params.ratio_nominal, params.ratio_alpha, params.ratio_min)
-    fig = dict(success_rate=ps, threshold=thr, ratio=math.nan, s1=math.nan, s2=math.nan, reason="")
+    fig = {"success_rate": ps, "threshold": thr, "ratio": math.nan, "s1": math.nan, "s2": math.nan, "reason": ""}
     if ps < params.min_success_rate:
         fig["reason"] = f"success rate {ps:.6f} < {params.min_success_rate}"
         return False, None, fig
@@ -437,7 +438,7 @@ def resolve(a_float, q, params: ArParams | None = None, drop_priority=None) -> A
         try:
             ok, ils, fig = validate_set(a[idx], qs, p)
         except (ValueError, np.linalg.LinAlgError) as err:
-            ok, ils, fig = False, None, dict(reason=f"bad covariance: {err}")
+            ok, ils, fig = False, None, {"reason": f"bad covariance: {err}"}
         n_tried += 1
         res = ArResult(ok, np.zeros(n, bool), np.full(n, np.nan), fig.get("ratio", math.nan),
                        fig.get("threshold", math.nan), fig.get("success_rate", math.nan), fig.get("s1", math.nan),

@@ -84,14 +84,7 @@ def check_available(specs: list[RunSpec], available: dict | None = None) -> None
     """Raise one :class:`FgoNavError` naming every requested run whose estimator is not in this build."""
     from .pipeline import available_modes
 
-    have = dict(available if available is not None else available_modes())
-    if available is None:
-        # available_modes() sees that the module exists; an estimator still being written may not yet have
-        # its entry point, which would surface as a traceback half-way through the comparison
-        have["graph"] = have.get("graph", False) and _has_entry(
-            "fgo_nav.estimators.graph", "solve_campaign", ("camp", "mode", "solver"), ("init", "on_epoch"))
-        have["ekf"] = have.get("ekf", False) and _has_entry("fgo_nav.estimators.ekf", "solve_ekf", ("camp", "mode"),
-                                                            ("on_epoch",))
+    have = available if available is not None else available_modes()
     missing = []
     for s in specs:
         if s.solver == "wls":
@@ -107,28 +100,6 @@ def check_available(specs: list[RunSpec], available: dict | None = None) -> None
         if have.get("ekf"):
             avail.append("MODE:ekf")
         raise FgoNavError(f"not available in this build: {', '.join(missing)}; available: {', '.join(avail)}")
-
-
-def _has_entry(module: str, func: str, args: tuple = (), kwargs: tuple = ()) -> bool:
-    """The module imports and ``func`` takes the arguments :func:`fgo_nav.pipeline.solve` passes it."""
-    import importlib
-    import inspect
-
-    try:
-        f = getattr(importlib.import_module(module), func, None)
-    except ImportError:
-        return False
-    if not callable(f):
-        return False
-    try:
-        inspect.signature(f).bind(*args, **{k: None for k in kwargs})
-    except TypeError:
-        log.warning("%s.%s does not take the arguments pipeline.solve passes: treated as not available",
-                    module, func)
-        return False
-    except ValueError:  # no signature (builtin): trust it
-        pass
-    return True
 
 
 def rtklib_posmodes_for(specs: list[RunSpec], explicit: str | None = None) -> list[str]:
@@ -335,10 +306,11 @@ def compare(cfg: Config, runs: list[RunSpec] | str, out_dir, rtklib: bool | str 
     notes: list[str] = []
     from .progress import Progress
 
-    prog = Progress(len(specs) + len(rt_modes), "compare", unit="runs")
     for s in specs:
         log.info("running %s", s.label)
-        sol = pipeline.solve(camp, s.mode, s.solver)
+        # the online estimators report each epoch (on_epoch(i, row)): a progress line on a terminal
+        with Progress(len(camp.epochs), s.label) as prog:
+            sol = pipeline.solve(camp, s.mode, s.solver, on_epoch=lambda *a, _p=prog, **k: _p.update())
         if sol.solver and sol.solver != s.solver:
             notes.append(f"{s.label}: the estimator reported solver {sol.solver!r}")
         sols[s.label] = sol
@@ -348,7 +320,6 @@ def compare(cfg: Config, runs: list[RunSpec] | str, out_dir, rtklib: bool | str 
         mets[s.label] = m
         rows.append(table_row(s.label, sol, m))
         _write_tables(out, cfg, rows, notes)  # after each run, so an error later keeps what was computed
-        prog.update()
     if rt_modes:
         from .rtklib import RTKLIB_LABELS, rtklib_version, solve_rtklib
 
@@ -361,7 +332,6 @@ def compare(cfg: Config, runs: list[RunSpec] | str, out_dir, rtklib: bool | str 
             mets[label] = m
             rows.append(table_row(label, sol, m))
             _write_tables(out, cfg, rows, notes)
-            prog.update()
             files += [run.conf_path, run.pos_path]
             if m is not None:
                 from .evaluate import write_metrics
@@ -369,7 +339,6 @@ def compare(cfg: Config, runs: list[RunSpec] | str, out_dir, rtklib: bool | str 
                 files.append(write_metrics(rt_dir / f"metrics_{pm}.json", m))
         notes.append(f"RTKLIB: {rtklib_version(run.pos_path) or 'rnx2rtkp'}, forward filter, configuration in rtklib/*.conf; "
                      "its runtime includes reading the RINEX files, ours does not (the campaign is read once)")
-    prog.close()
     if camp.reference is None:
         notes.append("no reference trajectory in the configuration: errors and availability are not computed")
     if ts is not None or te is not None:

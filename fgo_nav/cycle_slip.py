@@ -8,28 +8,39 @@ displacement) each channel i linked to its previous observation gives two betwee
 
 Both are corrected by the paper's delta-rho_corr: the between-epoch range change computed at the
 previous rover position (linearised at the predicted position), the satellite clock change and the
-modelled troposphere/ionosphere change, so that what remains is ``-e_i(k) . dX + ddt (+ lambda_i CS_i)``
+troposphere change (2.3 m / sin el from our own geometry: the epoch's ``tropo_m`` comes from the
+pairing's rough position and jumps with it), so that what remains is ``-e_i(k) . dX + ddt (+ lambda_i CS_i)``
 with the rover displacement ``dX`` [m] and the receiver clock change ``ddt`` [m] as common unknowns.
 
 The four steps, per epoch:
 
 1. Doppler-predicted phase test: ``|dPhi_i - dP_i - c|`` against ``T(pfa_step1) sigma_i + margin_cycles
    lambda_i``; ``c`` is the common receiver clock jump that a Doppler cannot see (ms clock steering),
-   estimated jointly as the median over the channels. LLI-flagged (loss of lock or half cycle) and
+   estimated jointly as the offset with the largest consensus set (0 preferred), which unlike a median
+   survives more than half of the channels slipping at once. LLI-flagged (loss of lock or half cycle) and
    below-mask channels go to F whatever their test value.
-2. S = channels that passed (augmented to ``min_s_size`` with the smallest test values among the
-   non-flagged ones). Weighted least squares on the S phases (unknowns dX, ddt), plus the inertial
-   prediction rows (predicted displacement with its covariance and, if given, the predicted clock
-   change) when ``inertial_aiding``. A chi-square test (``pfa_step2``) confirms S. Beyond the paper:
-   when it fails and the redundancy allows identification (>= 2), the most inconsistent row (w-test,
-   or the prediction block as a whole) is removed and the test repeated (data snooping as in the
-   paper's innovation test of section 4.3), instead of giving up on S at once.
+2. S = channels that passed (augmented to ``min_s_size - n_prediction_rows`` with the smallest test
+   values among the non-flagged ones). Weighted least squares on the S phases (unknowns dX, ddt), plus
+   the inertial prediction rows (predicted displacement with its covariance and, if given, the predicted
+   clock change) when ``inertial_aiding``. A chi-square test (``pfa_step2``) confirms S. Beyond the
+   paper (each measured on the synthetic tests, see tests/test_cycle_slip.py):
+
+   * data snooping when the test fails: removing row i lowers the chi-square by exactly its w-test
+     squared; the row whose removal alone makes the test pass is removed (several such rows: the
+     culprit is not identifiable, stop), else the largest w-test (the prediction rows are never removed);
+     at least 2 redundancies must remain after a removal;
+   * control: an S row of low redundancy absorbs its own slip into dX; rows whose minimal detectable
+     slip exceeds ``max_mdb_cycles`` are moved to F (their slips are estimated like the others);
+   * recovery: at pfa 0.2 one slip-free S in five fails; without an identifiable culprit S is still
+     accepted when it passes the chi-square and all w-tests at ``pfa_step2_recover`` and is controlled
+     at that level (the paper would declare every channel slipped).
 3. S confirmed (case a): the slips of F are estimated with the S phases as precise constraints,
    ``CS_i = (dPhi_i - H_i theta) / lambda_i`` with the full covariance ``(R_F + H_F C_theta H_F^T) /
    lambda lambda^T``. Otherwise (case b): theta comes from the Dopplers of all channels (and the
    prediction) and the slips of ALL channels are estimated. With the inertial prediction, S needs only
    ``5 - n_prediction_rows`` phases (e.g. 2 with a position prediction, 1 with position and clock) - the
-   paper's future work for fewer than 4-5 slip-free satellites.
+   paper's future work for fewer than 4-5 slip-free satellites. (The paper's case a also carries the F
+   Dopplers; at 1/400 of a phase row's weight they do not change theta, and NLOS Dopplers could bias it.)
 4. Output per channel: ``ARC_CONTINUE`` (slip-free, or integer-repaired), ``ARC_CONTINUE_FLOAT`` (float
    estimate, variance ``float_sigma2_cyc2``) or ``ARC_NEW`` (no usable link: first epoch, gap, method
    ``reset``/``lli-only`` rules, estimate less precise than the float tie).
@@ -45,6 +56,11 @@ The BASE (static, known position ``epoch.base_pos_ecef_m``) has exactly known be
 no Doppler in :class:`GnssEpoch`: its only common unknown is its clock change, estimated robustly (median,
 then WLS with chi-square and data snooping), so its slips are found from the phases alone. The
 single-difference decision combines both: ``slip = rover - base``, the worse action, summed variances.
+
+Noise model: sigma of a phase = ``phase_sigma_m`` x 10^(-(C/N0 - 45)/20) (``weighting="cn0"``), of a
+Doppler likewise; half-cycle flagged channels are allowed half-integer slips. Known limits: a
+non-integer phase jump (NLOS path change) whose fraction happens to lie near an integer passes the
+integer validation; 1-cycle slips on channels below ~28 dB-Hz are near the model's detection limit.
 
 A channel whose previous observation is not at the previous epoch (a short outage, up to ``max_gap_s``)
 is still linked: the phase-derived displacements and clock changes of the intermediate epochs are
@@ -109,6 +125,8 @@ class CycleSlipParams:
         max_cn0_jump_db: a channel whose C/N0 changed more since its previous epoch goes to F and is not
             integer-fixed (new propagation path, e.g. the onset of a reflection) [dB]; None: off (on the
             simulated urban canyon it removed no wrong repair and added false alarms).
+        clock_drift_rw_mps: random walk of the receiver clock drift [m/s per sqrt(s)] (TCXO ~0.2): a
+            common error of the Doppler-integrated clock change, added in case b.
         max_mdb_cycles: largest minimal detectable slip (80% power) of a row kept in S [cycles]; S rows
             of lower redundancy go to F.
         max_wtest_correlation: snooping stops (S not confirmed) when the two largest w-tests are
@@ -137,6 +155,7 @@ class CycleSlipParams:
     max_exclusions: int = 12
     max_wtest_correlation: float = 0.9
     pfa_step2_recover: float | None = 0.001
+    clock_drift_rw_mps: float = 0.2
     max_cn0_jump_db: float | None = None
     max_mdb_cycles: float = 2.0
 
@@ -185,7 +204,9 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
 
     Sequential conditional rounding, always fixing next the value with the smallest CONDITIONAL
     standard deviation (given the values already fixed): a slip poorly known on its own becomes precise
-    once the others are fixed, because they share the displacement/clock estimate.
+    once the others are fixed, because they share the displacement/clock estimate. The fixed set must pass
+    the joint residual test, else nothing is fixed (one non-integer value, e.g. a reflection's path
+    change, leaves the whole set float).
 
     Args:
         a: float estimates (m,) [cycles].
@@ -455,7 +476,6 @@ class CycleSlipDetector:
             chain.append(ch)
         chain = [c for c in chain if c is not None]
         L = np.flatnonzero(link)
-        theta_store = None
         if L.size == 0:
             self._chain.add(k, None, None)
             return side
@@ -551,10 +571,10 @@ class CycleSlipDetector:
         last = None
         snooped: list[int] = []
         use_prior = pri_a is not None
-        def solve(si_, with_prior=True):
+        def solve(si_, with_prior=None):
             a_ = h[si_] * w_phi[si_, None]
             y_ = y_phi[si_] * w_phi[si_]
-            if with_prior and use_prior:
+            if use_prior if with_prior is None else with_prior:
                 a_ = np.vstack([a_, pri_a])
                 y_ = np.concatenate([y_, pri_y])
             dof_ = a_.shape[0] - 4
@@ -582,8 +602,9 @@ class CycleSlipDetector:
             _, _, v, lev = sol
             chi = float(v @ v)
             last = (si, sol, chi, dof)
-            log.debug("step2 |S|=%d prior=%s dof=%d chi2=%.2f thr=%.2f", si.size, use_prior, dof, chi,
-                      _chi2_thr(dof, p.pfa_step2))
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("step2 |S|=%d prior=%s dof=%d chi2=%.2f thr=%.2f", si.size, use_prior, dof, chi,
+                          _chi2_thr(dof, p.pfa_step2))
             if chi <= _chi2_thr(dof, p.pfa_step2):
                 confirmed = True
                 break
@@ -595,6 +616,9 @@ class CycleSlipDetector:
             r = np.maximum(1.0 - lev, 1e-9)
             w2 = v[: si.size] ** 2 / r[: si.size]
             worst = int(np.argmax(w2))
+            if w2[worst] <= self._t1**2:
+                # no row is an outlier (the chi-square failed by accumulation): nothing to identify
+                break
             # removing row i lowers the chi-square by exactly w_i^2: when exactly one removal passes, the
             # culprit is identified; when several do, it is not (a wrong choice would hide the slip)
             passing = np.flatnonzero(chi - w2 <= _chi2_thr(dof - 1, p.pfa_step2))
@@ -611,19 +635,10 @@ class CycleSlipDetector:
                 corr = -(ai @ c @ aj) / math.sqrt(max(r[worst] * r[second], 1e-18))
                 if abs(corr) > p.max_wtest_correlation:
                     break
-            log.debug("  S=%s w=%s stat1=%s v_pri=%s", L[si], np.sqrt(w2).round(1), stat1[si].round(1),
-                      v[si.size:].round(1))
-            if use_prior:
-                # block test of the prediction: chi-square decrease when its rows are removed
-                a_s = a_rows[: si.size]
-                sol_np = _wls(a_s, y_rows[: si.size]) if si.size >= 4 else None
-                if sol_np is not None:
-                    d_chi = chi - float(sol_np[2] @ sol_np[2])
-                    p_blk = float(_st.chi2.sf(max(d_chi, 0.0), n_pri))
-                    p_row = math.erfc(math.sqrt(0.5 * float(w2[worst])))
-                    if p_blk < p_row and si.size - 4 >= 1:
-                        use_prior = False
-                        continue
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("  S=%s w=%s stat1=%s", L[si], np.sqrt(w2).round(1), stat1[si].round(1))
+            # the prediction is never excluded here: without it a free displacement absorbs several
+            # corrupted phases at once; a wrong prediction leads to case b (floats), which is safe
             in_s[si[worst]] = False
             snooped.append(si[worst])
             last = None
@@ -636,6 +651,10 @@ class CycleSlipDetector:
             got = self._controlled(*last, var_phi, lam_l, solve, p.pfa_step2_recover, True)
             if got is not None:
                 self.stats["s_recovered"] = self.stats.get("s_recovered", 0) + 1
+        if got is None and pri_a is not None:
+            got = self._prediction_anchored_s(prediction, y_phi, var_phi, e, eligible, lam_l, solve)
+            if got is not None:
+                use_prior = True
         confirmed = got is not None
         if confirmed:
             in_s[:] = False
@@ -672,7 +691,12 @@ class CycleSlipDetector:
                 self._chain.add(k, None, None)
                 side.detected[L] = forced
                 return side
-            theta, c_theta = sol[0], sol[1]
+            theta, c_theta = sol[0], sol[1].copy()
+            # the Dopplers share one error: the receiver clock drift wanders within the interval, which the
+            # trapezoid misses identically on every channel; left out, the clock (hence a common integer
+            # shift of all slips) looks better known than it is
+            dt_e = t - self._t_prev
+            c_theta[3, 3] += (p.clock_drift_rw_mps * dt_e**1.5) ** 2 / 12.0
             est = np.arange(L.size)
             a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
             fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~cn0_jump[est])
@@ -711,6 +735,39 @@ class CycleSlipDetector:
                 return None
             sol, chi, dof = got
         return None
+
+    def _prediction_anchored_s(self, prediction, y_phi, var_phi, e, eligible, lam_l, solve):
+        """S from the inertial prediction when the Doppler-screened S cannot be confirmed.
+
+        With many corrupted phases at once (slips, reflections) data snooping cannot untangle S; the
+        predicted displacement can: each phase minus its predicted range change leaves the clock change
+        plus noise, and the channels agreeing on one clock change (consensus, as in step 1) form a new S,
+        confirmed by the same chi-square and control tests. This is what lets fewer than 4-5 slip-free
+        satellites still be used (the paper's future work).
+        """
+        p = self.params
+        dx = np.asarray(prediction.delta_pos_ecef_m, float).reshape(3)
+        cov = np.asarray(prediction.cov_delta_pos_m2, float).reshape(3, 3)
+        r = y_phi + e @ dx
+        var_r = var_phi + np.einsum("ij,jk,ik->i", e, cov, e)
+        thr = self._t1 * np.sqrt(var_r)
+        if not eligible.any():
+            return None
+        # no preferred value here (the clock change is arbitrary): an ambiguous consensus gives up
+        c = _unique_consensus(r[eligible], thr[eligible])
+        if c is None:
+            return None
+        si = np.flatnonzero(eligible & (np.abs(r - c) <= thr))
+        if si.size == 0:
+            return None
+        got = solve(si, True)
+        if got is None:
+            return None
+        sol, chi, dof = got
+        out = self._controlled(si, sol, chi, dof, var_phi, lam_l, lambda s_: solve(s_, True), p.pfa_step2, False)
+        if out is not None:
+            self.stats["s_from_prediction"] = self.stats.get("s_from_prediction", 0) + 1
+        return out
 
     @staticmethod
     def _slip_floats(est, y, var, h, theta, c_theta, lam_l):
@@ -837,8 +894,8 @@ class CycleSlipDetector:
             lev = w / np.sum(w)
             in_s[si[int(np.argmax(v**2 / (1.0 - lev)))]] = False
         if not confirmed:
-            log.debug("base case b: sats %s y-med %s sd %s", [epoch.sats[i] for i in L], (y - med).round(4),
-                      sd.round(4))
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("base case b: sats %s y-med %s", [epoch.sats[i] for i in L], (y - med).round(4))
             self.stats["base_case_b"] = self.stats.get("base_case_b", 0) + 1
             side.detected[L] = True
             self._base_chain.add(k, None, None)
@@ -941,6 +998,19 @@ class CycleSlipDetector:
 
 
 # ----------------------------------------------------------------------------------------------------
+def _unique_consensus(r: np.ndarray, thr: np.ndarray) -> float | None:
+    """Offset agreed by the largest set of residuals, or None when a disjoint set is as large [m]."""
+    if r.size == 0:
+        return None
+    inl = np.abs(r[:, None] - r[None, :]) <= thr[:, None]
+    cnt = inl.sum(axis=0)
+    j = int(np.argmax(cnt))
+    rivals = np.flatnonzero((cnt == cnt[j]) & ~np.any(inl & inl[:, [j]], axis=0))
+    if rivals.size:
+        return None
+    return float(np.median(r[inl[:, j]]))
+
+
 def _consensus_offset(r: np.ndarray, thr: np.ndarray) -> float:
     """Common offset of residuals that most of them agree with (0 preferred on ties) [m].
 

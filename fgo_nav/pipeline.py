@@ -170,7 +170,27 @@ def slip_source(cfg: Config, mode: str):
 
 def constraint_providers(cfg: Config, camp: Campaign, mode: str):
     """Vehicle-constraint factor providers for the graph (ZUPT/ZARU/NHC), when the mode has an IMU."""
-    return None
+    c = cfg.constraints
+    if camp.imu is None or not (c.zupt or c.zaru or c.nhc):
+        return None
+    from factors.vehicle import VehicleConstraintParams, VehicleConstraintProvider
+
+    from .frames import ENU_R_NED, rpy_to_nav_R_body
+    from .immobility import ImmobilityParams
+
+    # [imu] body_to_vehicle_rpy_deg: roll/pitch/yaw of the vehicle frame w.r.t. the IMU body (both FRD), i.e.
+    # the rotation body_R_vehicle; the NHC holds in the vehicle frame
+    r, p_, y = np.radians(cfg.imu.body_to_vehicle_rpy_deg)
+    vehicle_R_body = (ENU_R_NED.T @ rpy_to_nav_R_body(r, p_, y)).T
+    vp = VehicleConstraintParams(nhc_speed_factors=tuple(c.nhc_sigma_factor),
+                                 nhc_floor_mps=(c.nhc_sigma_floor_mps, c.nhc_sigma_floor_mps),
+                                 zupt_sigma_mps=c.zupt_sigma_mps, zaru_sigma_radps=tuple(c.zaru_sigma_radps),
+                                 vehicle_R_body=vehicle_R_body)
+    imm = ImmobilityParams(window_s=c.immobility_window_s, speed_threshold_mps=c.immobility_speed_mps,
+                           acc_std_factor=c.immobility_acc_std_factor,
+                           sigma_acc0_mps2=getattr(c, "sigma_acc0_mps2", None))
+    return [VehicleConstraintProvider(vp, imm, nhc=c.nhc, zupt=c.zupt, zaru=c.zaru,
+                                      gyro_noise_density=float(np.mean(cfg.imu.gyro_noise_density)))]
 
 
 def available_modes() -> dict[str, bool]:

@@ -19,6 +19,10 @@ iono / tropo              ``pos1-ionoopt=brdc`` (Klobuchar, as our standalone; i
 GLONASS                   ``pos2-gloarmode=off`` (we never fix GLONASS ambiguities)
 ========================  =================================================================================
 
+Not matched (RTKLIB has its own): the measurement weighting (its ``stats-eratio``/``stats-errphase`` error
+model against our C/N0-elevation sigmas), the outlier tests and RTKLIB's Kalman filter dynamics; RTKLIB runs
+forward only, where our ``batch`` smoother sees the whole campaign.
+
 RTKLIB reads gzip files by calling gzip and writing the uncompressed copy next to the input, which fails on
 read-only data folders, so :func:`prepare_inputs` decompresses into a work folder first.
 """

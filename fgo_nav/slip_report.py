@@ -206,3 +206,51 @@ def metrics_block(report: dict) -> dict:
     """The ``cycle_slips`` block of metrics.json (INTERFACE.md) from :func:`evaluate_against_events`."""
     return {k: int(report[k]) for k in ("injected", "detected", "missed", "false_alarms", "satellite_epochs",
                                         "repaired_exact")}
+
+
+def run_on_simulation(campaign_dir, *, aided: bool = True, pred_sigma_m: float = 0.03, pos_sigma_m: float = 1.0,
+                      seed: int = 0, params=None) -> tuple[dict, dict]:
+    """Run the detector over a simulated campaign (``fgo-nav simulate`` folder) and score it.
+
+    The rover position given to the detector is the truth plus ``pos_sigma_m`` noise (a navigation
+    solution), and with ``aided`` the motion prediction is the true displacement plus ``pred_sigma_m``
+    noise per axis (an INS prediction of that quality, no clock prediction).
+
+    Returns:
+        ``(report, detector_stats)``: :func:`evaluate_against_events` of the decisions and the
+        detector's counters, with ``ms_per_epoch_median`` added to the report.
+    """
+    import time
+
+    import numpy as np
+
+    from fgo_nav.config import load_config
+    from fgo_nav.cycle_slip import CycleSlipDetector, CycleSlipParams
+    from fgo_nav.pipeline import load_campaign
+    from fgo_nav.records import MotionPrediction
+
+    campaign_dir = Path(campaign_dir)
+    camp = load_campaign(load_config(campaign_dir / "config.toml"))
+    ref = camp.reference
+    rng = np.random.default_rng(seed)
+    det = CycleSlipDetector(params or CycleSlipParams(inertial_aiding=aided))
+    log, btimes, wall = [], [], []
+    prev = None
+    for ep in camp.epochs:
+        x = np.array([np.interp(ep.t_gps_s, ref.t_gps_s, ref.pos_ecef_m[:, i]) for i in range(3)])
+        pred = None
+        if aided and prev is not None:
+            pred = MotionPrediction(x - prev + rng.normal(0.0, pred_sigma_m, 3), np.eye(3) * pred_sigma_m**2)
+        t0 = time.perf_counter()
+        dec = det.process(ep, pred, x + rng.normal(0.0, pos_sigma_m, 3))
+        wall.append(time.perf_counter() - t0)
+        log.append((ep.t_gps_s, dec))
+        btimes.append(ep.base_t_gps_s)
+        prev = x
+    rep = evaluate_against_events(log, campaign_dir / "events.csv", base_times=btimes,
+                                  max_gap_s=det.params.max_gap_s)
+    los_clean = rep["satellite_epochs"] - rep["injected"] - rep["nlos_satellite_epochs"]
+    rep["los_false_alarm_rate"] = ((rep["false_alarms"] - rep["nlos_false_alarms"]) / los_clean
+                                   if los_clean > 0 else math.nan)
+    rep["ms_per_epoch_median"] = float(np.median(wall) * 1e3) if wall else math.nan
+    return rep, det.stats

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import gzip
 import logging
-import math
 import os
 import random
 import re
@@ -445,7 +444,3 @@ def cases_per_reader(default: int) -> int:
     """Case count: ``FGO_NAV_FUZZ_CASES`` overrides the CI default (never below it in CI)."""
     v = os.environ.get("FGO_NAV_FUZZ_CASES")
     return int(v) if v else default
-
-
-def isclose_or_both_nan(a: float, b: float) -> bool:
-    return (math.isnan(a) and math.isnan(b)) or a == b

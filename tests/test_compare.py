@@ -304,3 +304,34 @@ def test_compare_cli_on_ucr_excerpt(ucr_config, capsys):
         assert (out / png).stat().st_size > 5000, png
     assert (out / "dgnss_wls" / "solution.pos").exists() and (out / "dgnss_wls" / "metrics.json").exists()
     assert (out / "dgnss_wls.kml").exists() and (out / "standalone_wls.geojson").exists()
+
+
+def test_plots_from_synthetic_runs(tmp_path):
+    """Every comparison plot from two synthetic runs around a straight reference, including the CS-free rate
+    (only drawn when a solver reports Solution.stats["cs_free_rate"])."""
+    from fgo_nav import plots_compare as pc
+    from fgo_nav.records import Solution, Trajectory
+
+    n = 120
+    origin = geodetic_to_ecef(math.radians(35.0), math.radians(136.9), 40.0)
+    enu = np.column_stack([np.arange(n) * 5.0, np.zeros(n), np.zeros(n)])
+    ref_pos = np.array([enu_to_ecef(e, origin) for e in enu])
+    t = 1.4e9 + np.arange(n, dtype=float)
+    ref = Trajectory(t, ref_pos)
+    rng = np.random.default_rng(0)
+    sols = {}
+    for lab, sig, q in (("float-rtk:batch", 0.05, 2), ("dgnss:wls", 0.5, 4)):
+        s = Solution.empty(n, *lab.split(":"))
+        s.t_gps_s[:] = t
+        s.pos_ecef_m[:] = np.array([enu_to_ecef(e + rng.normal(0, sig, 3), origin) for e in enu])
+        s.quality[:] = q
+        s.n_sats[:] = 9
+        sols[lab] = s
+    sols["float-rtk:batch"].stats["cs_free_rate"] = {"G01": 0.9, "G02": 0.5}
+    files = [pc.plot_error_panels(tmp_path, sols, ref), pc.plot_trajectory_by_state(tmp_path, sols, ref),
+             pc.plot_satellites_hdop(tmp_path, sols, {k: np.full(n, 1.2) for k in sols}),
+             pc.plot_cs_free_rate(tmp_path, {"float-rtk:batch": sols["float-rtk:batch"].stats["cs_free_rate"]},
+                                  {"G01": 60.0, "G02": 15.0}),
+             pc.plot_percentile_table(tmp_path, [cmp.table_row(k, s, evaluate(s, ref)) for k, s in sols.items()])]
+    for f in files:
+        assert f is not None and f.stat().st_size > 5000, f

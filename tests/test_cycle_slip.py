@@ -16,7 +16,7 @@ import pytest
 from fgo_nav.cycle_slip import CycleSlipDetector, CycleSlipParams, bootstrap_fix, code_position
 from fgo_nav.errors import ConfigError
 from fgo_nav.gnss.constants import C_MPS, FREQ_G1_BASE, FREQ_G1_STEP, FREQ_L1
-from fgo_nav.gnss.geodesy import elevation_azimuth, enu_to_ecef, geodetic_to_ecef
+from fgo_nav.gnss.geodesy import ecef_to_enu_rotation, elevation_azimuth, enu_to_ecef, geodetic_to_ecef
 from fgo_nav.records import (ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW, LLI_HALF_CYCLE, LLI_SLIP, GnssEpoch,
                              MotionPrediction)
 
@@ -44,13 +44,11 @@ class SlipSim:
         self.with_base = with_base
         self.rx0 = geodetic_to_ecef(math.radians(43.6), math.radians(1.44), 150.0)
         self.base_pos = enu_to_ecef(np.array([1500.0, -800.0, 5.0]), self.rx0)
-        up = self.rx0 / np.linalg.norm(self.rx0)
         self.sats, self.lam, self.sys = [], [], []
         self.orb_r, self.orb_v = [], []
         az = rng.uniform(0, 2 * np.pi, n_sats)
         el = np.radians(rng.uniform(12.0, 85.0, n_sats))
         lat, lon = math.radians(43.6), math.radians(1.44)
-        from fgo_nav.gnss.geodesy import ecef_to_enu_rotation
         r_enu = ecef_to_enu_rotation(lat, lon)
         for j in range(n_sats):
             los_enu = np.array([np.cos(el[j]) * np.sin(az[j]), np.cos(el[j]) * np.cos(az[j]), np.sin(el[j])])
@@ -223,7 +221,7 @@ def run_campaign(seed: int, n_epochs: int, aiding: bool, *, n_sats: int = 12, dt
 
 def score(records):
     """Detection / false alarm / repair figures from (epoch, sd_slip, slipped, n_clean, decision)."""
-    inj = det = fa = clean = exact = wrong = inj5 = det5 = exact5 = wrong5 = 0
+    inj = det = fa = clean = exact = wrong = det5 = exact5 = wrong5 = 0
     for _k, sd, _slipped, n_clean, d in records:
         plain = d.action == ARC_CONTINUE and d.slip_cycles == 0.0
         # equal rover and base slips cancel in the single difference: nothing to detect there
@@ -516,3 +514,89 @@ def test_read_events_rejects_bad_header(tmp_path):
     p.write_text("a,b,c\n1,2,3\n")
     with pytest.raises(InputFileError, match="expected header"):
         read_events(p)
+
+
+def test_receiver_clock_jump_is_not_a_slip():
+    """A millisecond clock jump moves every phase (not the Doppler): the common offset is estimated."""
+    sim = SlipSim(16, n_sats=10)
+    n = 10
+    z, zi = np.zeros(n), np.zeros(n, int)
+    det = CycleSlipDetector(CycleSlipParams(inertial_aiding=False))
+    det.process(sim.observe(z, z, zi, zi), None, sim.x)
+    sim.advance(1.0)
+    sim.clk_r += 1e-3 * C_MPS
+    rs = z.copy()
+    rs[4] = 17.0
+    d = det.process(sim.observe(rs, z, zi, zi), None, sim.x)
+    for i, sat in enumerate(sim.sats):
+        di = d[(sat, "L1")]
+        assert di.action == ARC_CONTINUE
+        assert di.slip_cycles == rs[i]
+
+
+def test_epoch_flag_power_failure_resets():
+    sim = SlipSim(17, n_sats=8)
+    z, zi = np.zeros(8), np.zeros(8, int)
+    det = CycleSlipDetector(CycleSlipParams())
+    det.process(sim.observe(z, z, zi, zi), None, sim.x)
+    sim.advance(1.0)
+    ep = sim.observe(z, z, zi, zi)
+    ep.flag = 1
+    assert all(d.action == ARC_NEW for d in det.process(ep, None, sim.x).values())
+
+
+@pytest.mark.parametrize("n_sats", [6, 20])
+def test_satellite_count_range_with_aiding(n_sats):
+    recs = []
+    for seed in (21, 22):
+        r, _ = run_campaign(seed, 300, True, n_sats=n_sats)
+        recs += r
+    s = score(recs)
+    assert s["injected"] > 150
+    assert s["detected"] / s["injected"] >= 0.99
+    assert s["false_alarms"] / s["clean"] <= 0.005
+    assert s["exact5"] / s["detected5"] >= 0.95
+    assert s["wrong5"] / s["detected5"] < 0.005
+
+
+def test_prediction_anchored_s_with_many_corrupted_phases():
+    """7 of 12 phases jump by 0.15-1 m that the Doppler does not see (reflections), 1 slips, 4 are clean:
+    with the inertial prediction the clean phases (the largest consistent set) still anchor S in most
+    epochs and no corrupted phase is ever tied to its old arc; without it the corrupted majority gets
+    into S. (The slip is then not repaired: the non-integer jumps in the same fix set fail the joint
+    residual test, so the whole set stays float.)"""
+    results = {}
+    for aided in (True, False):
+        sim = SlipSim(18, n_sats=12)
+        rng = np.random.default_rng(5)
+        n = 12
+        z, zi = np.zeros(n), np.zeros(n, int)
+        det = CycleSlipDetector(CycleSlipParams(inertial_aiding=aided))
+        det.process(sim.observe(z, z, zi, zi), None, sim.x)
+        ok = exact = bad_plain = 0
+        extra_path_m = np.zeros(n)          # persistent, like a reflection's excess path
+        for _ in range(30):
+            x0 = sim.x.copy()
+            sim.advance(1.0)
+            order = rng.permutation(n)
+            bad, slipped, clean = order[:7], order[7], order[8:]
+            rs = z.copy()
+            rs[slipped] = float(rng.integers(5, 60))
+            ep = sim.observe(rs, z, zi, zi)
+            extra_path_m[bad] += (0.15 + 0.13 * rng.permutation(7)) * rng.choice([-1, 1], 7)
+            ep.phase_cyc += extra_path_m / sim.lam
+            pred = MotionPrediction(sim.x - x0 + rng.normal(0, 0.03, 3), np.eye(3) * 0.03**2) if aided else None
+            d = det.process(ep, pred, sim.x)
+            ok += all(d[(sim.sats[i], "L1")].action == ARC_CONTINUE and d[(sim.sats[i], "L1")].slip_cycles == 0
+                      for i in clean)
+            ds = d[(sim.sats[slipped], "L1")]
+            exact += ds.action == ARC_CONTINUE and ds.slip_cycles == rs[slipped]
+            for i in bad:
+                di = d[(sim.sats[i], "L1")]
+                bad_plain += di.action == ARC_CONTINUE and di.slip_cycles == 0
+        results[aided] = (ok, exact, bad_plain)
+    print("aided (clean kept, slip exact, corrupted kept):", results[True], "unaided:", results[False])
+    assert results[True][2] == 0
+    assert results[True][0] >= 20
+    # without the prediction the majority of corrupted phases defeats the paper's scheme
+    assert results[False][2] > 0 and results[False][0] < results[True][0]

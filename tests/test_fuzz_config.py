@@ -163,6 +163,8 @@ def run_config_fuzz(n_cases: int, seed: int, tmp_dir: Path, limit_s: float = 2.0
             why = check_error(out.error, path, case)
             if why is None and not isinstance(out.error, ConfigError):
                 why = f"{type(out.error).__name__} instead of ConfigError: {out.error}"
+            if why is None and str(path) not in str(out.error):
+                why = f"message does not name the file: {out.error}"
             if why:
                 stats.fail(seed, k, case, f"[{label}] {why}")
             else:

@@ -26,13 +26,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fgo_nav.config import ImuFormat, ReferenceFormat
+from fgo_nav.config import ImuFormat
 from fgo_nav.errors import FgoNavError, InputFileError
 from fgo_nav.io.imu import read_imu
 from fgo_nav.io.reference import read_reference
 
-from fuzz_util import (DATA_DIR, HOSTILE_NUMBERS, Case, CaseFile, FuzzStats, cases_per_reader, check_error,
-                       line_near_change, make_case, run_guarded)
+from fuzz_util import (DATA_DIR, HOSTILE_NUMBERS, Case, CaseFile, FuzzStats, all_finite_or_nan, cases_per_reader,
+                       check_error, line_near_change, make_case, run_guarded)
 
 CI_CASES = 10_000
 T_REF_UCR = 2113 * 604800.0 + 5784.0          # UCR data: GPS week 2113 (2020-07-12)
@@ -97,9 +97,9 @@ def _sane(seed: _Seed, out) -> str | None:
     # CSV positions are checked against the Earth's surface; a .pos may be a (diverged) solution.
     if not seed.name.endswith(".pos") and ((r < 6.0e6).any() or (r > 7.0e6).any()):
         return f"position not near the Earth's surface: radius {r.tolist()}"
-    for a in (out.vel_enu_mps, out.std_enu_m, out.rpy_rad):
-        if a is not None and not np.isfinite(a).all():
-            return "non-finite velocity, sigma or attitude"
+    # NaN is "no value" in the optional columns (fgo_nav's own solution files write it); inf never is.
+    if not all_finite_or_nan(out.vel_enu_mps, out.std_enu_m, out.rpy_rad):
+        return "infinite velocity, sigma or attitude"
     return None
 
 

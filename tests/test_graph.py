@@ -241,3 +241,24 @@ def test_extra_factor_provider_hook(zero_noise):
     assert [s[0] for s in seen] == list(range(len(epochs)))
     assert all(s[2] for s in seen)
     assert np.linalg.norm(sol.vel_enu_mps[5]) < 0.05 < np.linalg.norm(truth.vel_enu_mps[5])
+
+
+def test_innovation_test_single_and_double_blunder():
+    from fgo_nav.estimators.fde import innovation_test
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(30, 4))
+    p = np.eye(4) * 0.01
+    r = 0.5 * rng.normal(size=30)
+    assert innovation_test(a, r, p) == []           # consistent innovations pass the global test
+    r1 = r.copy()
+    r1[7] += 8.0
+    assert innovation_test(a, r1, p) == [7]
+    r2 = r1.copy()
+    r2[19] -= 12.0
+    assert sorted(innovation_test(a, r2, p)) == [7, 19]
+    # no redundancy and a vague prediction: the blunder is absorbed by the state (C = A P A^T + I)
+    r4 = r[:4].copy()
+    r4[2] += 8.0
+    assert innovation_test(a[:4], r4, p) == [2]
+    assert innovation_test(a[:4], r4, np.eye(4) * 1e4) == []
+    assert innovation_test(a, r1, p, min_keep=30) == []

@@ -43,7 +43,7 @@ def brute_force(a, q, m=2, extra=()):
     uniq = {tuple(np.asarray(c, float)) for c in trial}
     bound = sorted(sq_norm(a, q, c) for c in uniq)[m - 1]
     rad = np.sqrt(np.diag(q) * bound)
-    ranges = [range(int(math.ceil(a[i] - rad[i])), int(math.floor(a[i] + rad[i])) + 1) for i in range(n)]
+    ranges = [range(math.ceil(a[i] - rad[i]), math.floor(a[i] + rad[i]) + 1) for i in range(n)]
     grid = np.array(list(itertools.product(*ranges)), float)
     r = a - grid
     norms = np.einsum("ij,jk,ik->i", r, np.linalg.inv(q), r)
@@ -117,7 +117,7 @@ def test_hand_checkable_2d():
     # by hand: Q^-1 = [[q22, -q12], [-q12, q11]] / det; the strong correlation favours (5, 3) then (6, 4)
     det = q[0, 0] * q[1, 1] - q[0, 1] ** 2
     qi = np.array([[q[1, 1], -q[0, 1]], [-q[0, 1], q[0, 0]]]) / det
-    cands = {c: float((a - c) @ qi @ (a - c)) for c in itertools.product(range(2, 9), range(0, 7))}
+    cands = {c: float((a - c) @ qi @ (a - c)) for c in itertools.product(range(2, 9), range(7))}
     ranked = sorted(cands, key=cands.get)
     assert tuple(r.candidates[0]) == ranked[0] == (5, 3)
     assert tuple(r.candidates[1]) == ranked[1] == (6, 4)
@@ -127,17 +127,24 @@ def test_hand_checkable_2d():
 @pytest.mark.parametrize("n", [1, 2, 3, 4])
 def test_against_brute_force(n):
     rng = np.random.default_rng(10 + n)
+    n_ill = 0
     for trial in range(8):
-        q = random_cov(rng, n, trial % 2 == 1)
-        q *= (0.05 if trial < 4 else 0.5) / np.max(np.diag(q))
-        a = rng.normal(size=n) * 20
-        r = am.lambda_ils(a, q, 2)
+        while True:
+            q = random_cov(rng, n, trial % 2 == 1)
+            q *= (0.05 if trial < 4 else 0.5) / np.max(np.diag(q))
+            a = rng.normal(size=n) * 20
+            r = am.lambda_ils(a, q, 2)
+            # keep the enumeration box small enough for a unit test
+            if np.prod(2 * np.sqrt(np.diag(q) * r.sq_norms[1]) + 1) < 2e5:
+                break
+        n_ill += np.linalg.cond(q) > 1e3
         cb, sb = brute_force(a, q, 2, extra=r.candidates)
         assert len(sb) == 2
         assert np.allclose(r.sq_norms, sb, rtol=1e-8)
         assert np.array_equal(r.candidates[0], cb[0])
         if n > 1 or not np.isclose(sb[0], sb[1]):
             assert np.array_equal(r.candidates[1], cb[1])
+    assert n == 1 or n_ill >= 1
 
 
 def test_against_rtklib_lambda():
@@ -196,7 +203,7 @@ def test_ratio_threshold_rule():
     assert am.ratio_threshold(200) == 1.5        # floor
     assert am.ratio_threshold(30, "constant") == 3.0
     ts = [am.ratio_threshold(n) for n in range(1, 60)]
-    assert all(b <= a for a, b in zip(ts, ts[1:]))
+    assert all(b <= a for a, b in itertools.pairwise(ts))
     with pytest.raises(ValueError):
         am.ratio_threshold(5, "bogus")
 

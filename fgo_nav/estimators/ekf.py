@@ -45,12 +45,13 @@ creeps off is caught there).
 Known simplifications: the gyro-bias/scale-factor terms of the lever-arm velocity (Eq. 22, second part) are
 left out of the Doppler rows (the native ``DopplerFactorArm`` takes the body rate as a constant); the
 position-dependent terms F_rr, F_vr, F_er of the Annex are neglected (ins module). In the differential modes
-the modelled differential atmosphere is applied to the rover measurements (:func:`correct_epochs`), which the
-graph builder does not do at the time of writing.
+the modelled differential ionosphere (and troposphere, unless the builder's ``sd_tropo_correction`` does it)
+is applied to the rover measurements (:func:`correct_epochs`).
 """
 
 from __future__ import annotations
 
+import functools
 import inspect
 import logging
 import math
@@ -91,9 +92,16 @@ class EkfParams:
         scale_q_per_s, scale_tau_s: scale-factor Gauss-Markov driving noise [1/s] and correlation time [s].
         amb_tight_sigma2_cyc2: process noise of an ambiguity that continues (ARC_CONTINUE) [cycle^2].
         amb_max_gap_s: an ambiguity state unused for longer is removed (and the builder opens a new arc) [s].
+        amb_new_sigma_cyc: initial sigma of a new ambiguity arc in the filter [cycles] (GLONASS: times the
+            wavelength). The builder centres a new arc's prior on the geometry at the code fix or, failing
+            that, at the predicted position; a graph re-linearises, but in a filter a 20-cycle prior centred on
+            a drifted prediction (after an outage) anchors the position to the drift, so the filter starts
+            arcs nearly diffuse. None: the builder's prior (``GraphParams.amb_prior_sigma_cyc``).
         constant_prior_sigma_m: initial sigma of a constant without a prior of its own (GLONASS G(k)) [m].
         zupt, nhc, zaru: vehicle constraints (IMU modes).
-        zupt_sigma_mps: ZUPT sigma per axis [m/s] (a filter repeats it every stationary epoch).
+        zupt_sigma_mps: ZUPT sigma per axis [m/s]: the paper's filter value 0.5 (repeated every stationary
+            epoch it still pins a long stop to ~2 cm/s; a tight value corrupts the velocity when the detector
+            fires while the car creeps off, 5 cm in the zero-noise code-mode runs with 0.02).
         zaru_sigma_radps: ZARU sigmas (body x, y, z) [rad/s].
         nhc_min_speed_mps: NHC applied above this speed (below it ZUPT/nothing) [m/s].
         vehicle: NHC sigmas and mounting (:class:`factors.vehicle.VehicleConstraintParams`).
@@ -107,7 +115,8 @@ class EkfParams:
         constraint_pfa: ZUPT/ZARU/NHC updates whose normalised innovation fails a chi-square test at this
             false-alarm probability are skipped (a stop detector that fires while the car creeps off).
         diff_atmosphere: in the differential modes, subtract the modelled differential atmosphere from the
-            rover code and phase before the builder forms the single differences (see :func:`correct_epochs`).
+            rover code and phase before the builder forms the single differences (see :func:`correct_epochs`;
+            the troposphere part only when the builder's own ``sd_tropo_correction`` is off).
         keep_covariance: store the per-epoch IMU/antenna position-velocity covariance and the IMU position in
             ``Solution.stats`` (``cov_pv_enu``, ``imu_pos_ecef_m``, ``imu_vel_enu_mps``) for consistency checks.
     """
@@ -120,11 +129,12 @@ class EkfParams:
     scale_tau_s: float = 10800.0
     amb_tight_sigma2_cyc2: float = 1e-8
     amb_max_gap_s: float = 10.0
+    amb_new_sigma_cyc: float | None = 300.0
     constant_prior_sigma_m: float = 100.0
     zupt: bool = True
     nhc: bool = True
     zaru: bool = True
-    zupt_sigma_mps: float = 0.02
+    zupt_sigma_mps: float = 0.5
     zaru_sigma_radps: tuple = (1.0e-3, 1.0e-3, 3.0e-4)
     nhc_min_speed_mps: float = 1.0
     vehicle: fv.VehicleConstraintParams = field(default_factory=fv.VehicleConstraintParams)
@@ -195,32 +205,33 @@ class _SingleThreadBlas:
         return False
 
 
-def correct_epochs(epochs: list[GnssEpoch]) -> list[GnssEpoch]:
+def correct_epochs(epochs: list[GnssEpoch], tropo: bool = True, iono: bool = True) -> list[GnssEpoch]:
     """Rover measurements with the modelled differential atmosphere removed (differential modes).
 
     :class:`~fgo_nav.records.GnssEpoch` says differenced estimators subtract
-    ``(iono + tropo) - (base_iono + base_tropo)`` from the code (``-iono + tropo`` for the phase); the graph
-    builder forms ``rover - base`` without it (1-7 cm on a 3 km, 25 m height-difference baseline, a 1-2 cm
-    position bias in zero-noise simulations). This adapter applies it to the rover side, where it cancels
-    the base-side model exactly as intended, without touching the builder. Epochs without base models are
-    returned unchanged.
+    ``(iono + tropo) - (base_iono + base_tropo)`` from the code (``-iono + tropo`` for the phase): 1-7 cm on a
+    3 km, 25 m height-difference baseline, a 1-2 cm position bias in zero-noise simulations when left out.
+    Applied to the rover side, it cancels the base-side model as intended, without touching the builder.
+    Epochs without base models are returned unchanged.
+
+    Args:
+        tropo, iono: which parts to apply (the graph builder corrects the troposphere itself when
+            ``GraphParams.sd_tropo_correction`` is on; the filter then applies the ionosphere part only).
     """
     import dataclasses
 
     out = []
     for e in epochs:
-        if e.base_iono_m is None or e.base_tropo_m is None or not e.has_base:
+        if e.base_iono_m is None or e.base_tropo_m is None or not e.has_base or not (tropo or iono):
             out.append(e)
             continue
-        iono = np.nan_to_num(np.asarray(e.iono_m, float))
-        tropo = np.nan_to_num(np.asarray(e.tropo_m, float))
-        biono = np.nan_to_num(np.asarray(e.base_iono_m, float))
-        btropo = np.nan_to_num(np.asarray(e.base_tropo_m, float))
-        d_code = (iono + tropo) - (biono + btropo)
-        d_phase = (-iono + tropo) - (-biono + btropo)
+        d_iono = np.nan_to_num(np.asarray(e.iono_m, float)) - np.nan_to_num(np.asarray(e.base_iono_m, float))
+        d_tropo = np.nan_to_num(np.asarray(e.tropo_m, float)) - np.nan_to_num(np.asarray(e.base_tropo_m, float))
+        d_iono = d_iono if iono else 0.0 * d_iono
+        d_tropo = d_tropo if tropo else 0.0 * d_tropo
         lam = np.asarray(e.wavelength_m, float)
-        out.append(dataclasses.replace(e, code_m=np.asarray(e.code_m, float) - d_code,
-                                       phase_cyc=np.asarray(e.phase_cyc, float) - d_phase / lam))
+        out.append(dataclasses.replace(e, code_m=np.asarray(e.code_m, float) - (d_iono + d_tropo),
+                                       phase_cyc=np.asarray(e.phase_cyc, float) - (d_tropo - d_iono) / lam))
     return out
 
 
@@ -458,10 +469,46 @@ def _sigma_of(f) -> float:
     return float(np.asarray(f.noiseModel().sigmas(), float)[0])
 
 
-def solve_ekf(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParams, mode: str,
-              init: Solution | None = None, slip_source=None, on_epoch=None,
+def solve_campaign(camp, mode: str, on_epoch=None, ekf_params: EkfParams | None = None) -> Solution:
+    """The EKF on a loaded :class:`fgo_nav.pipeline.Campaign`, configured as the pipeline configures the graph.
+
+    Parameters from :func:`fgo_nav.pipeline.graph_params`, the slip detector of
+    :func:`fgo_nav.pipeline.slip_source`, the DGNSS (or standalone) initialiser, the ``[constraints]``
+    switches, NHC sigmas and immobility settings; a simulated campaign whose ``[simulation] gravity_frame``
+    is the fixed ENU frame gets the flat Earth model (the simulator's), others WGS-84. The ``[constraints]``
+    ZUPT/ZARU sigmas are the smoother's and are not used (see :class:`EkfParams`).
+    """
+    from fgo_nav import pipeline
+    from fgo_nav.estimators import spp
+
+    cfg = camp.cfg
+    params = pipeline.graph_params(cfg)
+    sp = pipeline.spp_params(cfg)
+    has_base = any(g.has_base for g in camp.epochs)
+    init = spp.solve_dgnss(camp.epochs, sp) if (mode != "standalone" and has_base) else spp.solve_standalone(
+        camp.epochs, sp)
+    if ekf_params is None:
+        sim = cfg.simulation if isinstance(getattr(cfg, "simulation", None), dict) else {}
+        earth = "flat" if str(sim.get("gravity_frame", "")).startswith("fixed ENU") else "wgs84"
+        c = cfg.constraints
+        ekf_params = EkfParams(
+            earth_model=earth, zupt=c.zupt, zaru=c.zaru, nhc=c.nhc,
+            vehicle=fv.VehicleConstraintParams(nhc_speed_factors=tuple(c.nhc_sigma_factor),
+                                               nhc_floor_mps=(c.nhc_sigma_floor_mps, c.nhc_sigma_floor_mps)),
+            immobility=ImmobilityParams(window_s=c.immobility_window_s, speed_threshold_mps=c.immobility_speed_mps,
+                                        acc_std_factor=c.immobility_acc_std_factor,
+                                        sigma_acc0_mps2=getattr(c, "sigma_acc0_mps2", None)))
+    return solve_ekf(camp.epochs, camp.imu, params, mode, init=init, slip_source=pipeline.slip_source(cfg, mode),
+                     on_epoch=on_epoch, ekf_params=ekf_params)
+
+
+def solve_ekf(epochs: list[GnssEpoch], imu: ImuData | None = None, params: GraphParams | None = None,
+              mode: str | None = None, init: Solution | None = None, slip_source=None, on_epoch=None,
               ekf_params: EkfParams | None = None) -> Solution:
     """Run the tightly coupled EKF over a campaign.
+
+    ``solve_ekf(camp, mode, on_epoch=...)`` with a :class:`fgo_nav.pipeline.Campaign` first is accepted too
+    (forwarded to :func:`solve_campaign`).
 
     Args:
         epochs: paired GNSS epochs in time order.
@@ -479,6 +526,10 @@ def solve_ekf(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParams,
     Returns:
         :class:`fgo_nav.records.Solution` (solver ``"ekf"``).
     """
+    if hasattr(epochs, "epochs") and hasattr(epochs, "cfg"):
+        return solve_campaign(epochs, imu if isinstance(imu, str) else mode, on_epoch=on_epoch, ekf_params=ekf_params)
+    if params is None:
+        params = GraphParams()
     if mode not in MODES:
         raise ConfigError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}", key="mode")
     if mode in IMU_REQUIRED and imu is None:
@@ -491,7 +542,7 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
     t_start = time.perf_counter()
     use_imu = imu is not None and mode != "float-rtk"
     if ep.diff_atmosphere and mode != "standalone":
-        epochs = correct_epochs(epochs)
+        epochs = correct_epochs(epochs, tropo=not getattr(params, "sd_tropo_correction", False))
     if init is None and use_imu and epochs:
         from fgo_nav.estimators import spp
 
@@ -533,10 +584,10 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
         priors_d, between_d, linear, pose_priors = _factor_lists(inc.factors)
         if first:
             _initialise(flt, inc, priors_d, pose_priors, builder)
-        else:
-            _clock_jump_check(flt, inc, counts)
         _ambiguities(flt, inc, e, priors_d, between_d, t)
         _constants(flt, inc, keys, priors_d, linear)
+        if not first:
+            _clock_jump_check(flt, inc, counts)
         # ---------------- GNSS rows, linearised at the predicted state
         rows = inc.gnss
         needed = set()
@@ -698,19 +749,27 @@ def _predict(flt: _Filter, imu: ImuData | None, t_prev: float, t: float, builder
     return MotionPrediction(flt.antenna_ecef() - ant0, cov_d, float(flt.val[id_] * dt), var_c)
 
 
-def _clock_jump_check(flt: _Filter, inc, counts) -> None:
-    """A code clock far from the prediction (receiver millisecond jump): restart the clock bias state."""
-    keys = inc.keys
-    clk_code_m = inc.values.atDouble(keys.c) * C_MPS
-    if abs(clk_code_m - flt.val[flt.ic]) > flt.p.clock_jump_m:
-        log.info("t=%.1f: receiver clock jump of %.0f m, clock state restarted", inc.t_gps_s,
-                 clk_code_m - flt.val[flt.ic])
-        ic = flt.ic
-        flt.P[ic, :] = 0.0
-        flt.P[:, ic] = 0.0
-        flt.P[ic, ic] = flt.p.clock_prior_sigma_m ** 2
-        flt.val[ic] = clk_code_m
-        counts["clock_resets"] += 1
+def _clock_jump_check(flt: _Filter, inc, counts) -> bool:
+    """Receiver clock jump (millisecond resets): the median code innovation at the predicted state departs
+    from zero by more than ``clock_jump_m``; the clock bias state is then restarted at the predicted clock
+    plus that median. The median of the innovations is used, not the builder's code-fix clock, which a
+    poor fix in a canyon can throw off by kilometres for one epoch. Returns True when reset."""
+    codes = [row.factor for row in inc.gnss if row.kind == "code"]
+    if len(codes) < 3:
+        return False
+    vals = flt.values(inc.keys)
+    innov = np.array([-f.unwhitenedError(vals)[0] for f in codes])
+    med = float(np.median(innov))
+    if abs(med) <= flt.p.clock_jump_m:
+        return False
+    log.info("t=%.1f: receiver clock jump of %.0f m, clock state restarted", inc.t_gps_s, med)
+    ic = flt.ic
+    flt.P[ic, :] = 0.0
+    flt.P[:, ic] = 0.0
+    flt.P[ic, ic] = flt.p.clock_prior_sigma_m ** 2
+    flt.val[ic] += med
+    counts["clock_resets"] += 1
+    return True
 
 
 def _ambiguities(flt: _Filter, inc, e: GnssEpoch, priors_d, between_d, t: float) -> None:
@@ -729,6 +788,8 @@ def _ambiguities(flt: _Filter, inc, e: GnssEpoch, priors_d, between_d, t: float)
             pr = priors_d.get(key)
             mean = float(pr.prior()) if pr is not None else float(inc.values.atDouble(key))
             s = _sigma_of(pr) if pr is not None else sig
+            if flt.ep.amb_new_sigma_cyc is not None:
+                s = max(s, flt.ep.amb_new_sigma_cyc * s / max(flt.p.amb_prior_sigma_cyc, 1e-9))
             flt.add_state(key, mean, s * s)
         flt.amb_last_t[key] = t
     lam = {(s, str(b)): float(w) for s, b, w in zip(e.sats, e.bands, e.wavelength_m)}
@@ -793,6 +854,11 @@ def _iterated_update(flt: _Filter, keys, rows, needed, n_iter: int) -> None:
     flt.P = 0.5 * (flt.P + flt.P.T)
 
 
+@functools.lru_cache(maxsize=256)
+def _chi2_threshold(dof: int, pfa: float) -> float:
+    return float(chi2.ppf(1.0 - pfa, dof))
+
+
 def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> None:
     """Re-open the ambiguity of a channel whose phase keeps failing the innovation test."""
     phase_ch = {(rows[j].sat, rows[j].band) for j in range(len(rows)) if rows[j].kind == "phase"}
@@ -828,8 +894,10 @@ def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, c
             facs.append(fv.zupt_factor(keys.v, ep.zupt_sigma_mps))
             counts["zupt"] += 1
         if ep.zaru:
-            sel = (imu.t_gps_s >= t - ep.immobility.window_s) & (imu.t_gps_s < t)
-            if sel.sum() >= 2:
+            i0 = int(np.searchsorted(imu.t_gps_s, t - ep.immobility.window_s, side="left"))
+            i1 = int(np.searchsorted(imu.t_gps_s, t, side="left"))
+            sel = slice(i0, i1)
+            if i1 - i0 >= 2:
                 w_ie = flt.earth.rates(flt.ins.pos_ecef_m, np.zeros(3))[0]
                 expected = flt.nav_R_body().T @ w_ie
                 # the builder's bias is that of uncorrected-for-scale rates; the scale part is negligible at rest
@@ -847,7 +915,7 @@ def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, c
     for f in facs:
         H, r = flt.map_rows(keys, [f.linearize(vals)])
         s_mat = H @ flt.P @ H.T + np.eye(H.shape[0])
-        if float(r @ np.linalg.solve(s_mat, r)) > chi2.ppf(1.0 - ep.constraint_pfa, H.shape[0]):
+        if float(r @ np.linalg.solve(s_mat, r)) > _chi2_threshold(H.shape[0], ep.constraint_pfa):
             counts["rejected"] += 1
             continue
         flt.update(H, r)

@@ -15,8 +15,21 @@ Carrier phases are included, so a large slip on a reference satellite shows up a
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
+from scipy import sparse
 from scipy.stats import chi2, norm
+
+
+def _sse(c: np.ndarray, r: np.ndarray) -> float:
+    """r^T C^-1 r through GTSAM's (Eigen, single-threaded) Cholesky.
+
+    numpy's LAPACK solve goes through multi-threaded OpenBLAS, which on a loaded 2-core machine took
+    50-250 ms for a 128x128 system instead of 0.3 ms (measured); Eigen has no such pathology.
+    """
+    model = gtsam.noiseModel.Gaussian.Covariance(c)
+    w = np.asarray(model.whiten(r), float)
+    return float(w @ w)
 
 
 def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: float = 0.2, pfa_local: float = 0.03,
@@ -40,7 +53,11 @@ def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: flo
     m = r.shape[0]
     if m == 0:
         return []
-    c_full = a @ np.asarray(p, float) @ a.T + np.eye(m)
+    # A is sparse (a row touches a pose and a few scalars): a sparse product avoids multi-threaded BLAS
+    sa = sparse.csr_matrix(a)
+    ap = np.asarray(sa @ np.asarray(p, float))
+    c_full = np.asarray(sa @ ap.T).T + np.eye(m)
+    c_full = 0.5 * (c_full + c_full.T)
     keep = np.ones(m, bool)
     rejected: list[int] = []
     local_thr = norm.ppf(1.0 - pfa_local / 2.0)
@@ -50,8 +67,8 @@ def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: flo
         c = c_full[np.ix_(idx, idx)]
         ri = r[idx]
         try:
-            sse = float(ri @ np.linalg.solve(c, ri))
-        except np.linalg.LinAlgError:
+            sse = _sse(c, ri)
+        except RuntimeError:
             break
         if sse <= chi2.ppf(1.0 - pfa_global, len(idx)):
             break

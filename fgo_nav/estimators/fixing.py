@@ -100,9 +100,9 @@ class FixerParams:
     fix_glonass: bool = False
 
     @classmethod
-    def from_config(cls, cfg, **overrides) -> "FixerParams":
+    def from_config(cls, cfg, **overrides) -> FixerParams:
         """From a :class:`fgo_nav.config.AmbiguityConfig`."""
-        kw = dict(ar=ArParams.from_config(cfg), hold_sigma_cyc=cfg.hold_sigma_cyc)
+        kw = {"ar": ArParams.from_config(cfg), "hold_sigma_cyc": cfg.hold_sigma_cyc}
         kw.update(overrides)
         return cls(**kw)
 
@@ -187,9 +187,11 @@ def _joint_cov(marginals_or_cov, keys: list[int], all_keys: list[int]) -> np.nda
     if callable(src) and not hasattr(src, "joint_marginal") and not isinstance(src, (gtsam.Marginals, gtsam.ISAM2)):
         src = src(keys)
     if isinstance(src, np.ndarray):
-        if src.shape == (len(keys), len(keys)) and len(keys) == len(all_keys):
-            return np.asarray(src, float)
-        pos = {k: i for i, k in enumerate(all_keys)}
+        # a matrix from the caller is ordered like all_keys (the arcs), one from a callable like keys
+        order = all_keys if src is marginals_or_cov else keys
+        if src.shape != (len(order), len(order)):
+            raise ValueError(f"covariance has shape {src.shape}, expected ({len(order)}, {len(order)})")
+        pos = {k: i for i, k in enumerate(order)}
         idx = [pos[k] for k in keys]
         return np.asarray(src, float)[np.ix_(idx, idx)]
     if isinstance(src, (gtsam.Marginals, gtsam.ISAM2)):
@@ -303,8 +305,7 @@ class AmbiguityFixer:
                     sd_keys.append(k)
         arc_keys = [a.key for a in arcs]
         a_sd = _read_values(values, sd_keys)
-        q_sd = _joint_cov(marginals_or_cov, sd_keys, arc_keys if isinstance(marginals_or_cov, np.ndarray)
-                          else sd_keys)
+        q_sd = _joint_cov(marginals_or_cov, sd_keys, arc_keys)
         col = {k: i for i, k in enumerate(sd_keys)}
         tmat = np.zeros((n_dd, len(sd_keys)))
         for i, (r, a) in enumerate(pairs):
@@ -325,7 +326,7 @@ class AmbiguityFixer:
             nm = gtsam.noiseModel.Isotropic.Sigma(1, p.hold_sigma_cyc)
             for i in np.flatnonzero(res.fixed_mask):
                 r, a = pairs[i]
-                dd = int(round(res.a_fixed[i]))
+                dd = round(float(res.a_fixed[i]))
                 f = gtsam.BetweenFactorDouble(r.key, a.key, float(dd), nm)
                 h = Hold(r.key, a.key, dd, r.sat, a.sat, a.system, a.band, t, f)
                 self.holds[(r.key, a.key)] = h
@@ -337,10 +338,10 @@ class AmbiguityFixer:
         return out
 
     def _log(self, res: FixResult) -> None:
-        self.log.append(dict(t_s=res.t_s, accepted=res.accepted, n_fixed=res.n_fixed, n_candidates=res.n_candidates,
-                             n_held=res.n_held, ratio=res.ratio, threshold=res.threshold,
-                             success_rate=res.success_rate, reason=res.reason,
-                             fixed=[(h.ref_sat, h.tgt_sat, h.band, h.dd_cyc) for h in res.holds]))
+        self.log.append({"t_s": res.t_s, "accepted": res.accepted, "n_fixed": res.n_fixed,
+                         "n_candidates": res.n_candidates, "n_held": res.n_held, "ratio": res.ratio,
+                         "threshold": res.threshold, "success_rate": res.success_rate, "reason": res.reason,
+                         "fixed": [(h.ref_sat, h.tgt_sat, h.band, h.dd_cyc) for h in res.holds]})
 
     # ---------------------------------------------------------------------------------------------
     def set_factor_indices(self, result: FixResult, indices) -> None:
@@ -350,7 +351,7 @@ class AmbiguityFixer:
 
     def release(self, arc_keys, t: float = math.nan) -> list[Hold]:
         """Drop the holds touching any of ``arc_keys``; returns them (remove their factors from the graph)."""
-        ks = set(int(k) for k in arc_keys)
+        ks = {int(k) for k in arc_keys}
         out = [h for pk, h in self.holds.items() if h.ref_key in ks or h.tgt_key in ks]
         for h in out:
             del self.holds[(h.ref_key, h.tgt_key)]
@@ -374,6 +375,43 @@ class AmbiguityFixer:
     def removal_indices(self, holds: list[Hold]) -> list[int]:
         """Graph indices of released holds (those recorded by :meth:`set_factor_indices`)."""
         return [h.factor_index for h in holds if h.factor_index is not None]
+
+
+# ------------------------------------------------------------------------------------------------
+# Graph glue (duck-typed on GraphBuilder's bookkeeping, so that graph.py needs no import of this module)
+def arcs_from_builder(builder, t_s: float, el_rad_by_sat: dict | None = None,
+                      slip_t_by_channel: dict | None = None) -> list[ArcInfo]:
+    """The SD arcs in use at epoch ``t_s`` from a :class:`fgo_nav.estimators.graph.GraphBuilder`.
+
+    Reads ``builder.arcs`` ({(sat, band): arc with ``key``, ``last_t``, ``metres``}) and ``builder.refs``
+    ({(system, band): reference satellite}); metre-unit (GLONASS) arcs are left out.
+
+    Args:
+        builder: the graph builder, after ``build_epoch`` of this epoch.
+        t_s: epoch time [s] (arcs whose ``last_t`` is this epoch are the active ones).
+        el_rad_by_sat: {sat: elevation [rad]} of this epoch (partial resolution drops low ones first).
+        slip_t_by_channel: {(sat, band): time of the last slip/new arc [s]}.
+    """
+    el = el_rad_by_sat or {}
+    slips = slip_t_by_channel or {}
+    out = []
+    for (sat, band), arc in builder.arcs.items():
+        if arc.metres or arc.last_t != t_s:
+            continue
+        system = sat[0]
+        out.append(ArcInfo(arc.key, sat, system, str(band), builder.refs.get((system, str(band))) == sat,
+                           float(el.get(sat, math.nan)), float(slips.get((sat, band), math.nan))))
+    return out
+
+
+def n_fixed_dd(fixer: AmbiguityFixer, arcs: list[ArcInfo]) -> int:
+    """Number of this epoch's DD ambiguities (non-reference arcs) whose integer is held.
+
+    An epoch counts as fixed (RTKLIB Q = 1) when this is at least ``fixer.p.ar.min_fix``.
+    """
+    refs = {a.group: a.key for a in arcs if a.is_ref}
+    return sum(1 for a in arcs if not a.is_ref and a.group in refs
+               and fixer.held_integer(refs[a.group], a.key) is not None)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -418,7 +456,15 @@ def batch_fix_and_hold(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
     """
     flt = float_values if float_values is not None else _lm(graph, initial, max_iterations)
     chi2_float = 2.0 * graph.error(flt)
-    marg = gtsam.Marginals(graph, flt)
+    try:
+        marg = gtsam.Marginals(graph, flt)
+    except RuntimeError as err:
+        # Cholesky of a campaign-long graph can fail on conditioning alone (clocks in seconds) where LM,
+        # which damps, succeeded: stay float rather than guess a covariance
+        log.warning("batch fixing skipped: marginal covariances failed (%s)", str(err).strip().splitlines()[0])
+        fix = FixResult(False, {}, [], [], math.nan, math.nan, math.nan, 0, 0, len(fixer.holds),
+                        "marginal covariances failed")
+        return flt, BatchFixInfo(fix, chi2_float, math.nan, False, math.nan, False)
     fix = fixer.try_fix(flt, marg, arcs)
     if not fix.accepted:
         return flt, BatchFixInfo(fix, chi2_float, math.nan, False, math.nan, False)

@@ -30,6 +30,23 @@ reference satellite per constellation and band, highest elevation, kept while us
 code/phase, rover Doppler, ambiguity priors/ties from the slip decisions, and whatever the extra factor
 providers add (vehicle constraints).
 
+Decisions worth knowing
+-----------------------
+* Clocks: SD code and GLONASS SD phase see the rover-base clock difference C(k); its two-state model (paper
+  4.1) uses the rover TCXO plus the base OCXO h-parameters. Doppler sees the rover drift D(k) - O. The
+  weak per-epoch clock prior and the priors of new arcs are centred on this epoch's code-only fix, not on
+  the prediction (otherwise a zero-noise campaign is biased by prediction error times prior weight).
+* Sagnac: the native factors add their own Sagnac term; the builders in ``factors.gnss`` compensate it
+  because GnssEpoch satellite positions are already rotated.
+* Single differences are corrected for the modelled rover-base atmosphere (``base_iono_m``/``base_tropo_m``
+  of the pairing): 3 km and 25 m of height difference left a 1 cm / 2.5 cm bias in zero-noise simulations.
+* FDE (section 4.3) uses the joint marginal of the previous state and of the ambiguity/bias variables the
+  new rows touch (iSAM2 ``jointMarginalCovariance``), propagated to the predicted state to first order;
+  the clock is tested at its prediction, not at the (possibly outlier-contaminated) code fix. The batch
+  solver runs the same online machinery in a forward fixed-lag pass and optimises the accepted rows.
+* Online solvers factorise with Cholesky and rebuild themselves once with QR when GTSAM raises
+  IndeterminantLinearSystem (weak geometry; ``stats["solver_fallbacks"]``).
+
 Extra factor providers (hook for ZUPT/NHC/ZARU): callables
 ``provider(i, t_gps_s, keys: EpochKeys, predicted: gtsam.Values, builder) -> list[gtsam.NonlinearFactor]``
 called once per epoch after the motion factors are built; ``predicted`` holds the initial values of this
@@ -50,6 +67,7 @@ import numpy as np
 from factors import gnss as fg
 from factors import motion as fm
 from fgo_nav.errors import ConfigError
+from fgo_nav.gnss.geodesy import ecef_to_geodetic
 from fgo_nav.frames import ecef_R_enu, ecef_T_nav_pose, nav_R_body_to_rpy, rpy_to_nav_R_body
 from fgo_nav.gnss.constants import C_MPS
 from fgo_nav.records import (ARC_CONTINUE, ARC_NEW, LLI_SLIP, GnssEpoch, ImuData, MotionPrediction, SlipDecision,
@@ -109,6 +127,8 @@ class GraphParams:
         isb_prior_sigma_m: inter-system bias prior [m]; estimate_isb: estimate a code inter-system bias per
             system other than the clock's (off: assume zero, e.g. identical rover and base receivers); glo_*: GLONASS ICB model (Eq. 7-8) and an optional
             pre-calibration table {frequency number: code bias [m]} subtracted from the SD code.
+        sd_tropo_correction: correct single differences for the modelled rover-base atmosphere difference
+            (``GraphBuilder._sd_atmo``).
         lever_arm_body_m: IMU to antenna in body FRD [m].
         imu_noise: Table 1 (``factors.motion.ImuNoise``); imu_earth_rotation: model the Earth rate.
         accel_bias_prior_mps2, gyro_bias_prior_radps: turn-on bias priors.
@@ -140,6 +160,7 @@ class GraphParams:
     amb_prior_sigma_cyc: float = 20.0
     amb_same_key_sigma2_cyc2: float = 1e-6
     isb_prior_sigma_m: float = 10.0
+    sd_tropo_correction: bool = True
     estimate_isb: bool = True
     glo_icb_tie_sigma_m: float = 0.5
     glo_br_prior_sigma_m: float = 100.0
@@ -302,7 +323,6 @@ class GraphBuilder:
         self.yaw_known = False
         self.clock_sys = None
         self._imu_params = None
-        self._init_index = None
         if init is not None and len(init.t_gps_s):
             self._init_t = np.asarray(init.t_gps_s, float)
         else:
@@ -548,7 +568,6 @@ class GraphBuilder:
             self.constant_keys.add(O_KEY)
             proc[keys.c] = np.array([[(p.clock_prior_sigma_m / C_MPS) ** 2]])
             proc[keys.d] = np.array([[(p.drift_prior_sigma_mps / C_MPS) ** 2]])
-            offset = 0.0
         else:
             qclk = fm.clock_process_noise(dt, p.clock_h) + fm.clock_process_noise(dt, p.base_clock_h)
             clk_pred = prev.clock_s + prev.drift * dt
@@ -571,7 +590,6 @@ class GraphBuilder:
             proc[keys.c] = np.array([[qclk[0, 0]]])
             proc[keys.d] = np.array([[qclk[1, 1]]])
             proc["clock"] = (dt, qclk)
-            offset = prev.offset
             if clk0 is None:
                 clk0 = clk_pred
         values.insert(keys.c, float(clk0))
@@ -631,6 +649,31 @@ class GraphBuilder:
         x, _ = _code_fix(np.asarray(e.sat_pos_ecef_m)[sel], meas[sel], x_guess, 1.0 / sig[sel] ** 2)
         return x
 
+    def _sd_atmo(self, e: GnssEpoch, phase: bool = False) -> np.ndarray:
+        """Modelled rover-minus-base atmosphere [m] of the single differences (code: +iono, phase: -iono).
+
+        The delays do not cancel between receivers at different heights (25 m of height difference is about
+        7 mm at the zenith, 4 cm at 10 deg). With the base-side models of the pairing (``base_iono_m``,
+        ``base_tropo_m``) the difference of the models is used; without them the base troposphere is the
+        rover's scaled by exp(-dh / 8.4 km) (the dry part, 90 % of the delay, follows the pressure scale
+        height) and the ionosphere is taken as common.
+        """
+        if not self.p.sd_tropo_correction or e.base_pos_ecef_m is None or self.origin is None:
+            return np.zeros(e.n)
+        b_tr = getattr(e, "base_tropo_m", None)
+        b_io = getattr(e, "base_iono_m", None)
+        if b_tr is not None and b_io is not None:
+            sgn = -1.0 if phase else 1.0
+            d = (sgn * np.asarray(e.iono_m, float) + np.asarray(e.tropo_m, float)) - \
+                (sgn * np.asarray(b_io, float) + np.asarray(b_tr, float))
+            return np.nan_to_num(d)
+        if getattr(self, "_h_cache", None) is None or self._h_cache[0] is not e.base_pos_ecef_m:
+            h_b = float(ecef_to_geodetic(np.asarray(e.base_pos_ecef_m, float))[2])
+            h_r = float(ecef_to_geodetic(self.origin)[2])
+            self._h_cache = (e.base_pos_ecef_m, h_b - h_r)
+        dh = self._h_cache[1]
+        return np.nan_to_num(np.asarray(e.tropo_m, float)) * (1.0 - math.exp(-dh / 8400.0))
+
     def _code_measurements(self, e: GnssEpoch, ok: np.ndarray, use_base: bool):
         """Code 'measured' values as the factors take them (rho + c clock form) and their sigmas."""
         p = self.p
@@ -643,7 +686,8 @@ class GraphBuilder:
             bsat = np.asarray(e.base_sat_pos_ecef_m, float)
             rho_b = np.linalg.norm(bsat - np.asarray(e.base_pos_ecef_m, float), axis=1)
             bclk = np.zeros(n) if e.base_sat_clk_s is None else np.asarray(e.base_sat_clk_s, float)
-            meas = (code + C_MPS * e.sat_clk_s) - (np.asarray(e.base_code_m, float) + C_MPS * bclk) + rho_b
+            meas = (code + C_MPS * e.sat_clk_s) - (np.asarray(e.base_code_m, float) + C_MPS * bclk) + rho_b \
+                - self._sd_atmo(e)
             vfb = fg.variance_factor(e.el_rad, e.base_cn0_dbhz if e.base_cn0_dbhz is not None else e.cn0_dbhz,
                                      p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
             sig = p.noise.code_sigma_m * np.sqrt(vf + vfb)
@@ -727,7 +771,7 @@ class GraphBuilder:
         t = float(e.t_gps_s)
         lam = np.asarray(e.wavelength_m, float)
         bclk = np.zeros(e.n) if e.base_sat_clk_s is None else np.asarray(e.base_sat_clk_s, float)
-        ph_r = np.asarray(e.phase_cyc, float) * lam + C_MPS * np.asarray(e.sat_clk_s, float)
+        ph_r = np.asarray(e.phase_cyc, float) * lam + C_MPS * np.asarray(e.sat_clk_s, float) - self._sd_atmo(e, phase=True)
         ph_b = np.asarray(e.base_phase_cyc, float) * lam + C_MPS * bclk
         sel = ok & np.isfinite(ph_r) & np.isfinite(ph_b)
         if not sel.any():
@@ -854,6 +898,23 @@ def _read_state(solver, keys: EpochKeys, builder: GraphBuilder) -> EpochState:
                       solver.estimate(keys.d, "double"), accel=solver.estimate(keys.a, "vector"), offset=offset)
 
 
+_KEY_DIMS = {"X": 6, "B": 6, "V": 3, "P": 3, "A": 3}
+
+
+def _key_dim(key: int) -> int:
+    return _KEY_DIMS.get(chr(gtsam.Symbol(key).chr()), 1)
+
+
+def _block_transform(pm: np.ndarray, sl: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """T P T^T for T = identity except the block ``t`` on the indices ``sl`` (small products only)."""
+    out = pm.copy()
+    rows = t @ pm[sl, :]
+    out[sl, :] = rows
+    out[:, sl] = rows.T
+    out[np.ix_(sl, sl)] = t @ pm[np.ix_(sl, sl)] @ t.T
+    return out
+
+
 def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: GraphParams) -> list[int]:
     """Innovation test of this epoch's GNSS rows at the predicted state; returns rejected row indices."""
     if not inc.gnss or inc.prev_keys is None:
@@ -881,37 +942,35 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     state_map = [(prev.x, keys.x), (prev.v, keys.v), (prev.c, keys.c), (prev.d, keys.d)]
     if prev.a is not None:
         state_map.append((prev.a, keys.a))
+    # ambiguities tied to a previous arc variable (repaired or float slips): predicted from that variable
+    tie_sig = {}
+    for k_new, (k_prev, sig) in inc.new_amb_sigma.items():
+        if k_prev is not None and solver.has(k_prev) and k_prev not in existing:
+            state_map.append((k_prev, k_new))
+            tie_sig[k_new] = sig
     query = [a for a, _ in state_map] + existing
     try:
-        jm = solver.joint_marginal(query)
+        pm = solver.joint_marginal(query)
     except RuntimeError:
         return []
     new_of = {a: b for a, b in state_map}
     order = [new_of.get(k, k) for k in query]
-    dims = {}
-    for k_old, k_new in zip(query, order):
-        dims[k_new] = jm[(k_old, k_old)].shape[0]
-    offs = np.cumsum([0] + [dims[k] for k in order])
-    n = offs[-1]
-    pm = np.zeros((n, n))
-    for ia, ka in enumerate(query):
-        for ib, kb in enumerate(query):
-            pm[offs[ia]:offs[ia + 1], offs[ib]:offs[ib + 1]] = jm[(ka, kb)]
-    idx = {k: (offs[i], offs[i + 1]) for i, k in enumerate(order)}
+    dims = [_key_dim(k) for k in order]
+    offs = np.cumsum([0] + dims)
+    n = int(offs[-1])
+    if pm.shape != (n, n):
+        return []
+    idx = {k: (int(offs[i]), int(offs[i + 1])) for i, k in enumerate(order)}
     # process noise
     if "ca" in inc.process_cov:
         phi, q = inc.process_cov["ca"]
         sl = np.r_[np.arange(*idx[keys.x]), np.arange(*idx[keys.v]), np.arange(*idx[keys.a])]
-        t_mat = np.eye(n)
-        t_mat[np.ix_(sl, sl)] = phi
-        pm = t_mat @ pm @ t_mat.T
+        pm = _block_transform(pm, sl, phi)
         pm[np.ix_(sl, sl)] += q
     elif "imu" in inc.process_cov:
         t_imu, q = inc.process_cov["imu"]
         sl = np.r_[np.arange(*idx[keys.x]), np.arange(*idx[keys.v])]
-        t_mat = np.eye(n)
-        t_mat[np.ix_(sl, sl)] = t_imu
-        pm = t_mat @ pm @ t_mat.T
+        pm = _block_transform(pm, sl, t_imu)
         pm[np.ix_(sl, sl)] += q
     else:
         for k in (keys.x, keys.v):
@@ -921,11 +980,12 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     if "clock" in inc.process_cov:
         dt, qclk = inc.process_cov["clock"]
         ic, id_ = idx[keys.c][0], idx[keys.d][0]
-        t_mat = np.eye(n)
-        t_mat[ic, id_] = dt
-        pm = t_mat @ pm @ t_mat.T
+        pm = _block_transform(pm, np.array([ic, id_]), np.array([[1.0, dt], [0.0, 1.0]]))
         pm[np.ix_([ic, id_], [ic, id_])] += qclk
-    # new keys of this epoch that are not state keys (new ambiguities): prior/tie variance
+    for k_new, sig in tie_sig.items():
+        a, _ = idx[k_new]
+        pm[a, a] += sig ** 2
+    # other new keys of this epoch (new arcs, new bias variables): their prior variance, uncorrelated
     extra = [k for k in inc.values.keys() if k not in idx and any(k in r.factor.keys() for r in inc.gnss)]
     if extra:
         m0 = pm.shape[0]
@@ -933,7 +993,7 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
         ext[:m0, :m0] = pm
         for ii, k in enumerate(extra):
             prev_key, sig = inc.new_amb_sigma.get(k, (None, 1e3))
-            ext[m0 + ii, m0 + ii] = sig ** 2 + (0.0 if prev_key is None else 0.0)
+            ext[m0 + ii, m0 + ii] = sig ** 2
             idx[k] = (m0 + ii, m0 + ii + 1)
         pm = ext
         n = pm.shape[0]
@@ -973,7 +1033,11 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         providers: extra factor providers (module docstring).
 
     Returns:
-        :class:`fgo_nav.records.Solution` with one row per epoch.
+        :class:`fgo_nav.records.Solution` with one row per epoch. ``std_enu_m`` comes from the marginal of
+        each epoch's pose right after its update (online solvers; for batch, that of the forward pass, i.e.
+        filtered and conservative). ``stats``: ``outliers_rejected`` {code, phase, doppler},
+        ``fde_rejections`` [{t_gps_s, sat, band, kind}], ``solver_fallbacks`` and, for batch,
+        ``lm_iterations``/``lm_initial_error``/``lm_final_error``. Quality 6 marks IMU-only epochs.
     """
     if solver not in SOLVERS:
         raise ConfigError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}", key="solver")

@@ -76,28 +76,42 @@ def skew(u) -> np.ndarray:
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], -1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
 
 
 def quat_from_rotvec(theta: np.ndarray) -> np.ndarray:
     """Exact quaternion of rotation vectors (..., 3)."""
     theta = np.asarray(theta, float)
-    ang = np.linalg.norm(theta, axis=-1)
+    ang = np.sqrt(np.einsum("...i,...i->...", theta, theta))
     half = 0.5 * ang
     # sin(x/2)/x with its series near 0
-    k = np.where(ang > 1e-8, np.sin(half) / np.where(ang > 1e-8, ang, 1.0), 0.5 - ang * ang / 48.0)
-    return np.concatenate([np.cos(half)[..., None], theta * k[..., None]], -1)
+    small = ang < 1e-8
+    k = np.where(small, 0.5 - ang * ang / 48.0, np.sin(half) / np.where(small, 1.0, ang))
+    out = np.empty(theta.shape[:-1] + (4,))
+    out[..., 0] = np.cos(half)
+    out[..., 1:] = theta * k[..., None]
+    return out
 
 
 def quat_to_dcm(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, float)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+    r = np.empty(q.shape[:-1] + (3, 3))
+    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    r[..., 0, 1] = 2 * (x * y - w * z)
+    r[..., 0, 2] = 2 * (x * z + w * y)
+    r[..., 1, 0] = 2 * (x * y + w * z)
+    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    r[..., 1, 2] = 2 * (y * z - w * x)
+    r[..., 2, 0] = 2 * (x * z - w * y)
+    r[..., 2, 1] = 2 * (y * z + w * x)
+    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
 
 
 def dcm_to_quat(r: np.ndarray) -> np.ndarray:
@@ -155,15 +169,24 @@ class EarthModel:
         """Rotation nav (ENU) -> ECEF of the frame the velocity and attitude are resolved in."""
         if self.kind == "flat":
             return self._R_en0
-        lat, lon, _ = ecef_to_geodetic(np.asarray(pos_ecef_m, float))
-        return ecef_to_enu_rotation(lat, lon).T
+        return self._geo(pos_ecef_m)[1]
+
+    def _geo(self, pos_ecef_m):
+        """(lat, lon, h), ECEF_R_ENU at a position, cached for the last position (called many times per epoch)."""
+        pos = np.asarray(pos_ecef_m, float)
+        key = pos.tobytes()
+        if getattr(self, "_geo_key", None) != key:
+            lat, lon, h = ecef_to_geodetic(pos)
+            self._geo_key = key
+            self._geo_val = ((float(lat), float(lon), float(h)), ecef_to_enu_rotation(lat, lon).T)
+        return self._geo_val
 
     def rates(self, pos_ecef_m, vel_nav_mps):
         """(w_ie^n, w_en^n, g^n, d w_en / d v) at a position/velocity."""
         wmul = 1.0 if self.earth_rotation else 0.0
         if self.kind == "flat":
             return self._w_ie0 * wmul, np.zeros(3), np.array([0.0, 0.0, -self._g0]), np.zeros((3, 3))
-        lat, _, h = ecef_to_geodetic(np.asarray(pos_ecef_m, float))
+        lat, _, h = self._geo(pos_ecef_m)[0]
         rm, rn = radii_m(lat)
         ve, vn = float(vel_nav_mps[0]), float(vel_nav_mps[1])
         t = math.tan(lat)

@@ -117,9 +117,9 @@ class Isam2Solver:
     def marginal(self, key: int) -> np.ndarray:
         return np.asarray(self.isam.marginalCovariance(key))
 
-    def joint_marginal(self, keys: list[int]) -> dict:
-        jm = self.isam.jointMarginalCovariance(list(keys))
-        return {(a, b): np.asarray(jm.at(a, b)) for a in keys for b in keys}
+    def joint_marginal(self, keys: list[int]) -> np.ndarray:
+        """Joint marginal covariance, blocks in the order of ``keys``."""
+        return np.asarray(self.isam.jointMarginalCovariance(list(keys)).fullMatrix())
 
     def has(self, key: int) -> bool:
         return self.isam.valueExists(key)
@@ -164,9 +164,8 @@ class FixedLagSolver(Isam2Solver):
     def marginal(self, key: int) -> np.ndarray:
         return np.asarray(self.smoother.marginalCovariance(key))
 
-    def joint_marginal(self, keys: list[int]) -> dict:
-        jm = self.smoother.getISAM2().jointMarginalCovariance(list(keys))
-        return {(a, b): np.asarray(jm.at(a, b)) for a in keys for b in keys}
+    def joint_marginal(self, keys: list[int]) -> np.ndarray:
+        return np.asarray(self.smoother.getISAM2().jointMarginalCovariance(list(keys)).fullMatrix())
 
     def has(self, key: int) -> bool:
         return self.smoother.getISAM2().valueExists(key)

@@ -135,10 +135,14 @@ def _detect(path: Path, lines: list[str]) -> str:
     return "csv"
 
 
-def _require_finite(path: Path, values, line_nos: list[int], what: str) -> None:
-    """Raise naming the first row whose ``values`` (n or n x k) are not all finite ("nan", "inf", overflow)."""
+def _require_finite(path: Path, values, line_nos: list[int], what: str, nan_ok: bool = False) -> None:
+    """Raise naming the first row whose ``values`` (n or n x k) are not all finite ("nan", "inf", overflow).
+
+    ``nan_ok``: NaN means "no value" (optional columns such as velocity in fgo_nav's own solution files).
+    """
     v = np.asarray(values, float)
-    ok = np.isfinite(v) if v.ndim == 1 else np.isfinite(v).all(axis=1)
+    fin = np.isfinite(v) | np.isnan(v) if nan_ok else np.isfinite(v)
+    ok = fin if v.ndim == 1 else fin.all(axis=1)
     if not ok.all():
         i = int(np.flatnonzero(~ok)[0])
         raise InputFileError(path, f"non-finite {what}: {v[i].tolist()}", line_nos[i])
@@ -236,7 +240,7 @@ def _read_pos(path: Path, lines: list[str]) -> Trajectory:
     std = None
     if num.shape[1] >= 11:
         sd = num[:, 5:11]
-        _require_finite(path, sd, line_nos, "standard deviation")
+        _require_finite(path, sd, line_nos, "standard deviation", nan_ok=True)
         if ecef:
             std = _ecef_std_to_enu(sd, pos)
         else:
@@ -250,7 +254,7 @@ def _read_pos(path: Path, lines: list[str]) -> Trajectory:
         elif all(k in idx for k in ("vx", "vy", "vz")) and num.shape[1] > max(idx["vx"], idx["vy"], idx["vz"]):
             vel = _ecef_vel_to_enu(num[:, [idx["vx"], idx["vy"], idx["vz"]]], pos)
         if vel is not None:
-            _require_finite(path, vel, line_nos, "velocity")
+            _require_finite(path, vel, line_nos, "velocity", nan_ok=True)
     return Trajectory(t_gps_s=t, pos_ecef_m=pos, vel_enu_mps=vel, quality=quality, std_enu_m=std, path=str(path))
 
 
@@ -427,7 +431,7 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
     std = optional3(("std_e", "std_n", "std_u"))
     for what, a in (("velocity", vel), ("attitude", rpy), ("standard deviation", std)):
         if a is not None:
-            _require_finite(path, a, line_nos, what)
+            _require_finite(path, a, line_nos, what, nan_ok=True)
     quality = None
     if "quality" in idx:
         q = column("quality")
