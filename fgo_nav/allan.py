@@ -30,7 +30,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -194,6 +194,7 @@ class AllanResult:
     rate_hz: float
     duration_s: float
     path: str = ""
+    warnings: list = field(default_factory=list)
 
     def imu_section(self) -> dict:
         """The ``[imu]`` keys of :class:`fgo_nav.config.ImuConfig` that the analysis determines."""
@@ -228,6 +229,9 @@ def analyse_imu(imu: ImuData, max_tau_fraction: float = 10.0) -> AllanResult:
                                                 f"{t[gaps[np.argmax(dt[gaps])]]:.3f} s): the Allan deviation needs "
                                                 f"evenly spaced samples")
     rate = 1.0 / dt_med
+    warnings = _static_warnings(imu, rate)
+    for w in warnings:
+        log.warning("%s: %s", imu.path or "IMU", w)
     accel, gyro, curves = [], [], {}
     for k, ax in enumerate(AXES):
         a, ca = analyse_axis(imu.accel_mps2[:, k], rate, "accel", ax, max_tau_fraction)
@@ -236,7 +240,30 @@ def analyse_imu(imu: ImuData, max_tau_fraction: float = 10.0) -> AllanResult:
         gyro.append(g)
         curves[f"accel {ax}"] = ca
         curves[f"gyro {ax}"] = cg
-    return AllanResult(accel, gyro, curves, rate, float(t[-1] - t[0]), imu.path)
+    return AllanResult(accel, gyro, curves, rate, float(t[-1] - t[0]), imu.path, warnings)
+
+
+def _static_warnings(imu: ImuData, rate_hz: float) -> list[str]:
+    """Signs that the log is not a static record: an Allan analysis of a moving IMU measures the motion."""
+    out = []
+    m = max(int(round(rate_hz)), 1)
+    n = (len(imu.t_gps_s) // m) * m
+    if n < 2 * m:
+        return out
+    g1 = imu.gyro_radps[:n].reshape(-1, m, 3).mean(axis=1)
+    a1 = imu.accel_mps2[:n].reshape(-1, m, 3).mean(axis=1)
+    # 1-s means of a static MEMS unit wander by well under 0.01 rad/s and 0.05 m/s^2 (bias instability)
+    if np.max(np.ptp(g1, axis=0)) > 0.02:
+        out.append(f"the 1-s mean angular rate varies by {np.max(np.ptp(g1, axis=0)):.3f} rad/s: the IMU does not "
+                   f"look static, and the Allan deviation then measures the motion")
+    if np.max(np.ptp(a1, axis=0)) > 0.2:
+        out.append(f"the 1-s mean specific force varies by {np.max(np.ptp(a1, axis=0)):.2f} m/s^2 on one axis: the "
+                   f"IMU does not look static")
+    dur = len(imu.t_gps_s) / rate_hz
+    if dur < 3600.0:
+        out.append(f"only {dur / 60:.0f} min of data: B and Tc need hours (the paper's reading uses cluster times up "
+                   f"to about a tenth of the record)")
+    return out
 
 
 def format_table1(res: AllanResult) -> str:
@@ -286,7 +313,8 @@ def plot_allan(res: AllanResult, sensor: str, path) -> Path:
     colours = ("tab:blue", "tab:orange", "tab:green")
     for p, col in zip(params, colours):
         c = res.curves[f"{sensor} {p.axis}"]
-        ax.loglog(c.tau_s, c.adev, "-", color=col, lw=1.4, label=f"{p.axis}: N {p.n_white:.2e}, B {p.b_instability:.2e}")
+        ax.loglog(c.tau_s, c.adev, "-", color=col, lw=1.4,
+                  label=f"{p.axis}: N {p.n_white:.2e}, B {p.b_instability:.2e}")
         ax.fill_between(c.tau_s, c.adev - c.adev_err, c.adev + c.adev_err, color=col, alpha=0.15, lw=0)
         ax.loglog(c.tau_s, p.n_white / np.sqrt(c.tau_s), ":", color=col, lw=0.9)
         ax.axhline(p.adev_min, color=col, ls="--", lw=0.8)
@@ -312,7 +340,7 @@ def write_outputs(res: AllanResult, out_dir) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "imu_noise.toml", out / "allan.json"]
     files[0].write_text(imu_noise_toml(res), encoding="utf-8")
-    doc = {"path": res.path, "rate_hz": res.rate_hz, "duration_s": res.duration_s,
+    doc = {"path": res.path, "rate_hz": res.rate_hz, "duration_s": res.duration_s, "warnings": res.warnings,
            "axes": [asdict(a) for a in res.accel + res.gyro], "imu": res.imu_section(),
            "curves": {k: {"tau_s": c.tau_s.tolist(), "adev": c.adev.tolist(), "adev_err": c.adev_err.tolist()}
                       for k, c in res.curves.items()}}

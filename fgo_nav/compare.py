@@ -337,8 +337,9 @@ def compare(cfg: Config, runs: list[RunSpec] | str, out_dir, rtklib: bool | str 
                 from .evaluate import write_metrics
 
                 files.append(write_metrics(rt_dir / f"metrics_{pm}.json", m))
-        notes.append(f"RTKLIB: {rtklib_version(run.pos_path) or 'rnx2rtkp'}, forward filter, configuration in rtklib/*.conf; "
-                     "its runtime includes reading the RINEX files, ours does not (the campaign is read once)")
+        notes.append(f"RTKLIB: {rtklib_version(run.pos_path) or 'rnx2rtkp'}, forward filter, configuration in "
+                     "rtklib/*.conf; its runtime includes reading the RINEX files, ours does not (the campaign is "
+                     "read once)")
     if camp.reference is None:
         notes.append("no reference trajectory in the configuration: errors and availability are not computed")
     if ts is not None or te is not None:

@@ -106,8 +106,10 @@ class CycleSlipParams:
         inertial_aiding: use the :class:`MotionPrediction` rows in steps 2-3 when one is given.
         integer_repair: fix precise float slips to integers (else they stay float).
         phase_sigma_m: standard deviation of one undifferenced phase at 45 dB-Hz (or at zenith) [m],
-            scaled per channel by ``weighting``.
-        doppler_sigma_mps: the same for one Doppler, as a range rate [m/s].
+            scaled per channel by ``weighting``. 5 mm: above a low-cost receiver's thermal noise (2-3 mm),
+            leaving room for the time-differenced multipath; with the exact noise level (3 mm on the
+            synthetic tests) the pfa-0.2 chi-square rejects one slip-free S in five.
+        doppler_sigma_mps: the same for one Doppler, as a range rate [m/s] (0.1: u-blox M8 class).
         los_jerk_sigma_mps3: unmodelled line-of-sight jerk [m/s^3]: the trapezoidal integration of the
             Doppler misses ``dt^3/12 * jerk`` (vehicle manoeuvres).
         weighting: noise scale per channel: ``"cn0"`` (tracking-loop jitter, 10^(-(C/N0 - 45)/20), the
@@ -380,7 +382,9 @@ class CycleSlipDetector:
 
         Returns:
             ``{(sat, band): SlipDecision}`` for every channel with rover phase (and base phase when the
-            epoch has a base).
+            epoch has a base). ``ARC_NEW`` decisions carry ``slip_cycles=0`` and ``sigma2_cyc2=inf`` (no
+            tie); ``ARC_CONTINUE`` ties carry the summed rover and base variances (2e-8 by default).
+            A gap longer than ``max_gap_s`` or a power-failure epoch flag starts new arcs everywhere.
         """
         p = self.params
         t = float(epoch.t_gps_s)

@@ -134,3 +134,15 @@ def test_simulated_static_campaign_two_hours(tmp_path, capsys):
     b = np.array(cfg.imu.accel_bias_instability + cfg.imu.gyro_bias_instability)
     assert np.all(np.abs(n / N_TRUE - 1) < 0.15), n / N_TRUE
     assert np.all(np.abs(b / B_TRUE - 1) < 0.15), b / B_TRUE
+
+
+def test_moving_or_short_log_is_flagged():
+    imu = _static_imu(10.0, 7200.0, seed=3)
+    assert allan.analyse_imu(imu).warnings == []
+    t = imu.t_gps_s - imu.t_gps_s[0]
+    moving = ImuData(imu.t_gps_s, imu.accel_mps2 + np.column_stack([np.sin(t / 30.0), 0 * t, 0 * t]),
+                     imu.gyro_radps + np.column_stack([0 * t, 0 * t, 0.05 * np.sin(t / 20.0)]))
+    w = allan.analyse_imu(moving).warnings
+    assert any("angular rate" in x for x in w) and any("specific force" in x for x in w)
+    short = _static_imu(10.0, 900.0, seed=3)
+    assert any("15 min" in x for x in allan.analyse_imu(short).warnings)

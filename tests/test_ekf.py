@@ -271,3 +271,33 @@ def test_imu_gap_and_gnss_outage_are_bridged(zero_noise):
     assert np.max(np.linalg.norm(e[67:], axis=1)) < 0.01
     # the outage shows in the reported uncertainty
     assert sol.std_enu_m[61, 0] > 3 * sol.std_enu_m[51, 0]
+
+
+def test_receiver_clock_jump_restarts_the_clock_state(zero_noise):
+    """A 1 ms rover clock reset (code and phase jump by c x 1 ms) is caught by the median code innovation."""
+    camp, init = zero_noise
+    jump_s = 1e-3
+    epochs = []
+    for k, e in enumerate(camp.epochs):
+        if k >= 30:
+            lam = np.asarray(e.wavelength_m, float)
+            e = dataclasses.replace(e, code_m=np.asarray(e.code_m, float) + 299792458.0 * jump_s,
+                                    phase_cyc=np.asarray(e.phase_cyc, float) + 299792458.0 * jump_s / lam)
+        epochs.append(e)
+    sol = ekf.solve_ekf(epochs, None, _params(camp), "float-rtk", init=init)
+    assert sol.stats["constraints"]["clock_resets"] == 1
+    e = _enu_errors(sol, camp.reference)
+    assert np.max(np.abs(e)) < 0.01
+    assert abs((sol.clock_m[31] - sol.clock_m[29]) - 299792458.0 * jump_s) < 50.0
+
+
+def test_pipeline_solve_with_the_ekf_solver(zero_noise):
+    """``pipeline.solve(camp, mode, "ekf")`` (config-driven parameters and the configured slip detector)."""
+    from fgo_nav import pipeline
+
+    camp, _ = zero_noise
+    rows = []
+    sol = pipeline.solve(camp, "float-rtk", "ekf", on_epoch=lambda i, row: rows.append(i))
+    assert sol.solver == "ekf" and len(rows) == len(camp.epochs)
+    e = _enu_errors(sol, camp.reference)
+    assert np.max(np.abs(e)) < 0.01

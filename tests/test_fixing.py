@@ -67,11 +67,13 @@ def sat_pos(s, t):
 
 
 def run(scene, n_ep=40, dt=5.0, code_sigma=0.3, phase_sigma=0.003, bias_sat=None, slip=None, params=None,
-        release_at=None):
+        release_at=None, wrong_hold_at=None, residual_test=False):
     """Online (iSAM2) campaign with fix-and-hold after every epoch.
 
     slip: (epoch, satellite, cycles): the rover phase jumps and the channel gets a new arc variable.
     release_at: (epoch, satellite): release the holds of that satellite's arc at that epoch.
+    wrong_hold_at: (epoch, satellite): replace that satellite's hold by one a cycle off (a wrong fix).
+    residual_test: run ``AmbiguityFixer.check_residuals`` on the DD phase factors after every epoch.
     """
     rng = scene.rng
     rx, base = scene.rx, scene.base
@@ -125,11 +127,13 @@ def run(scene, n_ep=40, dt=5.0, code_sigma=0.3, phase_sigma=0.003, bias_sat=None
         g.add(gtsam.PriorFactorDouble(C(k), clk0, gtsam.noiseModel.Isotropic.Sigma(1, 30.0 / C_MPS)))
         for j in range(nsat):
             g.add(fg.code_factor(geom, P0, C(k), float(meas[j]), sp[j], rx_apx, code_sigma * math.sqrt(2)))
+        dd_factors = []
         for j in range(nsat):
             if j != ref:
-                g.add(fg.dd_phase_factor(geom, P0, arc_key[ref], arc_key[j], (ph_r[ref], ph_b[ref], ph_r[j], ph_b[j]),
+                dd_factors.append(fg.dd_phase_factor(geom, P0, arc_key[ref], arc_key[j], (ph_r[ref], ph_b[ref], ph_r[j], ph_b[j]),
                                          (sp[ref], sp[j], sp[ref], sp[j]), scene.base, rx_apx, LAM_M,
                                          2 * phase_sigma))
+                g.add(dd_factors[-1])
         isam.update(g, v)
         full.push_back(g)
         full_values.insert(v)
@@ -139,7 +143,24 @@ def run(scene, n_ep=40, dt=5.0, code_sigma=0.3, phase_sigma=0.003, bias_sat=None
             idx = fixer.removal_indices(released)
             assert len(idx) == len(released)
             isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), idx)
+        if wrong_hold_at is not None and k == wrong_hold_at[0]:
+            key = arc_key[wrong_hold_at[1]]
+            (good,) = fixer.release([key], t)
+            dd = good.dd_cyc + 1
+            f = gtsam.BetweenFactorDouble(good.ref_key, key, float(dd), gtsam.noiseModel.Isotropic.Sigma(1, 0.01))
+            hg = gtsam.NonlinearFactorGraph()
+            hg.add(f)
+            r = isam.update(hg, gtsam.Values(), fixer.removal_indices([good]))
+            bad = fx.Hold(good.ref_key, key, dd, good.ref_sat, good.tgt_sat, "G", "L1", t, f,
+                          int(r.getNewFactorsIndices()[0]))
+            fixer.holds[(good.ref_key, key)] = bad
+            fixer._released_t.pop(key, None)
         est = isam.calculateEstimate()
+        if residual_test:
+            released += fixer.check_residuals(dd_factors, est, t)
+            if released:
+                isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), fixer.removal_indices(released))
+                est = isam.calculateEstimate()
         el, _ = elevation_azimuth(sp, rx)
         arcs = [fx.ArcInfo(arc_key[j], f"G{j + 1:02d}", "G", "L1", j == ref, float(el[j]), slip_t.get(j, math.nan))
                 for j in range(nsat)]
@@ -226,6 +247,23 @@ def test_release_removes_factors_and_cooldown_delays_refix():
     assert len(dropped) == 8 and not out.fixer.holds
 
 
+def test_residual_test_releases_a_wrong_hold_and_refixes():
+    params = fx.FixerParams(cooldown_s=20.0)
+    out = run(make_scene(1), n_ep=40, params=params, wrong_hold_at=(12, 6), residual_test=True)
+    # the wrong integer is released at once (same epoch), re-fixed correctly after the cooldown
+    rel = [h for r in out.hist for h in r.released]
+    assert [h.tgt_key for h in rel] == [N(6)] and rel[0].dd_cyc == out.true_sd[N(6)] - out.true_sd[N(0)] + 1
+    assert out.hist[12].released and not any(r.released for r in out.hist[13:])
+    assert wrong_holds(out) == [] and out.hist[-1].n_held == 8
+    assert out.hist[-1].err_m < 0.005
+    # without the test the wrong hold stays and biases the position
+    out = run(make_scene(1), n_ep=40, params=params, wrong_hold_at=(12, 6))
+    assert len(wrong_holds(out)) == 1 and out.hist[-1].err_m > 0.01
+    # correct holds pass the test: no release over a clean run
+    out = run(make_scene(2), n_ep=40, residual_test=True)
+    assert not any(r.released for r in out.hist) and wrong_holds(out) == []
+
+
 def test_batch_fix_and_hold_and_residual_test():
     # float campaign without online fixing: a fixer that never accepts
     never = fx.FixerParams(ar=ArParams(min_success_rate=1.1))
@@ -274,6 +312,22 @@ def test_glonass_policy_and_inputs():
     fixer2 = fx.AmbiguityFixer(fx.FixerParams(ar=ArParams(min_fix=2)))
     res2 = fixer2.try_fix(vals, lambda ks: np.eye(len(ks)) * 1e-4, arcs[:3], 0.0)
     assert res2.dd_fixed == res.dd_fixed
+
+    class MatrixSolver:        # like fgo_nav.estimators.solvers: full matrix in the order of the keys
+        def joint_marginal(self, ks):
+            return np.eye(len(ks)) * 1e-4
+
+        def estimate(self, k, kind):
+            assert kind == "double"
+            return vals[k]
+
+    class BlockSolver(MatrixSolver):
+        def joint_marginal(self, ks):
+            return {(a, b): np.array([[1e-4 if a == b else 0.0]]) for a in ks for b in ks}
+
+    for src in (MatrixSolver(), BlockSolver()):
+        f = fx.AmbiguityFixer(fx.FixerParams(ar=ArParams(min_fix=2)))
+        assert f.try_fix(src, src, arcs, 0.0).dd_fixed == res.dd_fixed
 
 
 # ------------------------------------------------------------------------------------------------

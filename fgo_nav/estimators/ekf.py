@@ -54,7 +54,6 @@ from __future__ import annotations
 import functools
 import inspect
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -93,10 +92,10 @@ class EkfParams:
         amb_tight_sigma2_cyc2: process noise of an ambiguity that continues (ARC_CONTINUE) [cycle^2].
         amb_max_gap_s: an ambiguity state unused for longer is removed (and the builder opens a new arc) [s].
         amb_new_sigma_cyc: initial sigma of a new ambiguity arc in the filter [cycles] (GLONASS: times the
-            wavelength). The builder centres a new arc's prior on the geometry at the code fix or, failing
-            that, at the predicted position; a graph re-linearises, but in a filter a 20-cycle prior centred on
-            a drifted prediction (after an outage) anchors the position to the drift, so the filter starts
-            arcs nearly diffuse. None: the builder's prior (``GraphParams.amb_prior_sigma_cyc``).
+            wavelength). None (default): the builder's prior (``GraphParams.amb_prior_sigma_cyc``, centred on
+            the geometry at the epoch's code fix). A nearly diffuse start (300 cycles) was tried against prior
+            anchoring after outages and was slightly worse on a simulated urban canyon (horizontal p68 2.29 m
+            against 2.06 m), so it is off.
         constant_prior_sigma_m: initial sigma of a constant without a prior of its own (GLONASS G(k)) [m].
         zupt, nhc, zaru: vehicle constraints (IMU modes).
         zupt_sigma_mps: ZUPT sigma per axis [m/s]: the paper's filter value 0.5 (repeated every stationary
@@ -129,7 +128,7 @@ class EkfParams:
     scale_tau_s: float = 10800.0
     amb_tight_sigma2_cyc2: float = 1e-8
     amb_max_gap_s: float = 10.0
-    amb_new_sigma_cyc: float | None = 300.0
+    amb_new_sigma_cyc: float | None = None
     constant_prior_sigma_m: float = 100.0
     zupt: bool = True
     nhc: bool = True
@@ -861,7 +860,6 @@ def _chi2_threshold(dof: int, pfa: float) -> float:
 
 def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> None:
     """Re-open the ambiguity of a channel whose phase keeps failing the innovation test."""
-    phase_ch = {(rows[j].sat, rows[j].band) for j in range(len(rows)) if rows[j].kind == "phase"}
     bad = {(rows[j].sat, rows[j].band) for j in rejected if rows[j].kind == "phase"}
     for ch in list(run):
         if ch not in bad:
@@ -873,16 +871,14 @@ def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> 
             arc = flt.b.arcs.get(ch)
             if arc is not None and arc.key in flt.extra:
                 j = flt.extra[arc.key]
-                unit2 = 1.0
-                if arc.metres:
-                    unit2 = 0.19 ** 2
+                # GLONASS arcs are in metres: the prior in cycles times a nominal L1 wavelength
+                unit2 = 0.19 ** 2 if arc.metres else 1.0
                 flt.P[j, :] = 0.0
                 flt.P[:, j] = 0.0
                 flt.P[j, j] = sig2 * unit2
                 counts["ambiguity_resets"] += 1
                 log.info("ambiguity of %s re-opened after %d rejected epochs", ch, run[ch])
             run.pop(ch)
-    del phase_ch
 
 
 def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, counts) -> None:
@@ -941,7 +937,6 @@ def _write(sol: Solution, i: int, t: float, flt: _Filter) -> None:
 
 
 def _keep_cov(flt: _Filter, i: int, cov_pv, imu_pos, imu_vel) -> None:
-    nc = flt.n_core
     if flt.use_imu:
         imu_pos[i] = flt.ins.pos_ecef_m
         imu_vel[i] = flt.ins.vel_nav_mps

@@ -17,10 +17,13 @@ in time, because the graph links them through chains of simultaneous DDs. So:
 * A fix on an arc holds for the whole arc: the arc is one variable, so the smoother carries it backwards
   to the arc's first epoch. A slip makes a new arc variable (builder), which is searched again; the old
   hold stays valid for the old variable and needs no release.
-* :meth:`AmbiguityFixer.release` drops the holds touching given arcs (a failed residual test, a slip found
-  after the fact on an arc that was continued); the caller removes their factors (iSAM2:
-  ``removeFactorIndices`` with the indices recorded by :meth:`AmbiguityFixer.set_factor_indices`; batch: rebuild
-  the graph with :meth:`AmbiguityFixer.hold_graph`). Released arcs are not re-fixed for ``cooldown_s``.
+* :meth:`AmbiguityFixer.release` drops the holds touching given arcs (a slip found after the fact on an arc
+  that was continued); :meth:`AmbiguityFixer.check_residuals` runs the per-epoch residual test of the DD
+  phase factors with the holds and releases the suspect one. The caller removes the released factors
+  (iSAM2: ``removeFactorIndices`` with the indices recorded by :meth:`AmbiguityFixer.set_factor_indices`;
+  these go stale when a solver rebuilds itself, e.g. the fixed-lag QR fallback, so look them up again there;
+  batch: rebuild the graph with :meth:`AmbiguityFixer.hold_graph`). Released arcs are not re-fixed for
+  ``cooldown_s``.
 * :func:`batch_fix_and_hold` drives the batch case: float LM, marginals, one LAMBDA over all arcs of each
   group against one anchor arc, re-solve with the holds, residual test (:func:`fgo_nav.ambiguity.
   fixed_cost_consistent`), release everything if it fails.
@@ -182,7 +185,8 @@ def _read_values(values, keys: list[int]) -> np.ndarray:
 
 def _joint_cov(marginals_or_cov, keys: list[int], all_keys: list[int]) -> np.ndarray:
     """Joint covariance of ``keys`` from a matrix (ordered like ``all_keys``), gtsam.Marginals, an ISAM2,
-    a solver with ``joint_marginal`` or a callable returning either form."""
+    a solver with ``joint_marginal`` (returning {(a, b): block} or the full matrix in the order of ``keys``)
+    or a callable returning a matrix ordered like ``keys``."""
     src = marginals_or_cov
     if callable(src) and not hasattr(src, "joint_marginal") and not isinstance(src, (gtsam.Marginals, gtsam.ISAM2)):
         src = src(keys)
@@ -199,6 +203,12 @@ def _joint_cov(marginals_or_cov, keys: list[int], all_keys: list[int]) -> np.nda
         blocks = {(a, b): np.asarray(jm.at(a, b)) for a in keys for b in keys}
     elif hasattr(src, "joint_marginal"):
         blocks = src.joint_marginal(keys)
+        if not isinstance(blocks, dict):
+            # the solvers' full matrix, blocks in the order of keys (scalar ambiguity keys: 1x1 blocks)
+            q = np.asarray(blocks, float)
+            if q.shape != (len(keys), len(keys)):
+                raise ValueError(f"joint marginal has shape {q.shape}, expected ({len(keys)}, {len(keys)})")
+            return 0.5 * (q + q.T)
     elif isinstance(src, dict):
         blocks = src
     else:
@@ -364,6 +374,46 @@ class AmbiguityFixer:
     def release_all(self, t: float = math.nan) -> list[Hold]:
         """Drop every hold."""
         return self.release({k for h in self.holds.values() for k in (h.ref_key, h.tgt_key)}, t)
+
+    def check_residuals(self, phase_factors, values, t: float = math.nan, alpha: float = 1e-4) -> list[Hold]:
+        """Residual test of one epoch's DD phase factors with the holds in force; releases a suspect hold.
+
+        Global test: the sum of squared whitened residuals against ``chi2^-1_{1-alpha}(n)`` (n factors; the
+        residual degrees of freedom are fewer, so the test is conservative). When it fails, the factor with the
+        largest whitened residual names the suspect arc: the holds on it are released (on its target arc when
+        it is held, on nothing when it is float, which then absorbs the misfit by itself). A wrong integer
+        shows up as a residual of about one wavelength over the DD sigma (tens of sigmas at L1), so one
+        release per epoch and call is enough; call again on the next epoch.
+
+        Args:
+            phase_factors: this epoch's DD phase factors (keys ``(pos, amb_ref, amb_tgt)``).
+            values: the estimate with the holds (``gtsam.Values``).
+            t: epoch time [s] (cooldown of the released arc).
+            alpha: false-alarm probability of the global test.
+
+        Returns:
+            The released holds (remove their factors from the graph).
+        """
+        factors = list(phase_factors)
+        if not factors or not self.holds:
+            return []
+        w2 = np.array([2.0 * f.error(values) for f in factors])
+        from scipy import stats
+
+        if w2.sum() <= stats.chi2.ppf(1.0 - alpha, len(w2)):
+            return []
+        worst = factors[int(np.argmax(w2))]
+        keys = list(worst.keys())
+        tgt_key = keys[-1]
+        if not self.is_held(tgt_key):
+            return []
+        suspects = [h for h in self.holds.values() if tgt_key in (h.ref_key, h.tgt_key)]
+        for h in suspects:
+            del self.holds[(h.ref_key, h.tgt_key)]
+        self._released_t[tgt_key] = t
+        log.info("residual test failed (max whitened residual %.1f): released %d holds", math.sqrt(w2.max()),
+                 len(suspects))
+        return suspects
 
     def hold_graph(self) -> gtsam.NonlinearFactorGraph:
         """All holds in force as a graph (batch: add to the float graph)."""

@@ -497,6 +497,20 @@ def _simulate_receiver(name: str, p: ScenarioParams, nav, sats: list, glo_k: dic
         nl = vis.nlos_delay_m[..., None]
         code += nl
         phase += nl / lam[None]
+        # the receiver's Doppler follows its phase: inside an NLOS run the reflected path's rate of change
+        # enters the Doppler too (central differences; one-sided at the ends of a run)
+        if n_ep > 1:
+            d = vis.nlos_delay_m
+            run = vis.nlos
+            prev_ok = np.vstack([np.zeros((1, d.shape[1]), bool), run[:-1] & run[1:]])
+            next_ok = np.vstack([run[:-1] & run[1:], np.zeros((1, d.shape[1]), bool)])
+            dt_ep = np.gradient(t_tag)[:, None]
+            back = np.vstack([np.zeros((1, d.shape[1])), np.diff(d, axis=0)])
+            fwd = np.vstack([np.diff(d, axis=0), np.zeros((1, d.shape[1]))])
+            both = prev_ok & next_ok
+            rate = np.where(both, (back + fwd) / 2.0, np.where(prev_ok, back, np.where(next_ok, fwd, 0.0)))
+            rate = np.where(run, rate, 0.0) / dt_ep
+            dopp -= rate[..., None] / lam[None]
         if is_rover:
             mapf = 1.0 / np.sin(np.maximum(el, np.radians(5.0)))
             # a part growing with the baseline plus a slow random part of the same size (GM, 10 min)
