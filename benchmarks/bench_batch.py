@@ -29,6 +29,31 @@ def _solutions(out: Path, names) -> dict:
     return {n: np.genfromtxt(out / n / "solution.csv", delimiter=",", skip_header=1) for n in names}
 
 
+def _burn(n: int) -> float:
+    t = time.perf_counter()
+    s = 0
+    for i in range(n):
+        s += i * i
+    return time.perf_counter() - t
+
+
+def control_parallelism(n: int = 10_000_000) -> float:
+    """Wall time of two pure-Python CPU burns in 2 processes over the time of the same two in one process: about
+    0.5 on a quiet 2-core machine, near 1 when other work saturates it (then no batch can be 2x faster)."""
+    import multiprocessing as mp
+
+    t0 = time.perf_counter()
+    _burn(n)
+    _burn(n)
+    serial = time.perf_counter() - t0
+    with mp.get_context("spawn").Pool(2) as pool:
+        pool.map(_burn, [1000, 1000])  # start-up outside the timing
+        t0 = time.perf_counter()
+        pool.map(_burn, [n, n])
+        par = time.perf_counter() - t0
+    return par / serial
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=600.0, help="length of each campaign [s]")
@@ -36,6 +61,8 @@ def main():
     ap.add_argument("--solver", default="wls")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each configuration (the best is kept)")
     args = ap.parse_args()
+    print(f"control: 2 CPU burns in 2 processes / in 1 process = {control_parallelism():.2f} "
+          f"(0.5 = two free cores; near 1 = the machine is busy and the target cannot be met)")
     with tempfile.TemporaryDirectory() as td:
         root = Path(td)
         cfgs = []

@@ -106,8 +106,8 @@ def _parse_icb_table(value, where):
             where.fail(f"key {k!r} is not a GLONASS frequency number (an integer -7..6)", k)
         if not -7 <= kk <= 6:
             where.fail(f"frequency number {kk} outside -7..6", k)
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            where.fail(f"{k}: expected a number [m]", v)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            where.fail(f"{k}: expected a finite number [m]", v)
         out[kk] = float(v)
     return out
 

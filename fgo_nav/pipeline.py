@@ -111,17 +111,17 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
     if mode == "dgnss" and (camp.imu is None or solver == "wls"):
         return spp.solve_dgnss(camp.epochs, sp)
     if solver == "ekf":
-        from .estimators import ekf  # noqa: F401  (raises ImportError until the EKF lands)
+        from .estimators import ekf
 
-        return ekf.solve_ekf(camp, mode, on_epoch=on_epoch)
-    from .estimators import graph
-
+        return ekf.solve_campaign(camp, mode, on_epoch=on_epoch)
     init = spp.solve_dgnss(camp.epochs, sp) if (cfg.solver.initializer == "dgnss" and any(
         g.has_base for g in camp.epochs)) else spp.solve_standalone(camp.epochs, sp)
     params = graph_params(cfg)
-    return graph.solve_graph(camp.epochs, camp.imu if mode in MODES_WITH_IMU or camp.imu is not None else None,
-                             params, mode, solver, init=init, slip_source=slip_source(cfg, mode),
-                             on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode))
+    from .estimators import graph
+
+    return graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init,
+                             slip_source=slip_source(cfg, mode), on_epoch=on_epoch,
+                             providers=constraint_providers(cfg, camp, mode))
 
 
 def graph_params(cfg: Config):

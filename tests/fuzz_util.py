@@ -254,8 +254,7 @@ def make_case(rng: random.Random, data: bytes, p_global: float = 0.12, max_mutat
                 names.append(name)
                 break
     out = b"\n".join(b for _, b in doc) + (b"\n" if final_nl and doc else b"")
-    # Touched original lines: changed (negative provenance), deleted, around insertions, and (after a cut)
-    # everything from the cut on.
+    # Touched original lines: changed (negative provenance), gone, and the neighbours of new lines.
     touched: set[int] = set(st["deleted"])
     out_lines: set[int] = set()
     for pos, (o, _) in enumerate(doc):
@@ -270,9 +269,8 @@ def make_case(rng: random.Random, data: bytes, p_global: float = 0.12, max_mutat
                 q = next((orig[j] for j in rng_ if orig[j] is not None), None)
                 if q is not None:
                     touched.add(q)
-    if truncated:
-        last = max([o if o >= 0 else -1 - o for o, _ in doc if o is not None], default=-1)
-        touched.update(range(max(last, 0), len(lines)))
+    # Every original line no longer in the file (deleted, or cut off by a truncation) was touched.
+    touched.update(set(range(len(lines))) - {o for o in orig if o is not None})
     widened = set()
     for t in touched:
         widened.update((t - 1, t, t + 1))

@@ -200,6 +200,17 @@ def test_online_fix_and_hold_reaches_true_integers_and_mm(seed):
     assert all(r["success_rate"] >= 0.999 and r["ratio"] >= r["threshold"] for r in acc)
 
 
+def test_confirmation_over_consecutive_calls_delays_the_hold():
+    first = {}
+    for n_confirm in (1, 3):
+        out = run(make_scene(0), n_ep=20, params=fx.FixerParams(confirm_calls=n_confirm))
+        first[n_confirm] = next(i for i, h in enumerate(out.hist) if h.n_held > 0)
+        assert wrong_holds(out) == [] and out.hist[-1].n_held == 8
+    assert first[3] == first[1] + 2
+    waiting = [r for r in out.fixer.log if r["reason"].startswith("awaiting confirmation")]
+    assert len(waiting) == 2
+
+
 def test_half_cycle_biased_satellite_is_never_fixed():
     for seed in (0, 3):
         out = run(make_scene(seed), bias_sat=3)

@@ -99,7 +99,7 @@ def _float_fields_finite(cfg: Config) -> str | None:
             continue
         for g in dataclasses.fields(sec):
             v = getattr(sec, g.name)
-            vals = v if isinstance(v, tuple) else (v,)
+            vals = v if isinstance(v, tuple) else tuple(v.values()) if isinstance(v, dict) else (v,)
             for x in vals:
                 if isinstance(x, float) and not math.isfinite(x):
                     return f"[{f.name}] {g.name} = {x!r} is not finite"
@@ -337,3 +337,11 @@ def test_control_characters_and_dates_round_trip(cfg_dir):
     cfg = load_config(p)
     back = config_from_dict(tomllib.loads(config_to_toml(cfg)), path=p, check_files=False)
     assert back == cfg and back.simulation["note"] == "bell\x07 esc\x1b nul\x00 del\x7f"
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_glonass_icb_table_values_must_be_finite(cfg_dir, value):
+    p = _load_with(cfg_dir, '"0" = 0.0', f'"0" = {value}')
+    with pytest.raises(ConfigError, match="finite") as ei:
+        load_config(p)
+    assert "[gnss] glonass_icb_table" in str(ei.value)

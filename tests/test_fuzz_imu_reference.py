@@ -324,3 +324,11 @@ def test_header_wider_than_rows_is_an_input_error(tmp_path):
     p.write_text("\n".join([lines[0]] + [",".join(ln.split(",")[:3]) for ln in lines[1:] if ln]))
     with pytest.raises(InputFileError, match="beyond the 3 columns"):
         read_reference(p, t_ref_gps_s=T_REF_UCR)
+
+
+def test_absurd_counter_origin_cannot_collapse_the_times(tmp_path):
+    """rtklib_raw: times are counted from the first kept row; -1e300 there made every converted time equal."""
+    p = _with_line(tmp_path, "imu_rtklib_raw.csv", 1, lambda ln: ln.rsplit(",", 1)[0] + ",-1e300")
+    with pytest.raises(InputFileError, match="not increasing after conversion") as ei:
+        read_imu(p, ImuFormat.from_preset("rtklib_raw", start_gps_s=1440437440.0))
+    assert ei.value.line == 2

@@ -91,6 +91,9 @@ class FixerParams:
         recent_slip_s: arcs slipped less than this ago are dropped before low ones [s].
         cooldown_s: a released arc is not fixed again for this long [s].
         residual_alpha: significance of the cost-increase test after fixing.
+        confirm_calls: an integer becomes a hold only after the same value was accepted in this many
+            consecutive calls (RTKLIB's ``arminfix`` idea: a biased float rarely passes several epochs in a
+            row with the same integers); 1 holds at once.
         fix_glonass: must stay False (module docstring); True raises.
     """
 
@@ -100,6 +103,7 @@ class FixerParams:
     recent_slip_s: float = 10.0
     cooldown_s: float = 30.0
     residual_alpha: float = 1e-3
+    confirm_calls: int = 1
     fix_glonass: bool = False
 
     @classmethod
@@ -230,6 +234,7 @@ class AmbiguityFixer:
             raise ValueError("GLONASS ambiguity fixing is not supported (metre-unit SD arcs, see module docstring)")
         self.holds: dict = {}
         self._released_t: dict = {}
+        self._pending: dict = {}         # (ref_key, tgt_key) -> (integer, consecutive accepted calls)
         self.log: list[dict] = []
 
     # ---------------------------------------------------------------------------------------------
@@ -332,11 +337,33 @@ class AmbiguityFixer:
         res: ArResult = resolve(a_dd, q_dd, ar, prio)
         out = FixResult(res.accepted, {}, [], [], res.ratio, res.threshold, res.success_rate, res.n_fixed, n_dd,
                         len(self.holds), res.reason, t)
-        if res.accepted:
-            nm = gtsam.noiseModel.Isotropic.Sigma(1, p.hold_sigma_cyc)
+        if res.accepted and p.confirm_calls > 1:
+            pending = {}
             for i in np.flatnonzero(res.fixed_mask):
                 r, a = pairs[i]
                 dd = round(float(res.a_fixed[i]))
+                prev = self._pending.get((r.key, a.key))
+                pending[(r.key, a.key)] = (dd, prev[1] + 1 if prev is not None and prev[0] == dd else 1)
+            self._pending = pending
+            confirmed = [i for i in np.flatnonzero(res.fixed_mask)
+                         if pending[(pairs[i][0].key, pairs[i][1].key)][1] >= p.confirm_calls]
+            if len(confirmed) < need:
+                confirmed = []
+                out.accepted = False
+                out.reason = f"awaiting confirmation ({max(c for _, c in pending.values())}/{p.confirm_calls})"
+            mask = np.zeros(n_dd, bool)
+            mask[confirmed] = True
+            out.n_fixed = len(confirmed)
+        else:
+            if not res.accepted:
+                self._pending = {}
+            mask = res.fixed_mask
+        if out.accepted:
+            nm = gtsam.noiseModel.Isotropic.Sigma(1, p.hold_sigma_cyc)
+            for i in np.flatnonzero(mask):
+                r, a = pairs[i]
+                dd = round(float(res.a_fixed[i]))
+                self._pending.pop((r.key, a.key), None)
                 f = gtsam.BetweenFactorDouble(r.key, a.key, float(dd), nm)
                 h = Hold(r.key, a.key, dd, r.sat, a.sat, a.system, a.band, t, f)
                 self.holds[(r.key, a.key)] = h

@@ -241,6 +241,11 @@ def read_imu(path, fmt: ImuFormat | None = None, t_ref_gps_s: float | None = Non
         raise InputFileError(path, f"time not strictly increasing: {t_raw[i]!r} after {t_raw[i - 1]!r}",
                              line_nos[i])
     t_gps_s = _to_gps_time(path, t_raw, fmt, t_ref_gps_s) + time_offset_s
+    # An absurd stamp (e.g. -1e300 as the origin of a counter) can make the converted times collapse.
+    if not (np.all(np.diff(t_gps_s) > 0) and np.isfinite(t_gps_s).all()):
+        i = int(np.argmax(np.abs(t_raw - np.median(t_raw))))      # the most outlying stamp is the culprit
+        raise InputFileError(path, f"time stamps not increasing after conversion to GPS time: absurd time "
+                                   f"stamp {t_raw[i]!r}?", line_nos[i])
     if not np.all(np.isfinite(accel)) or not np.all(np.isfinite(gyro)):
         i = int(np.flatnonzero(~(np.isfinite(accel).all(1) & np.isfinite(gyro).all(1)))[0])
         raise InputFileError(path, "non-finite accelerometer or gyroscope value", line_nos[i])
