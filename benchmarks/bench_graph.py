@@ -6,7 +6,8 @@ Usage:
 
 Synthetic 1 Hz GNSS with ~20 satellites (GPS/Galileo/BeiDou, L1), 100 Hz IMU, float-rtk-ins, light noise,
 one cycle slip (LLI) every 30 s. Reports wall time end to end, per-epoch latency percentiles of the online
-solvers and the peak resident memory growth.
+solvers and the peak resident memory growth. CPU time is printed next to wall time because the shared
+development machine was heavily loaded (wall times there are several times the CPU times).
 """
 
 from __future__ import annotations
@@ -63,18 +64,28 @@ def main() -> None:
     for solver in a.solvers.split(","):
         m0 = rss_mb()
         mem = []
+        cpu_epoch = []
+        last = [time.process_time()]
 
         def on_epoch(i, row):
+            now = time.process_time()
+            cpu_epoch.append(now - last[0])
+            last[0] = now
             if i % 300 == 0:
                 mem.append(rss_mb())
 
         t = time.perf_counter()
+        c0 = time.process_time()
         sol = G.solve_graph(epochs, imu, p, a.mode, solver, init=init, on_epoch=on_epoch)
         wall = time.perf_counter() - t
+        cpu = time.process_time() - c0
         err = syn.enu_errors(sol, truth)
         h = np.hypot(err[:, 0], err[:, 1])
-        line = (f"{a.mode:14s} {solver:9s} wall {wall:7.2f} s  horiz p95 {np.percentile(h, 95):.3f} m  "
-                f"rss +{rss_mb() - m0:.0f} MB")
+        line = (f"{a.mode:14s} {solver:9s} wall {wall:7.2f} s  cpu {cpu:7.2f} s  horiz p95 {np.percentile(h, 95):.3f} m"
+                f"  rss +{rss_mb() - m0:.0f} MB")
+        if cpu_epoch:
+            ce = np.array(cpu_epoch[1:]) * 1e3
+            line += f"  cpu/epoch ms median {np.median(ce):.1f} p99 {np.percentile(ce, 99):.1f}"
         if sol.epoch_latency_s is not None:
             lat = sol.epoch_latency_s * 1e3
             line += (f"  epoch ms median {np.median(lat):.1f} p99 {np.percentile(lat, 99):.1f} "

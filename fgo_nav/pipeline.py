@@ -223,6 +223,12 @@ def write_results(camp: Campaign, sol: Solution, out_dir: Path, plots: bool | No
     if cfg.output.write_csv:
         output.write_csv(out_dir / "solution.csv", sol)
         files.append(out_dir / "solution.csv")
+    if cfg.output.kml:
+        from . import export
+
+        export.write_kml(out_dir / "solution.kml", sol, name=f"{sol.mode}:{sol.solver}")
+        export.write_geojson(out_dir / "solution.geojson", sol)
+        files += [out_dir / "solution.kml", out_dir / "solution.geojson"]
     metrics = None
     if camp.reference is not None:
         off = cfg.reference_format.offset_enu_m

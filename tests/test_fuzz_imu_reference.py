@@ -91,7 +91,8 @@ def _sane(seed: _Seed, out) -> str | None:
         if not (np.isfinite(out.accel_mps2).all() and np.isfinite(out.gyro_radps).all()):
             return "non-finite IMU value"
         return None
-    r = np.linalg.norm(out.pos_ecef_m, axis=1)
+    with np.errstate(over="ignore"):
+        r = np.linalg.norm(out.pos_ecef_m, axis=1)
     if not np.isfinite(out.pos_ecef_m).all():
         return "non-finite position"
     # CSV positions are checked against the Earth's surface; a .pos may be a (diverged) solution.

@@ -263,7 +263,7 @@ def test_rinex3_lost_epoch_line_and_unknown_system_are_reported(tmp_path):
     assert set(nav.glonass) == {"R01"} and any("outside any record" in w for w in nav.warnings)
     lines[first] = b"X" + lines[first][1:]
     nav, _ = _write_nav(tmp_path, s.name, lines)
-    assert set(nav.glonass) == {"R01"} and any("unknown satellite system 'X'" in w for w in nav.warnings)
+    assert set(nav.glonass) == {"R01"} and any("unknown satellite system 'X02'" in w for w in nav.warnings)
 
 
 def test_corrupt_gzip_is_an_input_error(tmp_path):
@@ -277,3 +277,15 @@ def test_corrupt_gzip_is_an_input_error(tmp_path):
     p.write_bytes(bytes(gz))
     with pytest.raises(InputFileError, match="corrupt gzip"):
         read_rinex_nav(p)
+
+
+@pytest.mark.parametrize("name, first", [("nav_v2_walk.nav", b"inf"), ("nav_v3_hk_glo.nav", b"Spider v7.4")])
+def test_damaged_record_start_looking_like_sbas_is_reported(tmp_path, name, first):
+    """A lower-case letter or an S/I without a PRN is a damaged epoch line, not an SBAS/IRNSS record."""
+    s = _seed(name)
+    lines = _nav_lines(name)
+    a = min(s.rec_spans[1][1])
+    lines[a] = first + lines[a][len(first):]
+    nav, _ = _write_nav(tmp_path, name, lines)
+    assert s.rec_spans[1][0].sat not in nav.kepler and s.rec_spans[1][0].sat not in nav.glonass
+    assert any(f"line {a + 1}" in w for w in nav.warnings)

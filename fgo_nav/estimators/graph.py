@@ -615,7 +615,7 @@ class GraphBuilder:
         if self.use_phase and use_base:
             prediction = None
             if self.prev_state is not None and not first:
-                prediction = MotionPrediction(rx0 - self.prev_state.pos_ecef_m, np.eye(3) * 0.01)
+                prediction = MotionPrediction(rx0 - self.prev_state.pos_ecef_m, self._prediction_cov(proc))
             decisions = self.slip_source(e, prediction) or {}
             self._add_phase(e, ok, keys, rx_nom, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma)
         for k in self.constant_keys:
@@ -648,6 +648,23 @@ class GraphBuilder:
             raise ValueError(f"epoch at {e.t_gps_s}: no initial solution and fewer than 4 usable code measurements")
         x, _ = _code_fix(np.asarray(e.sat_pos_ecef_m)[sel], meas[sel], x_guess, 1.0 / sig[sel] ** 2)
         return x
+
+    def _prediction_cov(self, proc: dict) -> np.ndarray:
+        """Covariance of the predicted antenna displacement since the previous epoch (ECEF) [m^2].
+
+        The process noise of the motion model over the interval (CA: position block of Q; IMU: position
+        block of the preintegration covariance rotated to ECEF), floored at (2 cm)^2; the previous state's
+        own error cancels in a displacement to first order.
+        """
+        if "ca" in proc:
+            cov = proc["ca"][1][:3, :3]
+        elif "imu" in proc:
+            t_imu, q = proc["imu"]
+            r_nb = self.prev_state.pose.rotation().matrix() if self.prev_state.pose is not None else np.eye(3)
+            cov = self.R_en @ r_nb @ q[3:6, 3:6] @ r_nb.T @ self.R_en.T
+        else:
+            cov = np.eye(3)
+        return cov + np.eye(3) * 4e-4
 
     def _sd_atmo(self, e: GnssEpoch, phase: bool = False) -> np.ndarray:
         """Modelled rover-minus-base atmosphere [m] of the single differences (code: +iono, phase: -iono).

@@ -415,7 +415,8 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
         raise InputFileError(path, "no position columns: expected x_ecef_m, y_ecef_m, z_ecef_m or lat_deg, "
                                    "lon_deg, height_m" + (f"; header: {', '.join(header)}" if header else ""),
                              header_line)
-    radius = np.linalg.norm(pos, axis=1)
+    with np.errstate(over="ignore"):        # 1e300 coordinates: an infinite radius, rejected below
+        radius = np.linalg.norm(pos, axis=1)
     if not np.all((radius >= 6.0e6) & (radius <= 7.0e6)):     # written so that NaN fails too
         i = int(np.flatnonzero(~((radius >= 6.0e6) & (radius <= 7.0e6)))[0])
         raise InputFileError(path, f"position {pos[i].tolist()} is not near the Earth's surface (ECEF radius "

@@ -358,8 +358,10 @@ def _read_one(path: Path, nav: NavData) -> tuple[int, int]:
                 nav.warnings.append(msg)
         i = j
         if sys_ not in _SUPPORTED_SYSTEMS:
-            if sys_ not in ("S", "I"):          # SBAS / IRNSS are skipped silently: not used by fgo_nav
-                skip(line_no, f"unknown satellite system {sys_!r}")
+            # SBAS / IRNSS records ("S20", "I05", or an SBAS RINEX 2 file) are skipped silently: not used by
+            # fgo_nav. Anything else in column 1 is a damaged record.
+            if line[0].isalpha() and not (line[0] in ("S", "I") and line[1:3].strip().isdigit()):
+                skip(line_no, f"unknown satellite system {line[:3]!r}")
             continue
         need = 6 if sys_ not in ("R", "S") else 3
         # Every orbit line must be there (the last may be blank or short): with one missing, the values of
