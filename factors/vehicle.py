@@ -340,10 +340,13 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
         relinearize_nhc(slots, current)
         new = None
         if r > 0:
-            gn = gtsam.GaussNewtonOptimizer(graph, current, gtsam.GaussNewtonParams())
-            gn.iterate()
-            cand = gn.values()
-            if graph.error(cand) <= graph.error(current) * (1.0 + 1e-9):
+            try:
+                gn = gtsam.GaussNewtonOptimizer(graph, current, gtsam.GaussNewtonParams())
+                gn.iterate()
+                cand = gn.values()
+            except RuntimeError:  # undamped step on a weakly determined graph: fall back to LM
+                cand = None
+            if cand is not None and graph.error(cand) <= graph.error(current) * (1.0 + 1e-9):
                 new = cand
                 info.lm_iterations.append(1)
         if new is None:

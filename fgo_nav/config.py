@@ -355,7 +355,9 @@ class ConstraintsConfig:
         nhc_sigma_factor: lateral and vertical body-velocity sigma as a share of the speed; paper [0.04, 0.08].
         nhc_sigma_floor_mps: lower bound of the NHC sigma, so it stays finite at low speed [m/s].
         zupt_sigma_mps: sigma of each body-velocity component when immobile [m/s] (our choice; the
-            paper's 0.5 m/s is on the forward speed of the NHC-type update).
+            paper's 0.5 m/s is on the forward speed of the NHC-type update). 0.1 m/s: the immobility detector
+            also fires while the car creeps (< 0.2 m/s) at the ends of stops, where 0.01 m/s dragged the
+            smoothed position by decimetres (demo campaign: horizontal p95 0.40 m with 0.01, 0.086 m with 0.1).
         zaru_sigma_radps: sigma of the angular rate about x, y, z when immobile [rad/s]; smaller about
             yaw, which vibration disturbs less (paper, after [14]).
         immobility_window_s: T_imm, the window of the immobility test [s].
@@ -369,7 +371,7 @@ class ConstraintsConfig:
     nhc: bool = _fld(True)
     nhc_sigma_factor: tuple[float, ...] = _fld((0.04, 0.08), length=2, minimum=0.0)
     nhc_sigma_floor_mps: float = _fld(0.05, positive=True, unit="m/s")
-    zupt_sigma_mps: float = _fld(0.01, positive=True, unit="m/s")
+    zupt_sigma_mps: float = _fld(0.1, positive=True, unit="m/s")
     zaru_sigma_radps: tuple[float, ...] = _fld((0.01, 0.01, 0.002), length=3, positive=True, unit="rad/s",
                                                broadcast=True)
     immobility_window_s: float = _fld(1.0, positive=True, unit="s")

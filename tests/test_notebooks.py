@@ -1,5 +1,4 @@
-"""The notebooks run top to bottom (nbclient, kernel python3). The quick start runs in the default suite; the
-longer ones (more than about a minute on 2 cores) are marked slow."""
+"""The notebooks run top to bottom (nbclient, kernel python3), all of them in the default suite, so they cannot rot."""
 
 from __future__ import annotations
 
@@ -54,19 +53,16 @@ def test_quick_start_runs():
                for c in nb.cells for o in c.get("outputs", []))
 
 
-@pytest.mark.slow
 def test_factor_graph_vs_ekf_runs():
     text = _outputs_text(_execute("02_factor_graph_vs_ekf.ipynb"))
     assert "| run |" in text
 
 
-@pytest.mark.slow
 def test_cycle_slips_runs():
     text = _outputs_text(_execute("03_cycle_slips.ipynb"))
     assert "injected" in text or "not in this build" in text
 
 
-@pytest.mark.slow
 def test_real_data_vs_rtklib_runs():
     text = _outputs_text(_execute("04_real_data_vs_rtklib.ipynb"))
     assert "| run |" in text

@@ -1114,10 +1114,26 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         for k in list(builder.constant_keys) + [a.key for a in builder.arcs.values()]:
             if online.has(k):
                 full_values.update(k, online.estimate(k, "double"))
-        result, info = batch_optimize(full_graph, full_values, params.batch_max_iterations)
-        stats["lm_iterations"] = info.iterations
-        stats["lm_initial_error"] = info.initial_error
-        stats["lm_final_error"] = info.final_error
+        nhc = [p for p in builder.providers if hasattr(p, "nhc_slots") and getattr(p, "nhc_specs", None)]
+        if nhc:
+            # NHC rides in linear containers (no Python factor in the LM inner loop): solve, re-linearise the
+            # containers at the solution, repeat until the states settle (factors/vehicle.py)
+            from factors.vehicle import optimize_with_nhc
+
+            lm = gtsam.LevenbergMarquardtParams()
+            lm.setMaxIterations(int(params.batch_max_iterations))
+            lm.setOrderingType("COLAMD")
+            e0 = float(full_graph.error(full_values))
+            result, ninfo = optimize_with_nhc(full_graph, full_values, nhc[0].nhc_slots(full_graph), lm)
+            stats["lm_iterations"] = int(sum(ninfo.lm_iterations))
+            stats["nhc_rounds"] = len(ninfo.lm_iterations)
+            stats["lm_initial_error"] = e0
+            stats["lm_final_error"] = float(full_graph.error(result))
+        else:
+            result, info = batch_optimize(full_graph, full_values, params.batch_max_iterations)
+            stats["lm_iterations"] = info.iterations
+            stats["lm_initial_error"] = info.initial_error
+            stats["lm_final_error"] = info.final_error
         for i, keys in enumerate(epoch_keys):
             st = _state_from_values(result, keys, builder)
             _write_row(sol, i, None, st, builder, None, std=False, keys=keys)
