@@ -35,6 +35,7 @@ import gtsam
 import numpy as np
 
 from fgo_nav.gnss.constants import C_MPS, OMEGA_E_RADPS
+from fgo_nav.gnss.weighting import cn0_factor, elevation_factor
 
 _K_SAGNAC = OMEGA_E_RADPS / C_MPS
 
@@ -59,14 +60,11 @@ class GnssNoise:
 
 
 def variance_factor(el_rad, cn0_dbhz, elev_threshold_deg: float = 25.0, cn0_ref_dbhz: float = 45.0) -> np.ndarray:
-    """Multiplicative variance factor f_el * f_cn0 (module docstring); NaN C/N0 counts as C0."""
-    el = np.maximum(np.asarray(el_rad, float), np.deg2rad(1.0))
-    t = np.deg2rad(elev_threshold_deg)
-    f_el = np.where(el < t, (np.sin(t) / np.sin(el)) ** 2, 1.0)
-    cn0 = np.asarray(cn0_dbhz, float)
-    cn0 = np.where(np.isfinite(cn0), cn0, cn0_ref_dbhz)
-    f_cn0 = np.where(cn0 < cn0_ref_dbhz, 10.0 ** ((cn0_ref_dbhz - cn0) / 10.0), 1.0)
-    return f_el * f_cn0
+    """Multiplicative variance factor f_el * f_cn0 (module docstring); NaN C/N0 counts as C0.
+
+    The same weighting as the epoch-wise solvers (:mod:`fgo_nav.gnss.weighting`), so every estimator weights alike.
+    """
+    return elevation_factor(el_rad, elev_threshold_deg) * cn0_factor(cn0_dbhz, cn0_ref_dbhz)
 
 
 def sagnac_m(sat_pos_ecef_m, rx_pos_ecef_m) -> np.ndarray:
