@@ -206,7 +206,14 @@ def run_batch(configs, out_dir, workers: int | None = None, scheduler: str | Non
             backend = f"process pool ({n_workers} workers)"
             import multiprocessing as mp
 
-            with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as ex:
+            # forkserver: a clean single-threaded server that has imported fgo_nav/gtsam/numpy once forks the
+            # workers, so each does not pay the ~1 s import (spawn did, which cost 2 workers their speed-up)
+            if "forkserver" in mp.get_all_start_methods():
+                ctx = mp.get_context("forkserver")
+                ctx.set_forkserver_preload(["fgo_nav.pipeline", "fgo_nav.estimators.spp", "gtsam", "numpy", "scipy"])
+            else:
+                ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as ex:
                 futs = {ex.submit(run_one, *j): k for k, j in enumerate(jobs)}
                 for fut in as_completed(futs):
                     k = futs[fut]
