@@ -12,11 +12,12 @@ import sys
 from pathlib import Path
 
 from . import __version__
-from .errors import FgoNavError
+from .errors import FgoNavError, RunFailed
 
 log = logging.getLogger("fgo_nav")
 
 EXIT_USER_ERROR = 2
+EXIT_RUN_FAILED = 3
 EXIT_INTERRUPTED = 130
 
 
@@ -178,6 +179,9 @@ def main(argv=None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
+    except RunFailed as err:
+        print(f"fgo-nav: {'interrupted' if err.interrupted else 'error'}: {err}", file=sys.stderr)
+        return EXIT_INTERRUPTED if err.interrupted else EXIT_RUN_FAILED
     except FgoNavError as err:
         print(f"fgo-nav: error: {err}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -47,3 +47,17 @@ class ConfigError(FgoNavError):
 
 class DataMismatchError(FgoNavError):
     """Inputs that are each valid but do not fit together (no common time, no navigation data, ...)."""
+
+
+class RunFailed(FgoNavError):
+    """An estimator stopped before the end of the campaign; what was solved before is on disk.
+
+    Attributes:
+        epoch: index of the first epoch not solved.
+        interrupted: True for Ctrl-C.
+    """
+
+    def __init__(self, message: str, epoch: int, interrupted: bool = False):
+        self.epoch = epoch
+        self.interrupted = interrupted
+        super().__init__(message)

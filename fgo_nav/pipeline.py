@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import MODES_WITH_BASE, MODES_WITH_IMU, Config
-from .errors import ConfigError, DataMismatchError, FgoNavError
+from .errors import ConfigError, DataMismatchError, FgoNavError, RunFailed
 from .gnss.pairing import PairingParams, build_epochs
 from .records import GnssEpoch, ImuData, NavData, ObsData, Solution, Trajectory
 
@@ -243,13 +243,48 @@ def write_results(camp: Campaign, sol: Solution, out_dir: Path, plots: bool | No
     return RunResult(sol, metrics, out_dir, files)
 
 
+ONLINE_SOLVERS = ("isam2", "fixed-lag", "ekf")
+_MODE_QUALITY = {"float-rtk": 2, "float-rtk-ins": 2, "gnss-ins": 4, "dgnss": 4, "standalone": 5}
+
+
 def run(cfg: Config, out_dir: Path, mode: str | None = None, solver: str | None = None) -> RunResult:
+    """Load, solve, write. Online solvers write solution.pos/solution.csv row by row (flushed), so an interrupted
+    or failing run leaves valid partial files and a :class:`RunFailed` saying at which epoch and why it stopped."""
+    from .output import SolutionWriter
+
     mode = mode or cfg.solver.mode
     solver = solver or cfg.solver.kind
     camp = load_campaign(cfg, need_base=mode in MODES_WITH_BASE or cfg.inputs.base_obs is not None,
                          need_imu=mode in MODES_WITH_IMU or mode in ("standalone", "dgnss"))
-    sol = solve(camp, mode, solver)
-    return write_results(camp, sol, Path(out_dir))
+    out = Path(out_dir)
+    writer = None
+    on_epoch = None
+    if solver in ONLINE_SOLVERS and (cfg.output.write_pos or cfg.output.write_csv):
+        writer = SolutionWriter(out, cfg.output.write_pos, cfg.output.write_csv, mode, solver)
+        quality = _MODE_QUALITY.get(mode, 2)
+
+        def on_epoch(i, row):
+            writer.write_epoch(row["t_gps_s"], row["pos_ecef_m"], row.get("vel_enu_mps"), row.get("rpy_rad"),
+                               row.get("clock_m", float("nan")), row.get("std_enu_m"), int(row.get("n_sats", 0)),
+                               int(row.get("quality", quality)))
+    try:
+        sol = solve(camp, mode, solver, on_epoch=on_epoch)
+    except (KeyboardInterrupt, Exception) as err:
+        if writer is None or isinstance(err, FgoNavError):
+            raise
+        done = writer.n_written
+        writer.close()
+        where = (f"the {done} epochs solved before are in {out / 'solution.pos'} and {out / 'solution.csv'}"
+                 if done else "nothing was solved")
+        if isinstance(err, KeyboardInterrupt):
+            raise RunFailed(f"{mode}:{solver} interrupted at epoch {done} of {len(camp.epochs)}; {where}", done,
+                            interrupted=True) from None
+        log.debug("estimator failure", exc_info=True)
+        raise RunFailed(f"{mode}:{solver} stopped at epoch {done} of {len(camp.epochs)} "
+                        f"({type(err).__name__}: {err}); {where}", done) from err
+    if writer is not None:
+        writer.close()
+    return write_results(camp, sol, out)
 
 
 def json_dump(obj) -> str:
