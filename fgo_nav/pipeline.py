@@ -263,10 +263,12 @@ def run(cfg: Config, out_dir: Path, mode: str | None = None, solver: str | None 
         writer = SolutionWriter(out, cfg.output.write_pos, cfg.output.write_csv, mode, solver)
         quality = _MODE_QUALITY.get(mode, 2)
 
-        def on_epoch(i, row):
+        def _write_row(i, row):
             writer.write_epoch(row["t_gps_s"], row["pos_ecef_m"], row.get("vel_enu_mps"), row.get("rpy_rad"),
                                row.get("clock_m", float("nan")), row.get("std_enu_m"), int(row.get("n_sats", 0)),
                                int(row.get("quality", quality)))
+
+        on_epoch = _write_row
     try:
         sol = solve(camp, mode, solver, on_epoch=on_epoch)
     except (KeyboardInterrupt, Exception) as err:

@@ -7,10 +7,8 @@ a free-running millisecond counter (RTKLIB ``str2str``/rtklibexplorer logs).
 
 from __future__ import annotations
 
-import gzip
 import logging
 import struct
-import zlib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -20,6 +18,7 @@ from ..config import IMU_COLUMNS, ImuFormat
 from ..errors import ConfigError, InputFileError
 from ..gnss.timesys import SECONDS_PER_WEEK, nearest_week_tow
 from ..records import ImuData
+from .files import read_file_bytes
 
 log = logging.getLogger(__name__)
 
@@ -34,16 +33,7 @@ def read_text(path) -> str:
     Raises:
         InputFileError: missing/unreadable file, corrupt gzip, or not UTF-8/Latin-1 text.
     """
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as err:
-        raise InputFileError(path, f"cannot read file: {err.strerror or err}") from None
-    if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError, zlib.error) as err:
-            raise InputFileError(path, f"corrupt gzip file: {err}") from None
+    raw = read_file_bytes(path)
     try:
         return raw.decode("utf-8-sig")  # drops a byte-order mark that spreadsheet exports put first
     except UnicodeDecodeError:
@@ -84,15 +74,7 @@ def read_rtklib_timetag(path) -> RtklibTimeTag:
         InputFileError: not a time-tag file, or truncated.
     """
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as err:
-        raise InputFileError(path, f"cannot read time-tag file: {err.strerror or err}") from None
-    if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError, zlib.error) as err:
-            raise InputFileError(path, f"corrupt gzip file: {err}") from None
+    raw = read_file_bytes(path, "time-tag file")
     if not raw.startswith(b"TIMETAG RTKLIB"):
         raise InputFileError(path, f"not an RTKLIB time-tag file: expected a header starting 'TIMETAG RTKLIB', "
                                    f"found {raw[:20]!r}")

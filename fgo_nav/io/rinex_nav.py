@@ -13,17 +13,16 @@ version, or empty raises :class:`fgo_nav.errors.InputFileError`.
 
 from __future__ import annotations
 
-import gzip
 import logging
 import math
 import re
-import zlib
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
 from fgo_nav.errors import InputFileError
+from fgo_nav.io.files import read_file_bytes
 from fgo_nav.gnss import timesys
 from fgo_nav.records import GlonassEphemeris, KeplerEphemeris, NavData
 
@@ -45,17 +44,7 @@ class _Malformed(Exception):
 
 
 def _read_text(path: Path) -> str:
-    try:
-        raw = path.read_bytes()
-    except OSError as err:
-        raise InputFileError(path, f"cannot read navigation file: {err.strerror or err}") from err
-    if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError, zlib.error) as err:
-            raise InputFileError(path, f"corrupt gzip data: {err}") from err
-    elif raw[:2] == b"\x1f\x9d":
-        raise InputFileError(path, "Unix-compressed (.Z) files are not supported: decompress the file first")
+    raw = read_file_bytes(path, "navigation file")
     # Latin-1 maps every byte, so a stray non-ASCII comment can never stop the reader.
     return raw.decode("latin-1")
 
