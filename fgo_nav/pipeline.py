@@ -119,9 +119,46 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
     params = graph_params(cfg)
     from .estimators import graph
 
-    return graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init,
-                             slip_source=slip_source(cfg, mode), on_epoch=on_epoch,
-                             providers=constraint_providers(cfg, camp, mode))
+    source = slip_source(cfg, mode) if mode in ("float-rtk", "float-rtk-ins") else None
+    recorder = _SlipRecorder(source) if source is not None else None
+    sol = graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init, slip_source=recorder,
+                            on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode))
+    if recorder is not None:
+        sol.stats.update(recorder.report(cfg))
+    return sol
+
+
+class _SlipRecorder:
+    """Wraps the slip detector: passes its decisions on and keeps them for metrics.json (``cycle_slips``,
+    ``cs_free_rate``; scored against ``events.csv`` when the campaign has one)."""
+
+    def __init__(self, source):
+        self.source = source
+        self.log: list = []
+        self.base_times: list = []
+
+    def __call__(self, epoch, prediction=None, *args):
+        d = self.source(epoch, prediction, *args)
+        self.log.append((epoch.t_gps_s, d))
+        self.base_times.append(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else epoch.t_gps_s)
+        return d
+
+    def report(self, cfg: Config) -> dict:
+        det = getattr(self.source, "__self__", None)
+        out: dict = {}
+        if det is not None and hasattr(det, "cs_free_rate"):
+            out["cs_free_rate"] = {k: round(float(v), 4) for k, v in det.cs_free_rate().items()}
+            st = det.stats
+            out["cycle_slips"] = {"detected": int(st.get("rover_slips_detected", 0) + st.get("base_slips_detected", 0)),
+                                  "epochs_with_slips": int(st.get("epochs_with_slips", 0)),
+                                  "repair_attempted": int(st.get("repair_attempted", 0)),
+                                  "repair_accepted": int(st.get("repair_accepted", 0))}
+        if cfg.inputs.events is not None and self.log:
+            from .slip_report import evaluate_against_events, metrics_block
+
+            rep = evaluate_against_events(self.log, cfg.inputs.events, base_times=self.base_times)
+            out["cycle_slips"] = {**out.get("cycle_slips", {}), **metrics_block(rep)}
+        return out
 
 
 def graph_params(cfg: Config):
