@@ -8,8 +8,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
+
+# GTSAM runs on one core here; a multi-threaded OpenBLAS next to it made small numpy solves 10-30x slower under
+# load (measured by the graph and EKF work). One BLAS thread unless the user says otherwise; set before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from . import __version__
 from .errors import FgoNavError, RunFailed
