@@ -7,10 +7,7 @@ multi-constellation standalone in Hong Kong. Needs ../shared/data; RTKLIB's rnx2
 from __future__ import annotations
 
 import glob
-import gzip
-import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -21,7 +18,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from fgo_nav.config import config_from_dict  # noqa: E402
 from fgo_nav.estimators.spp import SppParams, solve_dgnss, solve_standalone  # noqa: E402
+from fgo_nav.rtklib import find_rnx2rtkp, solve_rtklib  # noqa: E402
 from fgo_nav.evaluate import evaluate  # noqa: E402
 from fgo_nav.gnss.pairing import PairingParams, build_epochs  # noqa: E402
 from fgo_nav.io.reference import read_reference  # noqa: E402
@@ -32,24 +31,6 @@ from fgo_nav.gnss.geodesy import ecef_to_enu, geodetic_to_ecef  # noqa: E402
 DATA = REPO.parent / "shared" / "data"
 UCR = DATA / "ucr_riverside_rtk"
 BASE_POS = [-2430697.636, -4704189.056, 3544329.070]
-
-RTKLIB_CONF = """pos1-posmode       ={mode}
-pos1-frequency     =l1
-pos1-elmask        =10
-pos1-snrmask_r     =on
-pos1-snrmask_b     =on
-pos1-snrmask_L1    =35,35,35,35,35,35,35,35,35
-pos1-ionoopt       =brdc
-pos1-tropopt       =saas
-pos1-navsys        =41
-pos2-armode        =off
-out-solformat      =llh
-ant2-postype       =xyz
-ant2-pos1          ={b[0]}
-ant2-pos2          ={b[1]}
-ant2-pos3          ={b[2]}
-"""
-
 
 def _fmt(m):
     h = m["horizontal_error_m"]
@@ -65,24 +46,6 @@ def read_speed(n=5):
         read_rinex_nav(UCR / "COM3_200712.nav.gz")
         times.append(time.perf_counter() - t0)
     return statistics.median(times), times
-
-
-def rtklib(mode: str, tmp: Path) -> Path | None:
-    exe = shutil.which("rnx2rtkp")
-    if exe is None:
-        return None
-    for f in ("COM3_200712.obs", "rbst0711base.obs", "COM3_200712.nav"):
-        if not (tmp / f).exists():
-            (tmp / f).write_bytes(gzip.decompress((UCR / f"{f}.gz").read_bytes()))
-    conf = tmp / f"{mode}.conf"
-    conf.write_text(RTKLIB_CONF.format(mode=mode, b=BASE_POS))
-    out = tmp / f"rtklib_{mode}.pos"
-    args = [exe, "-k", str(conf), "-o", str(out), str(tmp / "COM3_200712.obs")]
-    if mode == "dgps":
-        args.append(str(tmp / "rbst0711base.obs"))
-    args.append(str(tmp / "COM3_200712.nav"))
-    subprocess.run(args, check=True, capture_output=True)
-    return out
 
 
 def main():
@@ -102,13 +65,17 @@ def main():
     for name, fn in (("fgo_nav standalone", solve_standalone), ("fgo_nav dgnss", solve_dgnss)):
         sol = fn(epochs, p)
         print(f"{name:24s} {_fmt(evaluate(sol, ref))}   ({sol.runtime_s:.2f} s)")
-    with tempfile.TemporaryDirectory() as td:
-        for mode in ("single", "dgps"):
-            out = rtklib(mode, Path(td))
-            if out is None:
-                print("rnx2rtkp not installed: RTKLIB rows skipped")
-                break
-            print(f"{'RTKLIB 2.4.3 ' + mode:24s} {_fmt(evaluate(read_reference(out), ref))}")
+    cfg = config_from_dict({"inputs": {"rover_obs": str(UCR / "COM3_200712.obs.gz"),
+                                       "base_obs": str(UCR / "rbst0711base.obs.gz"),
+                                       "nav": [str(UCR / "COM3_200712.nav.gz")], "base_position_ecef_m": BASE_POS},
+                            "gnss": {"systems": ["G", "E", "C"]}})
+    if find_rnx2rtkp() is None:
+        print("rnx2rtkp not installed: RTKLIB rows skipped")
+    else:
+        with tempfile.TemporaryDirectory() as td:
+            for mode in ("single", "dgps"):
+                rsol, _ = solve_rtklib(cfg, mode, Path(td))
+                print(f"{'RTKLIB ' + mode:24s} {_fmt(evaluate(rsol, ref))}")
     hk = DATA / "urbannav_hk_static"
     r = read_rinex_obs(hk / "2020_06_03_TST_03.obs.gz")
     n = read_rinex_nav(sorted(glob.glob(str(hk / "hksc155*.gz"))))
