@@ -2,17 +2,24 @@
 
 Usage:
     python3 benchmarks/bench_graph.py [--duration 3600] [--sats 20] [--mode float-rtk-ins]
-                                      [--solvers batch,isam2,fixed-lag] [--qr]
+                                      [--solvers batch,isam2,fixed-lag] [--qr] [--no-constraints]
+                                      [--profile out.prof]
 
 Synthetic 1 Hz GNSS with ~20 satellites (GPS/Galileo/BeiDou, L1), 100 Hz IMU, float-rtk-ins, light noise,
-one cycle slip (LLI) every 30 s. Reports wall time end to end, per-epoch latency percentiles of the online
-solvers and the peak resident memory growth. CPU time is printed next to wall time because the shared
-development machine was heavily loaded (wall times there are several times the CPU times).
+one cycle slip (LLI) every 30 s, vehicle constraints (ZUPT/ZARU/NHC) on through the pipeline's own
+providers (``fgo_nav.pipeline.constraint_providers`` with the default ``[constraints]``) unless
+``--no-constraints``. Reports wall and CPU time end to end, per-epoch latency percentiles of the online
+solvers (wall from the solver, CPU from the epoch callback), the RSS growth and the peak RSS sampled during
+each solver's run. CPU time is printed next to wall time because the shared development machine was heavily
+loaded (wall times there are several times the CPU times). For a clean per-solver peak RSS run one solver
+per process (``--solvers isam2``).
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import pstats
 import resource
 import sys
 import time
@@ -25,8 +32,10 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 import synthetic as syn  # noqa: E402
+from fgo_nav.config import Config  # noqa: E402
 from fgo_nav.estimators import graph as G  # noqa: E402
 from fgo_nav.estimators import solvers as S  # noqa: E402
+from fgo_nav.pipeline import constraint_providers  # noqa: E402
 
 
 def rss_mb() -> float:
@@ -45,6 +54,8 @@ def main() -> None:
     ap.add_argument("--solvers", default="batch,isam2,fixed-lag")
     ap.add_argument("--qr", action="store_true", help="ISAM2 with QR instead of Cholesky")
     ap.add_argument("--no-fde", action="store_true")
+    ap.add_argument("--no-constraints", action="store_true", help="no ZUPT/ZARU/NHC providers")
+    ap.add_argument("--profile", default=None, help="write a cProfile of the (last) solver run here")
     a = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -67,22 +78,37 @@ def main() -> None:
         cpu_epoch = []
         last = [time.process_time()]
 
+        peak = [m0]
+
         def on_epoch(i, row):
             now = time.process_time()
             cpu_epoch.append(now - last[0])
             last[0] = now
-            if i % 300 == 0:
-                mem.append(rss_mb())
+            if i % 60 == 0:
+                m = rss_mb()
+                peak[0] = max(peak[0], m)
+                if i % 300 == 0:
+                    mem.append(m)
 
+        # fresh providers per run: they keep per-campaign state (NHC specs, stationarity history)
+        providers = None if a.no_constraints else constraint_providers(Config(), _ImuOnly(imu), a.mode)
+        prof = cProfile.Profile() if a.profile else None
         t = time.perf_counter()
         c0 = time.process_time()
-        sol = G.solve_graph(epochs, imu, p, a.mode, solver, init=init, on_epoch=on_epoch)
+        if prof is not None:
+            prof.enable()
+        sol = G.solve_graph(epochs, imu, p, a.mode, solver, init=init, on_epoch=on_epoch, providers=providers)
+        if prof is not None:
+            prof.disable()
+            prof.dump_stats(a.profile)
+            pstats.Stats(prof).sort_stats("tottime").print_stats(25)
         wall = time.perf_counter() - t
         cpu = time.process_time() - c0
+        peak[0] = max(peak[0], rss_mb())
         err = syn.enu_errors(sol, truth)
         h = np.hypot(err[:, 0], err[:, 1])
         line = (f"{a.mode:14s} {solver:9s} wall {wall:7.2f} s  cpu {cpu:7.2f} s  horiz p95 {np.percentile(h, 95):.3f} m"
-                f"  rss +{rss_mb() - m0:.0f} MB")
+                f"  rss {m0:.0f} -> {rss_mb():.0f} MB (peak {peak[0]:.0f})")
         if cpu_epoch:
             ce = np.array(cpu_epoch[1:]) * 1e3
             line += f"  cpu/epoch ms median {np.median(ce):.1f} p99 {np.percentile(ce, 99):.1f}"
@@ -92,10 +118,21 @@ def main() -> None:
                      f"max {lat.max():.1f}")
         if "lm_iterations" in sol.stats:
             line += f"  LM iterations {sol.stats['lm_iterations']}"
+        if "nhc_rounds" in sol.stats:
+            line += f" in {sol.stats['nhc_rounds']} NHC rounds"
+        if "timing_s" in sol.stats:
+            line += "  [" + " ".join(f"{k} {v:.1f}" for k, v in sol.stats["timing_s"].items()) + " s]"
         print(line, flush=True)
         if mem:
             print("   rss every 300 epochs [MB]:", " ".join(f"{x:.0f}" for x in mem))
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+class _ImuOnly:
+    """The part of a pipeline ``Campaign`` that ``constraint_providers`` reads."""
+
+    def __init__(self, imu):
+        self.imu = imu
 
 
 if __name__ == "__main__":

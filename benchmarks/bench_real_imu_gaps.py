@@ -1,7 +1,8 @@
 """Real-IMU acceptance of the vehicle constraints: GNSS gaps carved out of the rtklibexplorer drive.
 
 Loosely coupled graph (fgo_nav.estimators.loose): CombinedImuFactor between the 4 Hz RTK-fixed positions,
-fixes as GPSFactorArm with the antenna lever arm, with and without NHC/ZUPT/ZARU. Fixes are removed over
+fixes as GPSFactorArm with the antenna lever arm, with and without NHC/ZUPT/ZARU (NHC rows at 10 Hz, the
+default, and once per epoch for comparison). Fixes are removed over
 20 s gaps; the table gives, per gap, the horizontal error against the removed fixes
 
 - at the end of the gap, causal (iSAM2 estimate with the data up to that epoch: what a real-time
@@ -82,7 +83,9 @@ def run_gaps(prob, p: LooseParams, enu_all, gap_starts_s, gap_length_s=GAP_LENGT
     gp, gaps = carve_problem_gaps(prob, [t[0] + s for s in gap_starts_s], gap_length_s)
     fixes = gp.fix_pos_nav_m
     out = {}
-    for name, pp in (("IMU only", p.without_constraints()), ("NHC+ZUPT+ZARU", p)):
+    configs = (("IMU only", p.without_constraints()), ("NHC+ZUPT+ZARU", p),
+               ("NHC 1/epoch+ZUPT+ZARU", replace(p, vehicle=replace(p.vehicle, nhc_rate_hz=None))))
+    for name, pp in configs:
         t_run = time.perf_counter()
         causal, _, _ = solve_causal(gp, pp)
         end_err = [float(np.linalg.norm((causal.antenna_nav_m[g[-1]] - enu_all[g[-1]])[:2])) for g in gaps]

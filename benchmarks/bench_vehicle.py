@@ -10,7 +10,8 @@ perturbed initial values, for
 - ``exact``: NHC as a Python ``CustomFactor`` per epoch (the reference),
 - ``fixed-lag exact``: the CustomFactor inside an ``IncrementalFixedLagSmoother`` (10 s lag), per-epoch cost.
 
-Prints the median of ``--runs`` runs of each, LM iterations, and the largest position/velocity difference
+Prints the median CPU time (``time.process_time``: the machine is shared) of ``--runs`` runs of each, LM
+iterations, and the largest position/velocity difference
 between the container and the exact solutions.
 
 Run: ``cd /work/main && PYTHONPATH=. python3 benchmarks/bench_vehicle.py [--epochs 3600] [--runs 3]``
@@ -66,7 +67,7 @@ def drive_segments(duration_s: float, seed: int = 0):
 
 def build(n_epochs: int, seed: int = 0):
     """Simulated drive, its problem (outages carved) and perturbed initial values."""
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     sim = simulate_planar(drive_segments(n_epochs + 60, seed), grade="mti", vibration_mps2=0.1, seed=seed)
     idx = sim.every(100)[:n_epochs]
     rng = np.random.default_rng(seed + 1)
@@ -75,7 +76,7 @@ def build(n_epochs: int, seed: int = 0):
     prob = LooseProblem(t, fixes, np.full((len(idx), 3), 0.02), sim.imu,
                         gtsam.Pose3(gtsam.Rot3(sim.nav_R_body[0]), sim.pos_nav_m[0]), sim.vel_nav_mps[0])
     prob, gaps = carve_problem_gaps(prob, [t[0] + s for s in np.arange(150.0, t[-1] - t[0] - 40, 300.0)], 30.0)
-    t_sim = time.perf_counter() - t0
+    t_sim = time.process_time() - t0
     return sim, idx, prob, t_sim
 
 
@@ -83,13 +84,13 @@ def make_graph(sim, idx, prob, p: LooseParams, seed: int = 0):
     """The whole graph via the estimator's builder, initial values = truth perturbed."""
     rng = np.random.default_rng(seed + 2)
     bld = _Builder(prob, p)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for k, i in enumerate(idx):
         pose = gtsam.Pose3(gtsam.Rot3(sim.nav_R_body[i]), sim.pos_nav_m[i]).retract(
             np.concatenate([rng.normal(size=3) * 0.01, rng.normal(size=3) * 0.5]))
         vel = sim.vel_nav_mps[i] + rng.normal(size=3) * 0.1
         bld.epoch(k, pose, vel, gtsam.imuBias.ConstantBias())
-    return bld, time.perf_counter() - t0
+    return bld, time.process_time() - t0
 
 
 def lm_params():
@@ -100,16 +101,16 @@ def lm_params():
 
 def run_native(bld_nonhc):
     opt = gtsam.LevenbergMarquardtOptimizer(bld_nonhc.graph, bld_nonhc.values, lm_params())
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     est = opt.optimize()
-    return time.perf_counter() - t0, est, {"iterations": int(opt.iterations())}
+    return time.process_time() - t0, est, {"iterations": int(opt.iterations())}
 
 
 def run_container(bld):
     relinearize_nhc(bld.nhc_slots, bld.values)  # back to the initial linearisation for a fair repeat
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     est, info = optimize_with_nhc(bld.graph, bld.values, bld.nhc_slots, lm_params())
-    dt = time.perf_counter() - t0
+    dt = time.process_time() - t0
     return dt, est, {"iterations": info.lm_iterations, "rounds": info.rounds, "converged": info.converged}
 
 
@@ -127,9 +128,9 @@ def exact_graph(bld):
 
 def run_exact(graph, values):
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params())
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     est = opt.optimize()
-    return time.perf_counter() - t0, est, {"iterations": int(opt.iterations())}
+    return time.process_time() - t0, est, {"iterations": int(opt.iterations())}
 
 
 def run_fixed_lag(bld, lag_s: float = 10.0, exact: bool = True):
@@ -159,9 +160,9 @@ def run_fixed_lag(bld, lag_s: float = 10.0, exact: bool = True):
             vals.insert(key, bld.values.atPose3(key) if key == X(k) else
                         (bld.values.atVector(key) if key == V(k) else bld.values.atConstantBias(key)))
             stamps.insert((key, float(t[k])))
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         smoother.update(g, vals, stamps)
-        lat.append(time.perf_counter() - t0)
+        lat.append(time.process_time() - t0)
     return np.array(lat)
 
 
@@ -228,8 +229,14 @@ def project_sim_problem(seed: int = 0, duration_s: float = 1800.0, scenario: str
         speed_c[g[0]] = np.nan
         gaps.append(g[0])
     prob = _replace(prob, fix_pos_nav_m=fix_c, fix_speed_mps=speed_c)
+    # sigma_acc0 learned on the known-static start of the drive (the paper's prior calibration phase)
+    from fgo_nav.immobility import ImmobilityParams, learn_sigma_acc0
+
+    s0 = tr.stops[0]
+    sigma0 = learn_sigma_acc0(prob.imu, s0[0] + 1.0, s0[1] - 2.0) if s0[1] - s0[0] > 6.0 else None
     p = LooseParams(gravity_mps2=tr.gravity_mps2, lever_arm_body_m=tuple(tr.lever_arm_body_m),
-                    accel_noise_density=1e-3, gyro_noise_density=1e-3, gyro_bias_rw=2e-5, accel_bias_rw=4e-5)
+                    accel_noise_density=1e-3, gyro_noise_density=1e-3, gyro_bias_rw=2e-5, accel_bias_rw=4e-5,
+                    immobility=ImmobilityParams(sigma_acc0_mps2=sigma0))
     return prob, p, tr, idx, gaps[: len(starts)], (gaps[-1] if stop else None), stop
 
 
@@ -245,6 +252,7 @@ def project_sim_acceptance(seed: int = 0, duration_s: float = 1800.0, scenario: 
     still = tr.speed_mps[idx] < 1e-3
     res = {"epochs": len(idx), "stop_s": None if stop is None else stop[1] - stop[0]}
     configs = {"IMU only": p.without_constraints(), "NHC": _replace(p, zupt=False, zaru=False),
+               "NHC 1/epoch": _replace(p, zupt=False, zaru=False, vehicle=_replace(p.vehicle, nhc_rate_hz=None)),
                "NHC+ZUPT+ZARU": p, "NHC/2+ZUPT+ZARU": _replace(p, vehicle=_replace(
                    p.vehicle, nhc_speed_factors=(0.02, 0.04)))}
     for name, pp in configs.items():
@@ -271,12 +279,15 @@ def project_sim_acceptance(seed: int = 0, duration_s: float = 1800.0, scenario: 
     return res
 
 
+ALL_CONFIGS = ("IMU only", "NHC", "NHC 1/epoch", "NHC+ZUPT+ZARU", "NHC/2+ZUPT+ZARU")
+
+
 def print_acceptance(n_seeds: int) -> None:
     pooled: dict = {}
     for seed in range(n_seeds):
         r = project_sim_acceptance(seed)
         print(f"seed {seed}: {r['epochs']} epochs, longest stop {r['stop_s']} s")
-        for name in ("IMU only", "NHC", "NHC+ZUPT+ZARU", "NHC/2+ZUPT+ZARU"):
+        for name in ALL_CONFIGS:
             row = r[name]
             pooled.setdefault(name, []).extend(row["end_m"])
             extra = ""
@@ -292,7 +303,7 @@ def print_acceptance(n_seeds: int) -> None:
             print(f"  {name:>16}: end-of-outage horizontal error {np.round(row['end_m'], 2).tolist()}{extra}")
     base = np.median(pooled["IMU only"])
     print("\npooled over seeds: median end-of-outage horizontal error [m] (ratio to IMU only)")
-    for name in ("IMU only", "NHC", "NHC+ZUPT+ZARU", "NHC/2+ZUPT+ZARU"):
+    for name in ALL_CONFIGS:
         m = np.median(pooled[name])
         extra = ""
         if name + " drift" in pooled:
@@ -324,9 +335,9 @@ def main(argv=None) -> None:
     print(f"{args.epochs} epochs, {bld.graph.size()} factors ({len(bld.nhc_slots)} NHC), "
           f"{bld.values.size()} variables; simulation {t_sim:.1f} s, graph construction incl. preintegration "
           f"{t_build:.1f} s")
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     relinearize_nhc(bld.nhc_slots, bld.values)
-    print(f"relinearize_nhc of {len(bld.nhc_slots)} containers: {time.perf_counter() - t0:.3f} s")
+    print(f"relinearize_nhc of {len(bld.nhc_slots)} containers: {time.process_time() - t0:.3f} s")
 
     rows = {}
     ests = {}
@@ -349,7 +360,7 @@ def main(argv=None) -> None:
         rows["exact CustomFactor"] = (times, info)
         ests["exact CustomFactor"] = est
 
-    print("\nLevenberg-Marquardt, median of runs [s]")
+    print("\nLevenberg-Marquardt, median CPU time of runs [s]")
     for name, (times, info) in rows.items():
         print(f"{name:>26}: {np.median(times):8.2f}  (runs {', '.join(f'{x:.2f}' for x in times)}; {info})")
     if "exact CustomFactor" in ests:

@@ -114,7 +114,7 @@ def _noise(sigma: float, robust: str | None = None, robust_k: float = 1.345) -> 
 
 
 def code_factor(geom: Geometry, pos_key: int, clock_key: int, measured_m: float, sat_pos_ecef_m, rx_approx_ecef_m,
-                sigma_m: float, corr_key: int | None = None, robust: str | None = None):
+                sigma_m: float, corr_key: int | None = None, robust: str | None = None, sagnac: float | None = None):
     """Pseudorange-type factor ``measured = |sat - rx| + c clock [- corr]``.
 
     For a rover-base single difference pass ``measured = (P_rov + c dts_rov) - (P_base + c dts_base) +
@@ -124,9 +124,11 @@ def code_factor(geom: Geometry, pos_key: int, clock_key: int, measured_m: float,
     Args:
         corr_key: optional correction variable [m] (inter-system / GLONASS inter-channel bias); the model is
             then ``|sat - rx| + c clock - corr`` (``DifferentialPseudorangeFactor`` convention).
+        sagnac: ``sagnac_m(sat_pos_ecef_m, rx_approx_ecef_m)`` when the caller has it (vectorised over the
+            epoch's satellites; the same value, computed once).
     """
     sat = np.asarray(sat_pos_ecef_m, float)
-    meas = float(measured_m + sagnac_m(sat, rx_approx_ecef_m))
+    meas = float(measured_m + (sagnac_m(sat, rx_approx_ecef_m) if sagnac is None else sagnac))
     nm = _noise(sigma_m, robust)
     if geom.uses_pose:
         if corr_key is None:
@@ -155,21 +157,26 @@ def sd_phase_factor(geom: Geometry, pos_key: int, clock_key: int, amb_m_key: int
 
 
 def dd_phase_factor(geom: Geometry, pos_key: int, amb_ref_key: int, amb_tgt_key: int, phase_m, sats, base_pos_ecef_m,
-                    rx_approx_ecef_m, wavelength_m: float, sigma_m: float, robust: str | None = None):
+                    rx_approx_ecef_m, wavelength_m: float, sigma_m: float, robust: str | None = None, sagnac=None):
     """Double-difference carrier phase with SD ambiguities in cycles.
 
     Args:
         phase_m: (rov_ref, base_ref, rov_tgt, base_tgt) phases in metres with the satellite clock added
             (``phi + c dts``) [m].
         sats: (sat_ref_rov, sat_tgt_rov, sat_ref_base, sat_tgt_base) ECEF positions [m].
+        sagnac: optional precomputed Sagnac terms of the four (rov_ref, base_ref, rov_tgt, base_tgt) ranges
+            (``sagnac_m`` at ``rx_approx_ecef_m`` for the rover, at the base for the base) [m].
     """
     s_rr, s_tr, s_rb, s_tb = (np.asarray(s, float) for s in sats)
     base = np.asarray(base_pos_ecef_m, float)
     rr, br, rt, bt = (float(x) for x in phase_m)
-    rr += float(sagnac_m(s_rr, rx_approx_ecef_m))
-    rt += float(sagnac_m(s_tr, rx_approx_ecef_m))
-    br += float(sagnac_m(s_rb, base))
-    bt += float(sagnac_m(s_tb, base))
+    if sagnac is None:
+        sagnac = (sagnac_m(s_rr, rx_approx_ecef_m), sagnac_m(s_rb, base), sagnac_m(s_tr, rx_approx_ecef_m),
+                  sagnac_m(s_tb, base))
+    rr += float(sagnac[0])
+    rt += float(sagnac[2])
+    br += float(sagnac[1])
+    bt += float(sagnac[3])
     nm = _noise(sigma_m, robust)
     if geom.uses_pose:
         return gtsam.DoubleDifferenceCarrierPhaseFactorArm(pos_key, amb_ref_key, amb_tgt_key, rr, br, rt, bt, s_rr,
@@ -182,19 +189,21 @@ def dd_phase_factor(geom: Geometry, pos_key: int, amb_ref_key: int, amb_tgt_key:
 def doppler_factor(geom: Geometry, pos_key: int, vel_key: int, prev_clock_key: int, curr_clock_key: int,
                    doppler_hz: float, wavelength_m: float, sat_pos_ecef_m, sat_vel_ecef_mps, sat_clk_drift_sps: float,
                    rx_approx_ecef_m, rx_vel_approx_ecef_mps, omega_body_radps, dt_s: float, sigma_mps: float,
-                   robust: str | None = None):
+                   robust: str | None = None, sagnac_rate: float | None = None):
     """Rover Doppler: ``-lambda D = e.(v_sat - v_ant) + c ((b_curr - b_prev)/dt - drift_sat)``.
 
     The native Sagnac range-rate term is compensated by shifting the Doppler (at the approximate receiver
     position/velocity). Without a pose (``geom.uses_pose`` False) ``pos_key`` is ignored and the velocity is
     ECEF; with a pose the velocity is in nav and ``omega_body_radps`` is the body angular rate for the
-    lever-arm velocity.
+    lever-arm velocity. ``sagnac_rate``: ``sagnac_rate_mps`` of these arguments when precomputed [m/s].
     """
     sat = np.asarray(sat_pos_ecef_m, float)
     vs = np.asarray(sat_vel_ecef_mps, float)
     rx = np.asarray(rx_approx_ecef_m, float)
     vr = np.asarray(rx_vel_approx_ecef_mps, float)
-    d = float(doppler_hz - sagnac_rate_mps(sat, vs, rx, vr) / wavelength_m)
+    if sagnac_rate is None:
+        sagnac_rate = sagnac_rate_mps(sat, vs, rx, vr)
+    d = float(doppler_hz - sagnac_rate / wavelength_m)
     nm = _noise(sigma_mps, robust)
     if geom.uses_pose:
         return gtsam.DopplerFactorArm(pos_key, vel_key, prev_clock_key, curr_clock_key, d, float(wavelength_m), sat,

@@ -40,6 +40,39 @@ OCXO_H = (2e-25, 7e-25, 6e-25)
 
 
 # ------------------------------------------------------------------------------------------------
+# Fast construction of scalar Values
+_ZERO_DOUBLES = gtsam.Values()   # 0.0 at every scalar key seen so far (process-wide, a few bytes per key)
+
+
+def double_values(items) -> gtsam.Values:
+    """``gtsam.Values`` holding the doubles ``{key: x}`` of ``items`` (pairs ``(key, x)``).
+
+    ``Values.insert(key, float)`` resolves the last of 46 pybind overloads and costs about 25 us (measured);
+    a graph epoch inserts dozens of scalars (clocks, linearisation points, FDE estimates). This builds them
+    with one ``extract`` of zeros and one ``retract``: 0.0 + x is x exactly, so the values are identical,
+    at about 1.3 us per key.
+    """
+    items = list(items)
+    vv = gtsam.VectorValues()
+    keys = []
+    for key, x in items:
+        if not _ZERO_DOUBLES.exists(key):
+            _ZERO_DOUBLES.insert(key, 0.0)
+        vv.insert(key, np.array((float(x),)))
+        keys.append(key)
+    if not keys:
+        return gtsam.Values()
+    return _ZERO_DOUBLES.extract(keys).retract(vv)
+
+
+def set_double(values: gtsam.Values, key: int, x: float) -> None:
+    """``values.update(key, x)`` (or insert) for a scalar key without the slow float overload (see above)."""
+    if values.exists(key):
+        values.erase(key)
+    values.insert(double_values(((key, x),)))
+
+
+# ------------------------------------------------------------------------------------------------
 # Generic exact linear factor
 def linear_factor(terms, b, lin_point: gtsam.Values | None = None) -> gtsam.LinearContainerFactor:
     """A whitened linear factor ``|sum_j A_j x_j - b|^2`` as a native nonlinear factor.
@@ -56,6 +89,7 @@ def linear_factor(terms, b, lin_point: gtsam.Values | None = None) -> gtsam.Line
     b = np.atleast_1d(np.asarray(b, float))
     m = b.shape[0]
     lp = gtsam.Values()
+    scalars = []
     b_shift = b.copy()
     for key, a in terms:
         a = np.asarray(a, float).reshape(m, -1)
@@ -63,8 +97,13 @@ def linear_factor(terms, b, lin_point: gtsam.Values | None = None) -> gtsam.Line
             x0 = _vector_value(lin_point, key, a.shape[1])
         else:
             x0 = np.zeros(a.shape[1])
-        _insert_vector(lp, key, x0)
+        if x0.shape[0] == 1:
+            scalars.append((key, x0[0]))
+        else:
+            _insert_vector(lp, key, x0)
         b_shift = b_shift - a @ x0
+    if scalars:
+        lp.insert(double_values(scalars))
     # the terms constructor exists only for conditionals; re-pack through a graph into a PLAIN JacobianFactor:
     # a conditional-derived factor inside iSAM2 made every update ~10x slower (measured, 11.5 vs 1.0 ms)
     cond = gtsam.GaussianConditional([(k, np.asarray(a, float).reshape(m, -1)) for k, a in terms], 1, b_shift,
@@ -234,14 +273,18 @@ def preintegrate(pim: gtsam.PreintegratedCombinedMeasurements, t_s: np.ndarray, 
     t1. Returns the number of integration steps.
     """
     j0 = max(int(np.searchsorted(t_s, t0_s, side="right")) - 1, 0)
-    j1 = int(np.searchsorted(t_s, t1_s, side="left"))
+    j1 = min(int(np.searchsorted(t_s, t1_s, side="left")), len(t_s))
+    if j1 <= j0:
+        return 0
+    # interval ends of the samples j0..j1-1, computed at once (same arithmetic as sample by sample)
+    t_s = np.asarray(t_s, float)
+    ta = np.maximum(t_s[j0:j1], t0_s)
+    nxt = np.append(t_s[j0 + 1:j1 + 1], t1_s) if j1 >= len(t_s) else t_s[j0 + 1:j1 + 1]
+    tb = np.minimum(nxt, t1_s)
+    dts = tb - ta
     n = 0
-    for j in range(j0, min(j1, len(t_s))):
-        ta = max(t_s[j], t0_s)
-        tb = min(t_s[j + 1] if j + 1 < len(t_s) else t1_s, t1_s)
-        dt = tb - ta
-        if dt <= 1e-9:
-            continue
-        pim.integrateMeasurement(accel[j], gyro[j], dt)
+    for jj in np.flatnonzero(dts > 1e-9):
+        j = j0 + int(jj)
+        pim.integrateMeasurement(accel[j], gyro[j], float(dts[jj]))
         n += 1
     return n

@@ -21,6 +21,15 @@ velocity on a fixed nav-frame direction, the NavState factors need NavState keys
   at each solution. At the fixed point the containers' gradient equals the exact factor's, so the outer
   loop converges to the exact solution (checked to < 1 mm in tests/test_vehicle_factors.py).
 
+NHC rate (default 10 Hz, ``VehicleConstraintParams.nhc_rate_hz``): the NHC sees an attitude error only as
+speed x angle against sigmas of [0.04, 0.08] x speed, i.e. 2-5 degrees per row. Once per 1 s epoch that
+cannot hold the pitch random walk of a MEMS gyro (0.3 deg in 30 s for the MTi), which leaks gravity into the
+forward axis: the along-track error then dominates an outage. The rows inside an epoch interval are expressed
+through the IMU integrated backwards from the epoch (:class:`NhcRateSamples`), so they depend on that
+epoch's pose, velocity and bias only; :func:`nhc_rate_linear_factor` folds all of them (QR) into one native
+container per epoch, re-linearised like the others (:func:`relinearize_nhc`), and :func:`nhc_rate_factor`
+is the exact Python reference.
+
 Stops: every epoch keeps its own keys; between two stationary epochs :func:`stationary_tie` replaces the
 IMU factor by native zero-motion factors (identity ``BetweenFactorPose3``, ZUPT, bias tie, ZARU), so a stop
 costs no preintegration and no IMU noise accumulates over it. :func:`epoch_constraints` is the per-epoch
@@ -60,6 +69,11 @@ class VehicleConstraintParams:
         tie_sigma_bias_gyro_radps: gyro-bias change allowed between two stationary epochs [rad/s].
         vehicle_R_body: rotation IMU body -> vehicle frame (boresight; FRD vehicle frame).
         nhc_lever_arm_body_m: IMU -> point where the NHC holds (rear-axle centre), in body [m].
+        nhc_rate_hz: rate of the NHC rows inside each epoch interval [Hz] (each row with the sigmas above,
+            all folded into one native container per epoch, :class:`NhcRateSamples`); None or 0: one NHC per
+            epoch. The NHC sees the attitude error only through ``speed x angle`` at ``[0.04, 0.08] x speed``,
+            i.e. 2-5 deg per row: once per 1 s epoch it cannot hold the pitch random walk of a MEMS gyro
+            (0.3 deg in 30 s) that leaks gravity into the forward axis; 10 rows per second can.
     """
 
     nhc_speed_factors: tuple[float, float] = (0.04, 0.08)
@@ -72,6 +86,7 @@ class VehicleConstraintParams:
     tie_sigma_bias_gyro_radps: float = 1.0e-6
     vehicle_R_body: np.ndarray = field(default_factory=lambda: np.eye(3))
     nhc_lever_arm_body_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    nhc_rate_hz: float | None = 10.0
 
 
 def nhc_sigmas(speed_mps, speed_factors=(0.04, 0.08), floor_mps=(0.05, 0.05)) -> np.ndarray:
@@ -230,14 +245,21 @@ class NhcSlots:
         body_R_vehicle: mounting rotation (vehicle -> body), default identity.
     """
 
-    def __init__(self, graph: gtsam.NonlinearFactorGraph, body_R_vehicle=None):
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, body_R_vehicle=None, lever_arm_body_m=None,
+                 gravity_mps2: float = 9.80665):
         self.graph = graph
         self.vehicle_R_body = None if body_R_vehicle is None else np.asarray(body_R_vehicle, float).T.copy()
+        self.lever_arm_body_m = np.zeros(3) if lever_arm_body_m is None else np.asarray(lever_arm_body_m, float)
+        self.gravity_mps2 = float(gravity_mps2)
         self.slots: list[int] = []
         self.x_keys: list[int] = []
         self.v_keys: list[int] = []
         self.sigmas: list[tuple[float, float]] = []
         self.offsets: list[np.ndarray] = []
+        # IMU-rate containers (keys X, V, B): None for the single-point ones
+        self.b_keys: list[int | None] = []
+        self.samples: list[NhcRateSamples | None] = []
+        self._stack: tuple[int, dict] | None = None
 
     def __len__(self) -> int:
         return len(self.slots)
@@ -258,25 +280,60 @@ class NhcSlots:
         self.v_keys.append(v_key)
         self.sigmas.append((float(sigma_lat_mps), float(sigma_vert_mps)))
         self.offsets.append(off)
+        self.b_keys.append(None)
+        self.samples.append(None)
         return slot
 
     def register(self, slot: int, x_key: int, v_key: int, sigma_lat_mps: float, sigma_vert_mps: float,
-                 offset_body_mps=None) -> None:
-        """Track a container the caller has already added to ``graph`` at index ``slot``."""
+                 offset_body_mps=None, b_key: int | None = None, samples: NhcRateSamples | None = None) -> None:
+        """Track a container the caller has already added to ``graph`` at index ``slot``.
+
+        With ``samples`` (and ``b_key``) the container is an IMU-rate one (:func:`nhc_rate_linear_factor`);
+        its sigmas and lever arm come from ``samples`` and the slots' ``lever_arm_body_m``.
+        """
+        if (samples is None) != (b_key is None):
+            raise ValueError("an IMU-rate NHC container needs both b_key and samples")
         self.slots.append(int(slot))
         self.x_keys.append(x_key)
         self.v_keys.append(v_key)
         self.sigmas.append((float(sigma_lat_mps), float(sigma_vert_mps)))
         self.offsets.append(np.zeros(3) if offset_body_mps is None else np.asarray(offset_body_mps, float).reshape(3))
+        self.b_keys.append(b_key)
+        self.samples.append(samples)
+
+    def _rate_index(self) -> tuple[list[int], dict | None]:
+        idx = [i for i, s in enumerate(self.samples) if s is not None]
+        if not idx:
+            return idx, None
+        if self._stack is None or self._stack[0] != len(idx):
+            self._stack = (len(idx), _stack_samples([self.samples[i] for i in idx]))
+        return idx, self._stack[1]
+
+    def _rate_eval(self, values: gtsam.Values, idx: list[int], stk: dict):
+        poses = [values.atPose3(self.x_keys[i]) for i in idx]
+        R = np.array([p.rotation().matrix() for p in poses])
+        v = np.array([values.atVector(self.v_keys[i]) for i in idx])
+        bs = [values.atConstantBias(self.b_keys[i]) for i in idx]
+        db = np.array([np.concatenate([b.accelerometer(), b.gyroscope()]) for b in bs]) - stk["bref"]
+        M = np.eye(3) if self.vehicle_R_body is None else self.vehicle_R_body
+        return R, v, db, M[1:3]
 
     def exact_error(self, values: gtsam.Values) -> float:
         """Sum of 0.5 |whitened exact NHC error|^2 at ``values`` (for checks)."""
-        if not self.slots:
-            return 0.0
-        R = np.array([values.atPose3(k).rotation().matrix() for k in self.x_keys])
-        v = np.array([values.atVector(k) for k in self.v_keys])
-        e, _, _ = nhc_error_and_jacobians(R, v, self.vehicle_R_body, np.array(self.offsets))
-        return 0.5 * float(np.sum((e / np.array(self.sigmas)) ** 2))
+        single = [i for i, s in enumerate(self.samples) if s is None]
+        total = 0.0
+        if single:
+            R = np.array([values.atPose3(self.x_keys[i]).rotation().matrix() for i in single])
+            v = np.array([values.atVector(self.v_keys[i]) for i in single])
+            e, _, _ = nhc_error_and_jacobians(R, v, self.vehicle_R_body, np.array([self.offsets[i] for i in single]))
+            total += 0.5 * float(np.sum((e / np.array([self.sigmas[i] for i in single])) ** 2))
+        idx, stk = self._rate_index()
+        if idx:
+            R, v, db, SM = self._rate_eval(values, idx, stk)
+            e = _rate_eval(R, v, db, stk["tau"], stk["Q"], stk["P"], stk["U"], stk["G"], stk["omega"],
+                           self.gravity_mps2, SM, self.lever_arm_body_m)[0]
+            total += 0.5 * float(np.sum((e * stk["w"]) ** 2))
+        return total
 
 
 def relinearize_nhc(graph_slots: NhcSlots, values: gtsam.Values) -> None:
@@ -288,16 +345,332 @@ def relinearize_nhc(graph_slots: NhcSlots, values: gtsam.Values) -> None:
     s = graph_slots
     if not s.slots:
         return
-    poses = [values.atPose3(k) for k in s.x_keys]
-    vels = np.array([values.atVector(k) for k in s.v_keys])
-    R = np.array([p.rotation().matrix() for p in poses])
-    e, Hp, Hv = nhc_error_and_jacobians(R, vels, s.vehicle_R_body, np.array(s.offsets))
-    w = 1.0 / np.array(s.sigmas)
-    Ap = w[:, :, None] * Hp
-    Av = w[:, :, None] * Hv
-    b = -w * e
-    for i, slot in enumerate(s.slots):
-        s.graph.replace(slot, _container(s.x_keys[i], s.v_keys[i], poses[i], vels[i], Ap[i], Av[i], b[i], values))
+    single = [i for i, smp in enumerate(s.samples) if smp is None]
+    if single:
+        poses = [values.atPose3(s.x_keys[i]) for i in single]
+        vels = np.array([values.atVector(s.v_keys[i]) for i in single])
+        R = np.array([p.rotation().matrix() for p in poses])
+        e, Hp, Hv = nhc_error_and_jacobians(R, vels, s.vehicle_R_body, np.array([s.offsets[i] for i in single]))
+        w = 1.0 / np.array([s.sigmas[i] for i in single])
+        Ap = w[:, :, None] * Hp
+        Av = w[:, :, None] * Hv
+        b = -w * e
+        for j, i in enumerate(single):
+            s.graph.replace(s.slots[i], _container(s.x_keys[i], s.v_keys[i], poses[j], vels[j], Ap[j], Av[j], b[j],
+                                                   values))
+    idx, stk = s._rate_index()
+    if idx:
+        R, v, db, SM = s._rate_eval(values, idx, stk)
+        R12, d = _rate_whitened(R, v, db, stk, s.gravity_mps2, SM, s.lever_arm_body_m)
+        Ax, Av, Ab = _rate_blocks(R12)
+        for j, i in enumerate(idx):
+            s.graph.replace(s.slots[i], _rate_container(s.x_keys[i], s.v_keys[i], s.b_keys[i], Ax[j], Av[j], Ab[j],
+                                                        d[j], values))
+
+
+# --------------------------------------------------------------------------------------------------
+# NHC at the IMU rate, folded into one native container per epoch
+@dataclass
+class NhcRateSamples:
+    """NHC sample points inside one epoch interval, expressed relative to the state of the epoch that ends it.
+
+    The IMU is integrated backwards from the epoch time ``t_k`` (state ``R_k``, ``v_k``) at a reference bias;
+    at the start ``s_i`` of sample i (``tau_i = t_k - s_i``), with ``f' = f - b_a``, ``w' = w - b_g``:
+
+    - ``R(s_i) = R_k Q_i`` with ``Q_i = Q_{i+1} Exp(-w'_i dt_i)``,
+    - ``v(s_i) = v_k - g_nav tau_i - R_k U_i`` with ``U_i = U_{i+1} + Q_i f'_i dt_i`` (GTSAM's
+      discretisation: rotation at the start of a step),
+    - first-order bias sensitivities ``P_i = sum Q dt`` (``dU/db_a = -P``), ``K_i = Q_i^T P_i``
+      (``Q(b_g + d) = Q Exp(K d)``) and ``G_i = sum Q [f']x K dt`` (``dU/db_g = -G``),
+
+    so the body velocity of sample i is ``y_i = Q_i^T (R_k^T (v_k - g tau_i) - U_i)``: a function of this
+    epoch's pose, velocity and bias only. Row 0 is the epoch itself (``tau = 0``, ``Q = I``).
+
+    Attributes:
+        tau_s: (m,) time before the epoch [s].
+        Q, P, G: (m, 3, 3); U: (m, 3).
+        omega_radps: (m, 3) gyro output of the sample minus the reference gyro bias (lever-arm term) [rad/s].
+        bias_ref: (6,) reference bias (accelerometer, gyro) of the integration.
+        sigmas: (m, 2) lateral/vertical sigmas [m/s] (set from the guess speed by :func:`nhc_rate_linear_factor`).
+    """
+
+    tau_s: np.ndarray
+    Q: np.ndarray
+    P: np.ndarray
+    U: np.ndarray
+    G: np.ndarray
+    omega_radps: np.ndarray
+    bias_ref: np.ndarray
+    sigmas: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.tau_s)
+
+
+def _skew_nd(u: np.ndarray) -> np.ndarray:
+    """Skew matrices of (..., 3) vectors -> (..., 3, 3)."""
+    u = np.asarray(u, float)
+    out = np.zeros(u.shape + (3,))
+    out[..., 0, 1] = -u[..., 2]
+    out[..., 0, 2] = u[..., 1]
+    out[..., 1, 0] = u[..., 2]
+    out[..., 1, 2] = -u[..., 0]
+    out[..., 2, 0] = -u[..., 1]
+    out[..., 2, 1] = u[..., 0]
+    return out
+
+
+def _rodrigues(phi: np.ndarray) -> np.ndarray:
+    """Exp of (..., 3) rotation vectors -> (..., 3, 3)."""
+    th = np.linalg.norm(phi, axis=-1)
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
+    K = _skew_nd(phi)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def _right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian of SO(3) at (..., 3) rotation vectors -> (..., 3, 3)."""
+    th = np.linalg.norm(phi, axis=-1)
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
+    b = np.where(small, 1.0 / 6.0 - th ** 2 / 120.0, (ths - np.sin(ths)) / ths ** 3)
+    K = _skew_nd(phi)
+    return np.eye(3) - a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def nhc_rate_samples(imu, t_prev_s, t_s, rate_hz: float, bias_ref=None) -> list[NhcRateSamples]:
+    """:class:`NhcRateSamples` of many epoch intervals (t_prev, t] at once, vectorised over the intervals.
+
+    Args:
+        imu: :class:`fgo_nav.records.ImuData` (body frame; zero-order hold of each sample).
+        t_prev_s, t_s: (n,) interval bounds [s] (``t_prev`` = previous epoch).
+        rate_hz: NHC rate; rows every ``round(imu_rate / rate_hz)`` samples (at least the epoch itself).
+        bias_ref: reference bias (6,) or (n, 6) (accelerometer, gyro); default zero (the first-order bias
+            terms carry the estimate; their neglected second-order part is ~|d b_g|^2 tau^2 |v|, 4e-5 m/s for
+            2e-3 rad/s over 1 s at 10 m/s).
+
+    Returns:
+        list of n :class:`NhcRateSamples`.
+    """
+    t_imu = np.asarray(imu.t_gps_s, float)
+    acc = np.asarray(imu.accel_mps2, float)
+    gyr = np.asarray(imu.gyro_radps, float)
+    t0 = np.atleast_1d(np.asarray(t_prev_s, float))
+    t1 = np.atleast_1d(np.asarray(t_s, float))
+    n = t0.size
+    bref = np.zeros((n, 6)) if bias_ref is None else np.broadcast_to(np.asarray(bias_ref, float), (n, 6)).copy()
+    dt_imu = float(np.median(np.diff(t_imu))) if t_imu.size > 1 else 1.0
+    stride = max(1, int(round(1.0 / (rate_hz * dt_imu))))
+    # samples covering [t0, t1): i0 = last sample at or before t0, i1 = first sample at or after t1
+    i0 = np.maximum(np.searchsorted(t_imu, t0, side="right") - 1, 0)
+    i1 = np.searchsorted(t_imu, t1, side="left")
+    cnt = np.maximum(i1 - i0, 0)
+    L = int(cnt.max()) if n else 0
+    # backward position j = 0 is the last sample of each interval
+    j = np.arange(L)
+    idx = (i1[:, None] - 1 - j[None, :])
+    valid = j[None, :] < cnt[:, None]
+    idx_c = np.clip(idx, 0, len(t_imu) - 1)
+    start = np.maximum(t_imu[idx_c], t0[:, None])
+    nxt = np.where(idx_c + 1 < len(t_imu), t_imu[np.minimum(idx_c + 1, len(t_imu) - 1)], t1[:, None])
+    end = np.minimum(nxt, t1[:, None])
+    dt = np.where(valid, np.maximum(end - start, 0.0), 0.0)
+    f = acc[idx_c] - bref[:, None, :3]
+    w = gyr[idx_c] - bref[:, None, 3:]
+    Q = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    P = np.zeros((n, 3, 3))
+    U = np.zeros((n, 3))
+    G = np.zeros((n, 3, 3))
+    rows_at = [(0, np.zeros(n), Q.copy(), P.copy(), U.copy(), G.copy(), np.where(cnt[:, None] > 0, w[:, 0], 0.0))]
+    for jj in range(L):
+        d = dt[:, jj]
+        A = _rodrigues(-w[:, jj] * d[:, None])
+        Q = Q @ A
+        P = P + Q * d[:, None, None]
+        U = U + np.einsum("nij,nj->ni", Q, f[:, jj]) * d[:, None]
+        K = np.einsum("nji,njk->nik", Q, P)  # Q^T P
+        G = G + np.einsum("nij,njk,nkl->nil", Q, _skew_nd(f[:, jj]), K) * d[:, None, None]
+        if (jj + 1) % stride == 0:
+            tau = t1 - start[:, jj]
+            rows_at.append((jj + 1, tau, Q.copy(), P.copy(), U.copy(), G.copy(), w[:, jj]))
+    # (n, rows, ...) arrays; a row exists when its sample lies inside the interval (tau < interval)
+    pos = np.array([r[0] for r in rows_at])
+    taus = np.stack([r[1] for r in rows_at], 1)
+    keep = (pos[None, :] == 0) | ((pos[None, :] <= cnt[:, None]) & (taus < (t1 - t0)[:, None] - 1e-9))
+    arr = [taus] + [np.stack([r[c] for r in rows_at], 1) for c in range(2, 7)]
+    out = []
+    for e in range(n):
+        sel = keep[e]
+        out.append(NhcRateSamples(*(a[e, sel] for a in arr), bref[e].copy()))
+    return out
+
+
+def _rate_eval(R, v, db, tau, Q, P, U, G, omega, gravity_mps2, SM, lever):
+    """Batched core of :func:`nhc_rate_error_and_jacobians`: leading dims (n,) for the epoch, (n, m) per row."""
+    g = np.array([0.0, 0.0, -gravity_mps2])
+    wv = v[:, None, :] - g * tau[..., None]                                 # v_k - g tau (nav), (n, m, 3)
+    Rt_w = wv @ R                                                           # R^T w
+    Qs = np.swapaxes(Q, -1, -2)
+    K = Qs @ P                                                              # Q^T P
+    dba = db[:, None, :3, None]
+    dbg = db[:, None, 3:, None]
+    phi = -(K @ dbg)[..., 0]
+    E = _rodrigues(phi)
+    Qt = E @ Qs                                                             # (Q Exp(K d))^T = Exp(-K d) Q^T
+    z = Rt_w - U + (P @ dba)[..., 0] + (G @ dbg)[..., 0]
+    y = (Qt @ z[..., None])[..., 0]
+    qz = (Qs @ z[..., None])[..., 0]                                        # Q^T z
+    # d/d(db_g) of Exp(-K db_g) Q^T z = Exp(-K db) [Q^T z]x Jr(-K db) K (right Jacobian of SO(3))
+    dEy = E @ _skew_nd(qz) @ _right_jacobian(phi) @ K
+    y_pt = y + np.cross(omega - db[:, None, 3:], lever)
+    err = y_pt @ SM.T
+    SMQt = SM @ Qt
+    H_rot = SMQt @ _skew_nd(Rt_w)
+    H_vel = SMQt @ np.swapaxes(R, -1, -2)[:, None]                          # SM Qt R^T
+    H_ba = SMQt @ P
+    H_bg = SM @ dEy + SMQt @ G + (SM @ _skew_nd(lever))
+    return err, H_rot, H_vel, np.concatenate([H_ba, H_bg], axis=-1), y
+
+
+def nhc_rate_error_and_jacobians(nav_R_body, vel_nav_mps, bias, samples: NhcRateSamples, gravity_mps2: float,
+                                 vehicle_R_body=None, lever_arm_body_m=None):
+    """Unwhitened NHC errors of all sample rows of one epoch and their Jacobians.
+
+    ``error_i = S vehicle_R_body (y_i + (w_i - b_g) x l)`` with ``y_i`` the body velocity of row i
+    (:class:`NhcRateSamples`), evaluated with the first-order bias model ``Q(b) = Q Exp(K db_g)``,
+    ``U(b) = U - P db_a - G db_g``. Pose3 tangent ``[dtheta, dt]`` with ``R' = R Exp(dtheta)``.
+
+    Args:
+        nav_R_body: (3, 3) epoch attitude; vel_nav_mps: (3,) epoch velocity (nav ENU, gravity along -z).
+        bias: (6,) current bias (accelerometer, gyro).
+        samples: :class:`NhcRateSamples` of the epoch.
+        gravity_mps2: gravity magnitude [m/s^2].
+        vehicle_R_body: boresight (3, 3), default identity.
+        lever_arm_body_m: IMU -> NHC point in body [m].
+
+    Returns:
+        (error (m, 2) [m/s], H_rot (m, 2, 3), H_vel (m, 2, 3), H_bias (m, 2, 6), body velocity y (m, 3)).
+    """
+    s = samples
+    M = np.eye(3) if vehicle_R_body is None else np.asarray(vehicle_R_body, float)
+    lever = np.zeros(3) if lever_arm_body_m is None else np.asarray(lever_arm_body_m, float)
+    db = (np.asarray(bias, float) - s.bias_ref)[None]
+    out = _rate_eval(np.asarray(nav_R_body, float)[None], np.asarray(vel_nav_mps, float)[None], db, s.tau_s[None],
+                     s.Q[None], s.P[None], s.U[None], s.G[None], s.omega_radps[None], gravity_mps2, M[1:3], lever)
+    return tuple(o[0] for o in out)
+
+
+def nhc_rate_set_sigmas(samples: NhcRateSamples, nav_R_body, vel_nav_mps, speed_factors=(0.04, 0.08),
+                        floor_mps=(0.05, 0.05), gravity_mps2: float = 9.80665) -> None:
+    """Fix the rows' sigmas from the speed at each sample time predicted from the epoch's guess (in place)."""
+    s = samples
+    g = np.array([0.0, 0.0, -gravity_mps2])
+    R = np.asarray(nav_R_body, float)
+    v_i = np.asarray(vel_nav_mps, float)[None] - g * s.tau_s[:, None] - s.U @ R.T
+    s.sigmas = nhc_sigmas(np.linalg.norm(v_i, axis=1), speed_factors, floor_mps)
+
+
+def _compress(A: np.ndarray, b: np.ndarray):
+    """(n, r, c) whitened rows and (n, r) right-hand sides -> the same least-squares information in at most c
+    rows (QR of [A | b]; the dropped last row only holds the constant residual)."""
+    aug = np.concatenate([A, b[..., None]], axis=-1)
+    r = np.linalg.qr(aug, mode="r")
+    k = min(r.shape[-2], A.shape[-1])
+    return r[..., :k, :-1], r[..., :k, -1]
+
+
+def _rate_whitened(R, v, db, stk, gravity_mps2, SM, lever):
+    err, Hr, Hv, Hb, _ = _rate_eval(R, v, db, stk["tau"], stk["Q"], stk["P"], stk["U"], stk["G"], stk["omega"],
+                                    gravity_mps2, SM, lever)
+    w = stk["w"]                                                            # (n, m, 2), 0 on padding rows
+    A = np.concatenate([Hr, Hv, Hb], axis=-1) * w[..., None]
+    n, m = w.shape[:2]
+    return _compress(A.reshape(n, 2 * m, 12), (-err * w).reshape(n, 2 * m))
+
+
+def _stack_samples(samples: Sequence[NhcRateSamples]) -> dict:
+    n = len(samples)
+    m = max(len(s) for s in samples)
+    out = {"tau": np.zeros((n, m)), "Q": np.broadcast_to(np.eye(3), (n, m, 3, 3)).copy(),
+           "P": np.zeros((n, m, 3, 3)), "U": np.zeros((n, m, 3)), "G": np.zeros((n, m, 3, 3)),
+           "omega": np.zeros((n, m, 3)), "w": np.zeros((n, m, 2)), "bref": np.zeros((n, 6))}
+    for i, s in enumerate(samples):
+        k = len(s)
+        out["tau"][i, :k] = s.tau_s
+        out["Q"][i, :k] = s.Q
+        out["P"][i, :k] = s.P
+        out["U"][i, :k] = s.U
+        out["G"][i, :k] = s.G
+        out["omega"][i, :k] = s.omega_radps
+        out["w"][i, :k] = 1.0 / s.sigmas
+        out["bref"][i] = s.bias_ref
+    return out
+
+
+_UNIT_K: dict[int, gtsam.noiseModel.Unit] = {}
+
+
+def _rate_blocks(R12: np.ndarray):
+    """(..., k, 12) folded rows -> the X (rotation + zero translation), V and B blocks."""
+    Ax = np.concatenate([R12[..., :3], np.zeros(R12.shape[:-1] + (3,))], axis=-1)   # no position dependence
+    return Ax, np.ascontiguousarray(R12[..., 3:6]), np.ascontiguousarray(R12[..., 6:12])
+
+
+def _rate_container(x_key, v_key, b_key, Ax, Av, Ab, d, values: gtsam.Values) -> gtsam.LinearContainerFactor:
+    k = Ax.shape[0]
+    model = _UNIT_K.get(k)
+    if model is None:
+        model = _UNIT_K[k] = gtsam.noiseModel.Unit.Create(k)
+    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(x_key, Ax, v_key, Av, b_key, Ab, d, model), values)
+
+
+def nhc_rate_linear_factor(x_key: int, v_key: int, b_key: int, values: gtsam.Values, samples: NhcRateSamples,
+                           gravity_mps2: float, vehicle_R_body=None, lever_arm_body_m=None
+                           ) -> gtsam.LinearContainerFactor:
+    """All NHC rows of one epoch linearised at ``values`` and folded (QR) into one native container.
+
+    ``samples.sigmas`` must be set (:func:`nhc_rate_set_sigmas`). Exact at its linearisation point; keep it
+    close to the estimate with :func:`relinearize_nhc`.
+    """
+    pose = values.atPose3(x_key)
+    vel = values.atVector(v_key)
+    bias = values.atConstantBias(b_key)
+    M = np.eye(3) if vehicle_R_body is None else np.asarray(vehicle_R_body, float)
+    lever = np.zeros(3) if lever_arm_body_m is None else np.asarray(lever_arm_body_m, float)
+    stk = _stack_samples([samples])
+    db = np.concatenate([bias.accelerometer(), bias.gyroscope()])[None] - stk["bref"]
+    R12, d = _rate_whitened(pose.rotation().matrix()[None], np.asarray(vel, float)[None], db, stk, gravity_mps2,
+                            M[1:3], lever)
+    Ax, Av, Ab = _rate_blocks(R12[0])
+    return _rate_container(x_key, v_key, b_key, Ax, Av, Ab, d[0], values)
+
+
+def nhc_rate_factor(x_key: int, v_key: int, b_key: int, samples: NhcRateSamples, gravity_mps2: float,
+                    vehicle_R_body=None, lever_arm_body_m=None) -> gtsam.CustomFactor:
+    """The IMU-rate NHC of one epoch as a Python ``CustomFactor`` (reference for the container form)."""
+    s = samples
+    M = None if vehicle_R_body is None else np.asarray(vehicle_R_body, float).copy()
+    lever = None if lever_arm_body_m is None else np.asarray(lever_arm_body_m, float).copy()
+    model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(s.sigmas, float).reshape(-1))
+
+    def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H):
+        pose = values.atPose3(x_key)
+        b = values.atConstantBias(b_key)
+        e, Hr, Hv, Hb, _ = nhc_rate_error_and_jacobians(pose.rotation().matrix(), values.atVector(v_key),
+                                                        np.concatenate([b.accelerometer(), b.gyroscope()]), s,
+                                                        gravity_mps2, M, lever)
+        if H is not None:
+            m = e.shape[0]
+            H[0] = np.hstack([Hr.reshape(2 * m, 3), np.zeros((2 * m, 3))])
+            H[1] = Hv.reshape(2 * m, 3)
+            H[2] = Hb.reshape(2 * m, 6)
+        return e.reshape(-1)
+
+    return gtsam.CustomFactor(model, [x_key, v_key, b_key], error_func)
 
 
 @dataclass
@@ -368,13 +741,18 @@ def _values_change(a: gtsam.Values, b: gtsam.Values, keys: Sequence[int]) -> flo
     """Largest tangent-space component of b relative to a over ``keys`` (Pose3 and Vector keys)."""
     worst = 0.0
     for k in keys:
-        try:
-            pa, pb = a.atPose3(k), b.atPose3(k)
-            d = pa.localCoordinates(pb)
-        except RuntimeError:
-            d = b.atVector(k) - a.atVector(k)
-        worst = max(worst, float(np.max(np.abs(d))))
+        if gtsam.Symbol(k).chr() in _POSE_CHARS:
+            d = a.atPose3(k).localCoordinates(b.atPose3(k))
+        else:
+            try:
+                d = b.atVector(k) - a.atVector(k)
+            except RuntimeError:
+                d = a.atPose3(k).localCoordinates(b.atPose3(k))
+        worst = max(worst, float(np.abs(d).max()))
     return worst
+
+
+_POSE_CHARS = (ord("x"), ord("X"))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -460,7 +838,8 @@ def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose
                       gyro_mean_radps=None, interval_s: float | None = None, gyro_noise_density: float = 0.0,
                       params: VehicleConstraintParams | None = None, nhc: bool = True, zupt: bool = True,
                       zaru: bool = True, stop_tie: bool = False, exact_nhc: bool = False,
-                      omega_body_radps=None) -> EpochConstraints:
+                      omega_body_radps=None, nhc_samples: NhcRateSamples | None = None, bias_guess=None,
+                      gravity_mps2: float = 9.80665) -> EpochConstraints:
     """All vehicle constraints of one epoch, as a graph builder's per-epoch hook calls them.
 
     Args:
@@ -477,6 +856,10 @@ def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose
         nhc, zupt, zaru, stop_tie: switches.
         exact_nhc: use the Python CustomFactor (short graphs, fixed-lag windows) instead of the container.
         omega_body_radps: bias-corrected angular rate for the NHC lever-arm term [rad/s].
+        nhc_samples: :class:`NhcRateSamples` of the interval ending at this epoch (:func:`nhc_rate_samples`):
+            the NHC becomes the IMU-rate container on (X, V, B) (sigmas set here from the guess).
+        bias_guess: ``imuBias.ConstantBias`` guess (linearisation point of the IMU-rate container).
+        gravity_mps2: gravity magnitude of the nav frame [m/s^2] (IMU-rate NHC).
 
     Returns:
         :class:`EpochConstraints`.
@@ -495,7 +878,23 @@ def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose
                 # the mean of the gyro over the interval is no better than its white noise allows
                 sig = np.maximum(sig, gyro_noise_density / np.sqrt(interval_s))
             out.factors.append(zaru_factor(b_key, gyro_mean_radps, sig))
-    if nhc:
+    if nhc and nhc_samples is not None:
+        vel = np.asarray(vel_guess_nav_mps, float)
+        sl, sv = nhc_sigmas(float(np.linalg.norm(vel)), p.nhc_speed_factors, p.nhc_floor_mps)
+        nhc_rate_set_sigmas(nhc_samples, pose_guess.rotation().matrix(), vel, p.nhc_speed_factors, p.nhc_floor_mps,
+                            gravity_mps2)
+        M = np.asarray(p.vehicle_R_body, float)
+        lever = np.asarray(p.nhc_lever_arm_body_m, float)
+        if exact_nhc:
+            out.nhc = nhc_rate_factor(x_key, v_key, b_key, nhc_samples, gravity_mps2, M, lever)
+        else:
+            vals = gtsam.Values()
+            vals.insert(x_key, pose_guess)
+            vals.insert(v_key, vel)
+            vals.insert(b_key, bias_guess if bias_guess is not None else gtsam.imuBias.ConstantBias())
+            out.nhc = nhc_rate_linear_factor(x_key, v_key, b_key, vals, nhc_samples, gravity_mps2, M, lever)
+        out.nhc_spec = (x_key, v_key, float(sl), float(sv), None, b_key, nhc_samples)
+    elif nhc:
         vel = np.asarray(vel_guess_nav_mps, float)
         sl, sv = nhc_sigmas(float(np.linalg.norm(vel)), p.nhc_speed_factors, p.nhc_floor_mps)
         off = None
@@ -521,7 +920,10 @@ class VehicleConstraintProvider:
     fixed-lag windows); for a batch solve, :meth:`nhc_slots` finds the containers in the batch graph and
     :func:`optimize_with_nhc` re-linearises them.
 
-    The stop tie cannot be applied through this hook (the builder has already added the IMU factor).
+    The NHC rows run at ``params.nhc_rate_hz`` inside each epoch interval (one container on X, V, B per
+    epoch). Stops: the departure creep test of :class:`fgo_nav.immobility.EdgeTester` is applied (causal);
+    the states of a stop stay one per epoch, each tied to the previous one by its IMU factor plus ZUPT/ZARU,
+    or (``stop_tie``) by the zero-motion factors of :func:`stationary_tie` that replace the IMU factor.
 
     Args:
         params: constraint sigmas and mounting.
@@ -531,11 +933,13 @@ class VehicleConstraintProvider:
         gyro_noise_density: gyro white noise [rad/s/sqrt(Hz)] (floors the ZARU sigma).
         doppler_speed_mps: optional callable t_gps_s -> speed from Doppler [m/s] (NaN if none) for the
             paper's confirmation.
+        stop_tie: between two stationary epochs, :func:`stationary_tie` replaces the IMU factor (the builder
+            drops it through :meth:`replaces_motion`).
     """
 
     def __init__(self, params: VehicleConstraintParams | None = None, immobility=None, nhc: bool = True,
                  zupt: bool = True, zaru: bool = True, exact_nhc: bool = False, gyro_noise_density: float = 0.0,
-                 doppler_speed_mps=None):
+                 doppler_speed_mps=None, stop_tie: bool = False):
         from fgo_nav.immobility import ImmobilityParams
 
         self.params = params or VehicleConstraintParams()
@@ -544,19 +948,65 @@ class VehicleConstraintProvider:
         self.gyro_noise_density = float(gyro_noise_density)
         self.doppler_speed_mps = doppler_speed_mps
         self.nhc_specs: list[tuple] = []
+        self._gravity_seen = 9.80665
         self.stationary: dict[float, bool] = {}
         self._recent: list[tuple[float, float]] = []  # (t, predicted speed) of the last window
         self._t_prev: float | None = None
+        self._run: list[float] = []   # epoch times of the current stop
+        self._edge = None
+        self.stop_tie = bool(stop_tie)
+        self._prev_keys: tuple[int, int] | None = None
+        self._tied: set[int] = set()
+
+    def replaces_motion(self, i: int) -> bool:
+        """True when epoch ``i`` was tied to the previous one (the builder then drops its IMU factor)."""
+        return i in self._tied
+
+    @staticmethod
+    def _gravity(builder) -> float:
+        ip = getattr(builder, "_imu_params", None)
+        try:
+            return float(np.linalg.norm(ip.n_gravity))
+        except AttributeError:
+            return 9.80665
 
     def _imu_still(self, imu, t: float) -> bool:
-        from fgo_nav.immobility import window_acc_std
-
         p = self.immobility
-        std, n = window_acc_std(imu, np.array([t]), p.window_s, p.acc_std_mode)
-        dt = float(np.median(np.diff(imu.t_gps_s[:1000]))) if len(imu.t_gps_s) > 1 else np.inf
+        std, n = self._acc_std(imu, t)
+        dt = self._imu_dt
         sigma0 = p.sigma_acc0_mps2 if p.sigma_acc0_mps2 is not None else p.default_sigma_acc0_mps2
         enough = n[0] >= max(2, p.min_samples_fraction * p.window_s / dt)
         return bool(enough and np.all(std[0] < p.acc_std_factor * sigma0))
+
+    def _acc_std(self, imu, t: float):
+        """``immobility.window_acc_std`` at one epoch, from cumulative sums computed once per IMU log.
+
+        Same arithmetic as ``window_acc_std`` (identical results); calling that per epoch re-centred and
+        re-summed the whole log every epoch, quadratic in the campaign length (20 ms an epoch after 1 h).
+        """
+        from fgo_nav.immobility import _signal
+
+        p = self.immobility
+        cache = getattr(self, "_std_cache", None)
+        if cache is None or cache[0] is not imu:
+            tt = np.asarray(imu.t_gps_s, float)
+            x = _signal(imu, p.acc_std_mode)
+            c1 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+            c2 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x * x, axis=0)])
+            cache = self._std_cache = (imu, tt, c1, c2)
+            self._imu_dt = float(np.median(np.diff(tt[:1000]))) if len(tt) > 1 else np.inf
+        _, tt, c1, c2 = cache
+        te = np.array([float(t)])
+        i1 = np.searchsorted(tt, te, side="left")
+        i0 = np.searchsorted(tt, te - p.window_s, side="left")
+        n = (i1 - i0).astype(float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s1 = c1[i1] - c1[i0]
+            s2 = c2[i1] - c2[i0]
+            var = (s2 - s1 * s1 / n[:, None]) / (n[:, None] - 1.0)
+            std = np.sqrt(np.maximum(var, 0.0))
+        std[n < 2] = np.nan
+        return std, i1 - i0
 
     def __call__(self, i, t_gps_s, keys, predicted, builder) -> list:
         imu = getattr(builder, "imu", None)
@@ -572,7 +1022,17 @@ class VehicleConstraintProvider:
         if still and p.use_doppler and self.doppler_speed_mps is not None:
             d = float(self.doppler_speed_mps(t))
             still = not (np.isfinite(d) and d >= p.doppler_speed_threshold_mps)
+        if still and self.immobility.edge_trim and len(self._run) >= 2:
+            # departure creep (causal): moved since the last epochs of the stop?
+            if self._edge is None:
+                from fgo_nav.immobility import EdgeTester
+
+                self._edge = EdgeTester(imu, self.immobility)
+            refs = self._run[-self.immobility.edge_ref_epochs:]
+            still = not self._edge.moving(t, refs, self._run[0] - self.immobility.window_s, self._run[-1])
+        self._run = self._run + [t] if still else []
         self.stationary[t] = still
+        t_prev = self._t_prev
         gyro_mean, interval = None, None
         if self._t_prev is not None:
             ts = np.asarray(imu.t_gps_s)
@@ -584,11 +1044,23 @@ class VehicleConstraintProvider:
         omega = None
         if gyro_mean is not None and predicted.exists(keys.b):
             omega = gyro_mean - predicted.atConstantBias(keys.b).gyroscope()
+        samples, bias = None, None
+        if predicted.exists(keys.b):
+            bias = predicted.atConstantBias(keys.b)
+        if self.nhc and self.params.nhc_rate_hz and t_prev is not None:
+            bref = None if bias is None else np.concatenate([bias.accelerometer(), bias.gyroscope()])
+            samples = nhc_rate_samples(imu, [t_prev], [t], self.params.nhc_rate_hz, bref)[0]
         con = epoch_constraints(keys.x, keys.v, keys.b, pose, vel, still, gyro_mean_radps=gyro_mean,
                                 interval_s=interval, gyro_noise_density=self.gyro_noise_density,
                                 params=self.params, nhc=self.nhc, zupt=self.zupt,
                                 zaru=self.zaru and gyro_mean is not None, exact_nhc=self.exact_nhc,
-                                omega_body_radps=omega)
+                                omega_body_radps=omega, nhc_samples=samples, bias_guess=bias,
+                                gravity_mps2=self._gravity(builder), stop_tie=self.stop_tie,
+                                prev_keys=self._prev_keys, prev_stationary=still and len(self._run) >= 2)
+        self._prev_keys = (keys.x, keys.b)
+        if con.tied:
+            self._tied.add(i)
+        self._gravity_seen = self._gravity(builder)
         out = list(con.factors)
         if con.nhc is not None:
             out.append(con.nhc)
@@ -597,8 +1069,9 @@ class VehicleConstraintProvider:
 
     def nhc_slots(self, graph: gtsam.NonlinearFactorGraph) -> NhcSlots:
         """The NHC containers of ``graph`` (a batch graph holding this provider's factors) as :class:`NhcSlots`."""
-        slots = NhcSlots(graph, np.asarray(self.params.vehicle_R_body, float).T)
-        spec = {(s[0], s[1]): s for s in self.nhc_specs}
+        slots = NhcSlots(graph, np.asarray(self.params.vehicle_R_body, float).T, self.params.nhc_lever_arm_body_m,
+                         self._gravity_seen)
+        spec = {((s[0], s[1]) if len(s) < 7 else (s[0], s[1], s[5])): s for s in self.nhc_specs}
         for idx in range(graph.size()):
             f = graph.at(idx)
             if isinstance(f, gtsam.LinearContainerFactor):

@@ -89,7 +89,7 @@ def cmd_simulate(args) -> int:
     from .sim.campaign import simulate_campaign
 
     files = simulate_campaign(args.out, scenario=args.scenario, seed=args.seed, duration_s=args.duration,
-                              zero_noise=args.zero_noise)
+                              zero_noise=args.zero_noise, faults=getattr(args, "fault", None) or None)
     print(f"simulated {args.scenario} campaign ({args.duration:.0f} s, seed {args.seed}) in {Path(args.out).resolve()}")
     cfg = getattr(files, "config", None)
     if cfg:
@@ -155,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--duration", type=float, default=600.0, help="[s]")
     s.add_argument("--zero-noise", action="store_true", help="no noise, multipath, NLOS (exact consistency)")
+    s.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a receiver fault, e.g. clock-jump:t=30,phase=no or base-dropout:t=40,duration=60 "
+                        "(repeatable; kinds and keys in fgo_nav.sim.faults)")
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(func=cmd_simulate)
 

@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -133,6 +134,15 @@ class CycleSlipParams:
             of lower redundancy go to F.
         max_wtest_correlation: snooping stops (S not confirmed) when the two largest w-tests are
             correlated beyond this: the culprit cannot be told apart.
+        repair_variance_window: epochs over which the a-posteriori variance factor of the confirmed S
+            sets (pooled sum of squared residuals over pooled redundancy, per receiver) is estimated; the
+            covariance of the float slips is scaled by it for the integer repair only (detection keeps the
+            a-priori model). 0: a-priori covariance (factor 1).
+        repair_variance_bounds: the factor is clipped to this range and used once 10 epochs are pooled.
+        nonint_hold_s: a rover channel whose slip estimate failed the integer test (a non-integer phase
+            jump: reflection, multipath) is not integer-fixed for this long afterwards (its slips stay
+            float) [s]; 0: off (default: on the simulated urban canyon, seed 0, 10 s removed 34 of 179
+            integer ties of reflected phases but cost 2 of 21 exact repairs of direct-signal slips).
     """
 
     method: str = "csdr"
@@ -160,6 +170,10 @@ class CycleSlipParams:
     clock_drift_rw_mps: float = 0.2
     max_cn0_jump_db: float | None = None
     max_mdb_cycles: float = 2.0
+    repair_variance_window: int = 60
+    repair_variance_bounds: tuple[float, float] = (0.1, 4.0)
+    nonint_hold_s: float = 0.0
+    detection_variance_factor: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -201,14 +215,17 @@ def _phi(x: np.ndarray) -> np.ndarray:
 
 
 def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: float, min_success: float,
-                  pfa: float, allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+                  pfa: float, allowed: np.ndarray | None = None,
+                  rejected: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Integer bootstrapping of float values with a success-rate bound and a residual test.
 
     Sequential conditional rounding, always fixing next the value with the smallest CONDITIONAL
     standard deviation (given the values already fixed): a slip poorly known on its own becomes precise
-    once the others are fixed, because they share the displacement/clock estimate. The fixed set must pass
-    the joint residual test, else nothing is fixed (one non-integer value, e.g. a reflection's path
-    change, leaves the whole set float).
+    once the others are fixed, because they share the displacement/clock estimate. A value whose own
+    conditional residual fails the test at ``pfa`` (a non-integer jump, e.g. a reflection's path change)
+    is left float and not used to condition the others; the fixed set must then pass the joint residual
+    test, else nothing is fixed. (Without the per-value test, one non-integer value in an epoch left every
+    precise slip of that epoch float.)
 
     Args:
         a: float estimates (m,) [cycles].
@@ -218,6 +235,8 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
         min_success: required bootstrapping success rate of the fixed subset.
         pfa: false-alarm rate of the chi-square test on the fixed residual.
         allowed: values that may be fixed (default all).
+        rejected: optional boolean output array (m,), set where a value failed its own residual test
+            (precise enough to be tested, yet not near a grid point: a non-integer jump).
 
     Returns:
         ``(fixed, z, success_rate)``: boolean mask of the fixed values, the fixed values (meaningful
@@ -245,8 +264,14 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
         p_next = p_cum * (2.0 * float(_ndtr(0.5 / sd_j)) - 1.0)
         if p_next < min_success:
             break
+        zj = np.round(cu[j])
+        if (cu[j] - zj) ** 2 / var_j > _chi2_thr(1, pfa):
+            rem[j] = False
+            if rejected is not None:
+                rejected[j] = True
+            continue
         p_cum = p_next
-        zu[j] = np.round(cu[j])
+        zu[j] = zj
         q_fix += (cu[j] - zu[j]) ** 2 / var_j
         g = cq[:, j] / var_j
         cu = cu - g * (cu[j] - zu[j])
@@ -288,6 +313,7 @@ class _Chan:
     atmo: float
     lam: float
     cn0: float = math.nan
+    lli: int = 0
 
 
 @dataclass
@@ -354,6 +380,9 @@ class CycleSlipDetector:
         self._chain = _Chain()
         self._base_chain = _Chain()
         self._t1 = _norm_thr(self.params.pfa_step1)
+        w = max(int(self.params.repair_variance_window), 1)
+        self._vf_hist = {"rover": deque(maxlen=w), "base": deque(maxlen=w)}
+        self._nonint: dict[tuple[str, str], float] = {}
 
     # ------------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -364,6 +393,29 @@ class CycleSlipDetector:
         self._base.clear()
         self._chain = _Chain()
         self._base_chain = _Chain()
+
+    def variance_factor(self, receiver: str = "rover") -> float:
+        """A-posteriori variance factor of the phase model used for the repair (1 until enough data).
+
+        Pooled over the last ``repair_variance_window`` confirmed S sets of ``receiver``: the sum of their
+        squared whitened residuals over the sum of their redundancies (the S sets passed the chi-square
+        test, so gross outliers are out; the moderate tails are in). The a-priori phase sigma is deliberately
+        conservative for detection (5 mm; measured on ucr: 2 mm time-differenced at 45 dB-Hz, simulated
+        campaigns 2.8 mm), which made the float slips look 2-3 times less precise than they are and left
+        most of them float.
+        """
+        p = self.params
+        h = self._vf_hist[receiver]
+        if p.repair_variance_window <= 0 or len(h) < 10:
+            return 1.0
+        chi = sum(c for c, _ in h)
+        dof = sum(d for _, d in h)
+        lo, hi = p.repair_variance_bounds
+        return float(np.clip(chi / dof, lo, hi)) if dof > 0 else 1.0
+
+    def _record_variance(self, receiver: str, v: np.ndarray, dof: float) -> None:
+        if dof >= 1 and np.all(np.isfinite(v)):
+            self._vf_hist[receiver].append((float(v @ v), float(dof)))
 
     def cs_free_rate(self) -> dict[str, float]:
         """Share of each satellite's epochs on which it was slip-free (the paper's Tables 4-5)."""
@@ -409,7 +461,7 @@ class CycleSlipDetector:
         else:
             base = None
         decisions = self._combine(keys, out_mask, rover, base)
-        self._update_state(epoch, k, t, phase, lam, x_now, has_base)
+        self._update_state(epoch, k, t, phase, lam, x_now, has_base, lli)
         self._update_stats(keys, decisions)
         self._t_prev = t
         return decisions
@@ -435,16 +487,21 @@ class CycleSlipDetector:
         return sc
 
     def _links(self, store: dict, keys_idx: np.ndarray, keys, t: float, lam: np.ndarray, sat_pos: np.ndarray):
-        """Channels linkable to a previous observation: mask and the list of previous records."""
+        """Channels linkable to a previous observation: mask and the list of previous records.
+
+        ``lli-only`` needs no geometry: a channel without a satellite position (e.g. unhealthy, so
+        the base side has none) is still linked; the other methods need the position to test it.
+        """
         p = self.params
+        need_pos = p.method != "lli-only"
         n = len(keys)
         ok = np.zeros(n, bool)
         prev: list[_Chan | None] = [None] * n
-        for i in keys_idx:
+        pos_ok = np.all(np.isfinite(sat_pos), axis=1).tolist() if need_pos else [True] * n
+        lam_l = lam.tolist()
+        for i in keys_idx.tolist():
             c = store.get(keys[i])
-            if c is None or not (0.0 < t - c.t <= p.max_gap_s) or abs(c.lam - lam[i]) > 1e-9 * lam[i]:
-                continue
-            if not np.all(np.isfinite(sat_pos[i])):
+            if c is None or not pos_ok[i] or not (0.0 < t - c.t <= p.max_gap_s) or abs(c.lam - lam_l[i]) > 1e-9 * lam_l[i]:
                 continue
             ok[i] = True
             prev[i] = c
@@ -455,12 +512,10 @@ class CycleSlipDetector:
         n = epoch.n
         side = _Side.new(n)
         keys = list(zip(epoch.sats, [str(b) for b in epoch.bands]))
-        lli_slip = (lli & LLI_SLIP) != 0
-        lli_half = (lli & LLI_HALF_CYCLE) != 0
-        side.lli = lli_slip | lli_half
         sat_pos = np.asarray(epoch.sat_pos_ecef_m, float)
         have = np.flatnonzero(np.isfinite(phase) & np.isfinite(lam))
         link, prev = self._links(self._rover, have, keys, t, lam, sat_pos)
+        side.lli, lli_half = _lli_flags(lli, link, prev)
 
         if p.method == "lli-only":
             side.action[link & ~side.lli] = _CONT
@@ -519,7 +574,8 @@ class CycleSlipDetector:
         el = np.asarray(epoch.el_rad, float)[L]
         scale = self._noise_scale(el, None if epoch.cn0_dbhz is None else np.asarray(epoch.cn0_dbhz, float)[L])
         sig_phi = p.phase_sigma_m * scale
-        var_phi = 2.0 * sig_phi**2 + chain_var
+        vf_det = self.variance_factor("rover") if p.detection_variance_factor else 1.0
+        var_phi = 2.0 * sig_phi**2 * vf_det + chain_var
         dop_k = np.asarray(epoch.doppler_hz, float)[L]
         dop_r = np.array([c.doppler for c in pr])
         y_dop = -lam_l * 0.5 * (dop_k + dop_r) * dt_i - corr
@@ -559,22 +615,91 @@ class CycleSlipDetector:
 
         masked = el < math.radians(p.elevation_mask_deg)
         eligible = ~forced & ~masked
-        in_s = pass1 & eligible
-        # the paper's 5 = 4 unknowns + 1 redundancy; prediction rows supply part of it, and augmenting with
-        # step-1 failures (likely slipped) only makes the confirmation harder
-        s_target = max(1, p.min_s_size - n_pri)
-        if in_s.sum() < s_target:
-            extra = np.flatnonzero(eligible & ~in_s)
-            extra = extra[np.argsort(stat1[extra], kind="stable")][: s_target - int(in_s.sum())]
-            in_s[extra] = True
-
-        # ---- step 2: WLS on S and chi-square confirmation with data snooping
+        in_s0 = pass1 & eligible
+        # ---- step 2: WLS on S and chi-square confirmation with data snooping. With a prediction that
+        # conflicts with the phases (a poor filter prediction: on the real ucr drive one epoch in 600 left
+        # the graph's constant-acceleration prediction off by more than 3 sigma and sent all 13 channels to a float
+        # tie), S is searched again without it before giving up (case b).
         w_phi = 1.0 / np.sqrt(var_phi)
-        confirmed = False
-        sol = None
-        last = None
+        attempts = (True, False) if pri_a is not None else (False,)
+        got = None
         snooped: list[int] = []
-        use_prior = pri_a is not None
+        for use_prior in attempts:
+            n_pri_a = n_pri if use_prior else 0
+            in_s = in_s0.copy()
+            # the paper's 5 = 4 unknowns + 1 redundancy; prediction rows supply part of it, and augmenting
+            # with step-1 failures (likely slipped) only makes the confirmation harder
+            s_target = max(1, p.min_s_size - n_pri_a)
+            if in_s.sum() < s_target:
+                extra = np.flatnonzero(eligible & ~in_s)
+                extra = extra[np.argsort(stat1[extra], kind="stable")][: s_target - int(in_s.sum())]
+                in_s[extra] = True
+            got, snooped = self._step2(in_s, use_prior, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L, stat1)
+            if got is None and use_prior:
+                got = self._prediction_anchored_s(prediction, y_phi, var_phi, e, eligible, lam_l,
+                                                  self._solver(h, y_phi, w_phi, pri_a, pri_y, True))
+            if got is not None:
+                if not use_prior and pri_a is not None:
+                    self.stats["s_without_prediction"] = self.stats.get("s_without_prediction", 0) + 1
+                break
+        if got is None:
+            use_prior = pri_a is not None
+        confirmed = got is not None
+        if confirmed:
+            in_s[:] = False
+            in_s[got[0]] = True
+            sol = got[1]
+
+        # ---- step 3: slip estimation
+        if confirmed:
+            theta, c_theta = sol[0], sol[1]
+            est = np.flatnonzero(~in_s)
+            a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
+            # redundancy of the phase rows only (the prediction rows' residuals are not phase noise)
+            n_s = int(in_s.sum())
+            self._record_variance("rover", sol[2][:n_s] * math.sqrt(vf_det), float(np.sum(1.0 - sol[3][:n_s])))
+            fixed, z = self._fix(a_e, q_e * (self.variance_factor("rover") / vf_det), lli_half[L][est], ~cn0_jump[est],
+                                 [keys[i] for i in L[est]], t)
+            self.stats["snooped"] = self.stats.get("snooped", 0) + len(snooped)
+        if confirmed:
+            self.stats["case_a"] += 1
+            side.action[L[in_s]] = _CONT
+            side.var[L[in_s]] = p.tight_sigma2_cyc2
+            self._apply(side, L[est], a_e, q_e, fixed, z)
+        else:
+            self.stats["case_b"] += 1
+            in_s[:] = False
+            rows_a, rows_y = [], []
+            di = np.flatnonzero(has_dop)
+            if di.size:
+                wd = 1.0 / np.sqrt(var_dop[di])
+                rows_a.append(h[di] * wd[:, None])
+                rows_y.append(y_dop[di] * wd)
+            if use_prior:
+                rows_a.append(pri_a)
+                rows_y.append(pri_y)
+            sol = _wls(np.vstack(rows_a), np.concatenate(rows_y)) if rows_a and sum(
+                r.shape[0] for r in rows_a) >= 4 else None
+            if sol is None:
+                self._chain.add(k, None, None)
+                side.detected[L] = forced
+                return side
+            theta, c_theta = sol[0], sol[1].copy()
+            # the Dopplers share one error: the receiver clock drift wanders within the interval, which the
+            # trapezoid misses identically on every channel; left out, the clock (hence a common integer
+            # shift of all slips) looks better known than it is
+            dt_e = t - self._t_prev
+            c_theta[3, 3] += (p.clock_drift_rw_mps * dt_e**1.5) ** 2 / 12.0
+            est = np.arange(L.size)
+            a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
+            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~cn0_jump[est], [keys[i] for i in L[est]], t)
+            self._apply(side, L[est], a_e, q_e, fixed, z)
+        self._chain.add(k, theta, c_theta)
+        return side
+
+    @staticmethod
+    def _solver(h, y_phi, w_phi, pri_a, pri_y, use_prior: bool):
+        """WLS of the phase rows ``si_`` (and the prediction rows): ``(sol, chi2, dof)`` or None."""
         def solve(si_, with_prior=None):
             a_ = h[si_] * w_phi[si_, None]
             y_ = y_phi[si_] * w_phi[si_]
@@ -588,7 +713,21 @@ class CycleSlipDetector:
             if sol_ is None:
                 return None
             return sol_, float(sol_[2] @ sol_[2]), dof_
+        return solve
 
+    def _step2(self, in_s, use_prior, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L, stat1):
+        """Step 2: WLS on S, chi-square confirmation with data snooping, recovery and control.
+
+        Returns:
+            ``((si, sol), snooped)``: the confirmed S (indices into the linked channels) and its solution,
+            or None; the rows removed by snooping.
+        """
+        p = self.params
+        confirmed = False
+        sol = None
+        last = None
+        snooped: list[int] = []
+        solve = self._solver(h, y_phi, w_phi, pri_a, pri_y, use_prior)
         for _ in range(p.max_exclusions + 1):
             si = np.flatnonzero(in_s)
             a_rows = h[si] * w_phi[si, None]
@@ -625,9 +764,10 @@ class CycleSlipDetector:
                 break
             # removing row i lowers the chi-square by exactly w_i^2: when exactly one removal passes, the
             # culprit is identified; when several do, it is not (a wrong choice would hide the slip)
+            # (Several rows whose removal passes is the normal case when the chi-square barely fails: the
+            # largest w-test is then removed as in Baarda's data snooping, unless it is not identifiable.
+            # A wrongly removed row is not lost: its slip is estimated in step 3, near zero, and repaired.)
             passing = np.flatnonzero(chi - w2 <= _chi2_thr(dof - 1, p.pfa_step2))
-            if passing.size > 1:
-                break
             if passing.size == 1:
                 worst = int(passing[0])
             elif si.size >= 2:
@@ -655,58 +795,7 @@ class CycleSlipDetector:
             got = self._controlled(*last, var_phi, lam_l, solve, p.pfa_step2_recover, True)
             if got is not None:
                 self.stats["s_recovered"] = self.stats.get("s_recovered", 0) + 1
-        if got is None and pri_a is not None:
-            got = self._prediction_anchored_s(prediction, y_phi, var_phi, e, eligible, lam_l, solve)
-            if got is not None:
-                use_prior = True
-        confirmed = got is not None
-        if confirmed:
-            in_s[:] = False
-            in_s[got[0]] = True
-            sol = got[1]
-
-        # ---- step 3: slip estimation
-        if confirmed:
-            theta, c_theta = sol[0], sol[1]
-            est = np.flatnonzero(~in_s)
-            a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
-            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~cn0_jump[est])
-            self.stats["snooped"] = self.stats.get("snooped", 0) + len(snooped)
-        if confirmed:
-            self.stats["case_a"] += 1
-            side.action[L[in_s]] = _CONT
-            side.var[L[in_s]] = p.tight_sigma2_cyc2
-            self._apply(side, L[est], a_e, q_e, fixed, z)
-        else:
-            self.stats["case_b"] += 1
-            in_s[:] = False
-            rows_a, rows_y = [], []
-            di = np.flatnonzero(has_dop)
-            if di.size:
-                wd = 1.0 / np.sqrt(var_dop[di])
-                rows_a.append(h[di] * wd[:, None])
-                rows_y.append(y_dop[di] * wd)
-            if use_prior:
-                rows_a.append(pri_a)
-                rows_y.append(pri_y)
-            sol = _wls(np.vstack(rows_a), np.concatenate(rows_y)) if rows_a and sum(
-                r.shape[0] for r in rows_a) >= 4 else None
-            if sol is None:
-                self._chain.add(k, None, None)
-                side.detected[L] = forced
-                return side
-            theta, c_theta = sol[0], sol[1].copy()
-            # the Dopplers share one error: the receiver clock drift wanders within the interval, which the
-            # trapezoid misses identically on every channel; left out, the clock (hence a common integer
-            # shift of all slips) looks better known than it is
-            dt_e = t - self._t_prev
-            c_theta[3, 3] += (p.clock_drift_rw_mps * dt_e**1.5) ** 2 / 12.0
-            est = np.arange(L.size)
-            a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
-            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~cn0_jump[est])
-            self._apply(side, L[est], a_e, q_e, fixed, z)
-        self._chain.add(k, theta, c_theta)
-        return side
+        return got, snooped
 
     def _controlled(self, si, sol, chi, dof, var_phi, lam_l, solve, pfa: float, check_w: bool):
         """Keep S only where it is controlled: a slip of ``max_mdb_cycles`` in any S row must fail the test.
@@ -781,17 +870,32 @@ class CycleSlipDetector:
         q = (np.diag(var[est]) + he @ c_theta @ he.T) / np.outer(lam_l[est], lam_l[est])
         return a, q
 
-    def _decide_estimates(self, side: _Side, chans, a, q, half) -> None:
-        fixed, z = self._fix(a, q, half)
+    def _decide_estimates(self, side: _Side, chans, a, q, half, vf: float = 1.0) -> None:
+        fixed, z = self._fix(a, q * vf, half)
         self._apply(side, chans, a, q, fixed, z)
 
-    def _fix(self, a, q, half, allowed=None):
+    def _fix(self, a, q, half, allowed=None, keys=None, t=None):
+        """Integer repair; with ``keys`` (rover channels) and ``t``, the non-integer memory is applied.
+
+        A channel whose slip estimate was recently rejected as non-integer (within ``nonint_hold_s``)
+        is not fixed: its phase is corrupted by something other than whole cycles (a reflection's
+        changing excess path, multipath), and an integer that happens to fit its next jump is likely
+        wrong. On the simulated urban canyon every wrong integer was on such a (reflected) channel.
+        """
         p = self.params
         if not p.integer_repair or a.size == 0:
             return np.zeros(a.size, bool), np.zeros(a.size)
         grid = np.where(half & p.allow_half_cycle, 0.5, 1.0)
+        rej = np.zeros(a.size, bool)
+        if keys is not None and p.nonint_hold_s > 0:
+            hold = np.array([t - self._nonint.get(kk, -math.inf) <= p.nonint_hold_s for kk in keys], bool)
+            self.stats["nonint_held"] = self.stats.get("nonint_held", 0) + int(hold.sum())
+            allowed = ~hold if allowed is None else (np.asarray(allowed, bool) & ~hold)
         fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa,
-                                    allowed)
+                                    allowed, rej)
+        if keys is not None:
+            for j in np.flatnonzero(rej):
+                self._nonint[keys[j]] = t
         return fixed, z
 
     def _apply(self, side: _Side, chans, a, q, fixed, z) -> None:
@@ -824,14 +928,13 @@ class CycleSlipDetector:
         keys = list(zip(epoch.sats, [str(b) for b in epoch.bands]))
         phase = np.asarray(epoch.base_phase_cyc, float)
         lli = np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(n, int)
-        side.lli = (lli & (LLI_SLIP | LLI_HALF_CYCLE)) != 0
-        half = (lli & LLI_HALF_CYCLE) != 0
         t_b = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else epoch.t_gps_s)
         sat_pos = np.asarray(epoch.base_sat_pos_ecef_m if epoch.base_sat_pos_ecef_m is not None
                              else epoch.sat_pos_ecef_m, float)
         have = np.flatnonzero(np.isfinite(phase) & np.isfinite(lam))
         # the base epoch may repeat (lower base rate): a zero interval is a valid link
         link, prev = self._links(self._base, have, keys, t_b + 1e-9, lam, sat_pos)
+        side.lli, half = _lli_flags(lli, link, prev)
         if p.method == "lli-only" or epoch.base_pos_ecef_m is None:
             ok = link & ~side.lli
             side.action[ok] = _CONT
@@ -905,6 +1008,8 @@ class CycleSlipDetector:
             self._base_chain.add(k, None, None)
             return side
         var_dt = 1.0 / float(np.sum(1.0 / var[in_s]))
+        si = np.flatnonzero(in_s)
+        self._record_variance("base", (y[si] - dt_hat) / sd[si], si.size - 1.0)
         side.action[L[in_s]] = _CONT
         side.var[L[in_s]] = p.tight_sigma2_cyc2
         est = np.flatnonzero(~in_s)
@@ -912,7 +1017,7 @@ class CycleSlipDetector:
             lam_e = lam[L][est]
             a = (y[est] - dt_hat) / lam_e
             q = (np.diag(var[est]) + var_dt) / np.outer(lam_e, lam_e)
-            self._decide_estimates(side, L[est], a, q, half[L][est])
+            self._decide_estimates(side, L[est], a, q, half[L][est], self.variance_factor("base"))
         self._base_chain.add(k, np.array([0.0, 0.0, 0.0, dt_hat]), np.diag([0.0, 0.0, 0.0, var_dt]))
         return side
 
@@ -946,7 +1051,7 @@ class CycleSlipDetector:
                                         repaired_integer=rep and act == _CONT, lli=lli_f)
         return out
 
-    def _update_state(self, epoch: GnssEpoch, k: int, t: float, phase, lam, x_now, has_base: bool) -> None:
+    def _update_state(self, epoch: GnssEpoch, k: int, t: float, phase, lam, x_now, has_base: bool, lli) -> None:
         # a position the next epoch can linearise at; without any, the rover geometry cannot be corrected
         if x_now is None and self._x_prev is not None:
             got = self._chain.cum.get(k)
@@ -958,22 +1063,26 @@ class CycleSlipDetector:
         clk = _nz(epoch.sat_clk_s)
         atmo = _tropo_mapped(sat_pos, x_now) if x_now is not None else np.full(epoch.n, np.nan)
         cn0 = np.full(epoch.n, np.nan) if epoch.cn0_dbhz is None else np.asarray(epoch.cn0_dbhz, float)
-        for i in np.flatnonzero(np.isfinite(phase) & np.isfinite(lam)):
-            key = (epoch.sats[i], str(epoch.bands[i]))
-            self._rover[key] = _Chan(k, t, float(phase[i]), float(dop[i]), sat_pos[i].copy(), float(clk[i]),
-                                     float(atmo[i]), float(lam[i]), float(cn0[i]))
+        # plain Python scalars: indexing numpy arrays element by element dominates this loop otherwise
+        ph_l, dop_l, clk_l, atmo_l, lam_l, cn0_l = (np.asarray(a, float).tolist() for a in (phase, dop, clk, atmo, lam, cn0))
+        lli_l = np.asarray(lli, int).tolist()
+        bands = [str(b) for b in epoch.bands]
+        for i in np.flatnonzero(np.isfinite(phase) & np.isfinite(lam)).tolist():
+            self._rover[(epoch.sats[i], bands[i])] = _Chan(k, t, ph_l[i], dop_l[i], sat_pos[i].copy(), clk_l[i],
+                                                          atmo_l[i], lam_l[i], cn0_l[i], lli_l[i])
         if has_base:
             bp = np.asarray(epoch.base_phase_cyc, float)
+            blli = (np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(epoch.n, int))
             bpos = np.asarray(epoch.base_sat_pos_ecef_m if epoch.base_sat_pos_ecef_m is not None
                               else epoch.sat_pos_ecef_m, float)
             bclk = _nz(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else epoch.sat_clk_s)
             tb = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else t)
             batmo = (_tropo_mapped(bpos, np.asarray(epoch.base_pos_ecef_m, float))
                      if epoch.base_pos_ecef_m is not None else np.full(epoch.n, np.nan))
-            for i in np.flatnonzero(np.isfinite(bp) & np.isfinite(lam)):
-                key = (epoch.sats[i], str(epoch.bands[i]))
-                self._base[key] = _Chan(k, tb, float(bp[i]), math.nan, bpos[i].copy(), float(bclk[i]),
-                                        float(batmo[i]), float(lam[i]))
+            bp_l, bclk_l, batmo_l, blli_l = bp.tolist(), bclk.tolist(), np.asarray(batmo, float).tolist(), blli.tolist()
+            for i in np.flatnonzero(np.isfinite(bp) & np.isfinite(lam)).tolist():
+                self._base[(epoch.sats[i], bands[i])] = _Chan(k, tb, bp_l[i], math.nan, bpos[i].copy(), bclk_l[i],
+                                                             batmo_l[i], lam_l[i], lli=blli_l[i])
         else:
             self._base_chain.add(k, None, None)
         self._x_prev = x_now
@@ -1032,6 +1141,26 @@ def _consensus_offset(r: np.ndarray, thr: np.ndarray) -> float:
     if j == 0 and cnt[0] == 0:
         return 0.0
     return float(np.median(r[inl[:, j]]))
+
+
+def _lli_flags(lli: np.ndarray, link: np.ndarray, prev: list) -> tuple[np.ndarray, np.ndarray]:
+    """Slip flags and half-cycle grid from the RINEX LLI, read as RTKLIB does.
+
+    Bit 0 (loss of lock) flags a possible slip. Bit 1 (half-cycle ambiguity unresolved) is a STATE:
+    u-blox receivers keep it set for many epochs after acquisition while the phase stays continuous
+    (up to a constant half cycle), so only its transitions (set or cleared since the channel's previous
+    epoch: the receiver may add/subtract the half cycle) flag a possible slip. Taking the persistent bit
+    as a slip sent every such epoch to a float tie on the real ucr drive.
+
+    Returns:
+        ``(flagged, half_grid)``: possible slip at this epoch; slips to be searched on a half-cycle grid
+        (bit 1 now or at the previous epoch).
+    """
+    lli = np.asarray(lli, int)
+    half_now = (lli & LLI_HALF_CYCLE) != 0
+    half_prev = np.array([p_ is not None and p_.lli & LLI_HALF_CYCLE for p_ in prev], bool)
+    flagged = ((lli & LLI_SLIP) != 0) | (link & (half_now != half_prev))
+    return flagged, half_now | (link & half_prev)
 
 
 def _nz(x) -> np.ndarray:

@@ -148,6 +148,25 @@ def _wrap_deg(a: np.ndarray) -> np.ndarray:
     return (a + 180.0) % 360.0 - 180.0
 
 
+def _fix_timing(sol, valid: np.ndarray, m, threshold_m: float) -> dict:
+    """Time to first fix [s], fix rate from the first fix on, and the 3-D wrong-fix count (Q=1 epochs farther
+    than ``threshold_m`` from the reference in 3-D, the issue-9 definition; ``wrong_fix_rate`` is horizontal)."""
+    t = np.asarray(sol.t_gps_s, float)[valid]
+    q = np.asarray(sol.quality)[valid]
+    out: dict = {"time_to_first_fix_s": None, "fix_rate_after_first_fix": None}
+    if (q == 1).any():
+        tf = float(t[q == 1].min())
+        out["time_to_first_fix_s"] = tf - float(t.min())
+        out["fix_rate_after_first_fix"] = float(np.mean(q[t >= tf] == 1))
+    fixed = m.quality == 1
+    err3 = np.sqrt(m.horizontal_m ** 2 + m.vertical_m ** 2)
+    out["n_fixed_matched"] = int(fixed.sum())
+    out["n_wrong_fix_3d"] = int((fixed & (err3 > threshold_m)).sum())
+    out["wrong_fix_rate_3d"] = float(out["n_wrong_fix_3d"] / fixed.sum()) if fixed.any() else 0.0
+    out["fixed_horizontal_error_m"] = error_stats(m.horizontal_m[fixed]) if fixed.any() else None
+    return out
+
+
 def evaluate(sol: Solution | Trajectory, ref: Trajectory, max_dt_s: float = 0.05, offset_enu_m=None,
              wrong_fix_threshold_m: float = 0.30) -> dict:
     """Metrics of a solution (ours, or an RTKLIB ``.pos`` read as a Trajectory) against a reference.
@@ -191,6 +210,7 @@ def evaluate(sol: Solution | Trajectory, ref: Trajectory, max_dt_s: float = 0.05
         out["wrong_fix_rate"] = (float(np.mean(m.horizontal_m[fixed] > wrong_fix_threshold_m)) if fixed.any()
                                  else 0.0)
         out["wrong_fix_threshold_m"] = float(wrong_fix_threshold_m)
+        out.update(_fix_timing(sol, valid, m, wrong_fix_threshold_m))
     else:
         out["fix_rate"] = None
         out["wrong_fix_rate"] = None

@@ -4,6 +4,11 @@ The vehicle is declared stationary at a GNSS epoch when, over the window ``T_imm
 every velocity estimate is below 0.5 m/s AND the standard deviation of the measured specific force is below
 ``3 sigma_acc0`` (``sigma_acc0`` learned on a known-static stretch), optionally confirmed by a Doppler
 speed below 0.2 m/s.
+
+Both window tests pass while the car creeps at a few cm/s at the ends of a stop (a smooth arrival or start
+keeps the specific-force std at its static level, and no velocity estimate resolves 0.01 m/s); the ends of
+each detected stop are then trimmed by the velocity that the integrated specific force shows relative to
+the neighbouring epochs of the same stop (:class:`EdgeTester`, :func:`trim_stop_edges`).
 """
 
 from __future__ import annotations
@@ -36,6 +41,12 @@ class ImmobilityParams:
         doppler_speed_threshold_mps: Doppler confirmation threshold [m/s].
         min_samples_fraction: a window with fewer IMU samples than this fraction of the expected number
             (from the median sample interval) is not declared stationary.
+        edge_trim: refine both ends of every detected stop with :func:`trim_stop_edges` (the window tests
+            pass while the car creeps at a few cm/s at the ends of a stop: a smooth start or arrival keeps
+            the specific-force std at its static level, but the integrated specific force shows the speed).
+        edge_ref_epochs, edge_max_epochs, edge_k_sigma, edge_floor_mps: its settings (reference epochs,
+            most epochs trimmed per end, threshold in sigmas of the integrated accelerometer noise, floor
+            of that threshold [m/s]).
     """
 
     window_s: float = 1.0
@@ -47,6 +58,11 @@ class ImmobilityParams:
     use_doppler: bool = True
     doppler_speed_threshold_mps: float = 0.2
     min_samples_fraction: float = 0.5
+    edge_trim: bool = True
+    edge_ref_epochs: int = 3
+    edge_max_epochs: int = 5
+    edge_k_sigma: float = 4.0
+    edge_floor_mps: float = 0.003
 
     def __post_init__(self):
         if self.acc_std_mode not in ACC_STD_MODES:
@@ -155,7 +171,112 @@ def detect_stationary(imu: ImuData, epoch_times_gps_s, speeds_mps=None, params: 
             raise ValueError(f"doppler_speeds_mps has shape {d.shape}, expected {te.shape}")
         with np.errstate(invalid="ignore"):
             flags &= ~(np.isfinite(d) & (np.abs(d) >= p.doppler_speed_threshold_mps))
+    if p.edge_trim and flags.any():
+        flags = trim_stop_edges(imu, te, flags, p, sigma0)
     return flags
+
+
+def _integrated_force(imu: ImuData):
+    """Closure c(t) = integral of the specific force from the first sample to t (zero-order hold) [m/s]."""
+    t = np.asarray(imu.t_gps_s, float)
+    f = np.asarray(imu.accel_mps2, float)
+    f = f - f[0]  # keeps the cumulative sums small (a constant offset drops out of every difference used)
+    dt = np.diff(t, append=t[-1] + (t[-1] - t[-2] if t.size > 1 else 0.0))
+    C = np.vstack([np.zeros((1, 3)), np.cumsum(f * dt[:, None], axis=0)])
+
+    def c(times):
+        times = np.asarray(times, float)
+        i = np.clip(np.searchsorted(t, times, side="right") - 1, 0, t.size - 1)
+        return C[i] + f[i] * np.clip(times - t[i], 0.0, None)[:, None], times
+
+    return c
+
+
+class EdgeTester:
+    """Creeping test at the ends of a stop (see :func:`trim_stop_edges`), usable epoch by epoch.
+
+    Within a stop the attitude is constant, so the body velocity at an epoch relative to other epochs of the
+    stop is the integral of the specific force minus its mean over the stop; its noise is the random walk of
+    the accelerometer white noise, ``sigma_acc0 sqrt(dt_imu)`` per sqrt(s).
+
+    Args:
+        imu: IMU samples (body frame).
+        params: :class:`ImmobilityParams` (edge settings).
+        sigma_acc0_mps2: static specific-force std per sample [m/s^2] (default: the params').
+    """
+
+    def __init__(self, imu: ImuData, params: ImmobilityParams | None = None, sigma_acc0_mps2: float | None = None):
+        self.p = params or ImmobilityParams()
+        s0 = sigma_acc0_mps2 if sigma_acc0_mps2 is not None else (
+            self.p.sigma_acc0_mps2 if self.p.sigma_acc0_mps2 is not None else self.p.default_sigma_acc0_mps2)
+        t_imu = np.asarray(imu.t_gps_s, float)
+        self.ok = t_imu.size >= 2
+        self.density = s0 * np.sqrt(float(np.median(np.diff(t_imu)))) if self.ok else np.inf
+        self.c = _integrated_force(imu) if self.ok else None
+
+    def moving(self, t_k: float, t_refs, span_lo_s: float, span_hi_s: float) -> bool:
+        """True when the velocity at ``t_k`` relative to the median of those at ``t_refs`` (epochs of the same
+        stop) exceeds ``max(edge_floor, k sigma)``; the mean specific force is taken over [span_lo, span_hi]."""
+        t_refs = np.atleast_1d(np.asarray(t_refs, float))
+        if not self.ok or t_refs.size == 0:
+            return False
+        p = self.p
+        (c_lo, c_hi), _ = self.c([span_lo_s, span_hi_s])
+        f_mean = (c_hi - c_lo) / max(span_hi_s - span_lo_s, 1e-9)
+        times = np.concatenate([[t_k], t_refs])
+        cv, _ = self.c(times)
+        vel = cv - np.outer(times - t_k, f_mean)
+        dv = vel[0] - np.median(vel[1:], axis=0)
+        gap = float(np.median(np.abs(t_refs - t_k)))
+        thr = max(p.edge_floor_mps, p.edge_k_sigma * self.density * np.sqrt(gap))
+        return bool(np.linalg.norm(dv) > thr)
+
+
+def trim_stop_edges(imu: ImuData, epoch_times_gps_s, flags, params: ImmobilityParams | None = None,
+                    sigma_acc0_mps2: float | None = None) -> np.ndarray:
+    """Unflag the creeping epochs at both ends of each detected stop (:class:`EdgeTester`).
+
+    Starting from each end of a run of stationary epochs, an epoch is unflagged while its velocity relative to
+    its next ``edge_ref_epochs`` flagged epochs inward fails :meth:`EdgeTester.moving`, at most
+    ``edge_max_epochs`` per end. The departure end uses only earlier data; the arrival end looks up to
+    ``edge_ref_epochs`` epochs ahead.
+
+    Args:
+        imu: IMU samples (body frame).
+        epoch_times_gps_s: (n,) epoch times [s].
+        flags: (n,) stationary flags from the window tests.
+        params: :class:`ImmobilityParams`.
+        sigma_acc0_mps2: static specific-force std per sample [m/s^2] (default: the params').
+
+    Returns:
+        trimmed flags (n,).
+    """
+    p = params or ImmobilityParams()
+    te = np.asarray(epoch_times_gps_s, float)
+    out = np.asarray(flags, bool).copy()
+    tester = EdgeTester(imu, p, sigma_acc0_mps2)
+    if not tester.ok:
+        return out
+    d = np.diff(np.concatenate([[0], out.astype(int), [0]]))
+    for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1):
+        if b - a < 1:
+            continue
+        inner = min(p.edge_max_epochs, (b - a) // 3)
+        lo, hi = te[a + inner] - p.window_s, te[b - inner]
+        for side in (-1, 1):   # -1: departure end (from b backwards), +1: arrival end (from a forwards)
+            k = b if side < 0 else a
+            for _ in range(p.edge_max_epochs):
+                ref = (np.arange(k - p.edge_ref_epochs, k) if side < 0 else
+                       np.arange(k + 1, k + 1 + p.edge_ref_epochs))
+                ref = ref[(ref >= a) & (ref <= b)]
+                ref = ref[out[ref]]
+                if ref.size == 0 or not tester.moving(te[k], te[ref], lo, hi):
+                    break
+                out[k] = False
+                k += side
+                if not (a <= k <= b):
+                    break
+    return out
 
 
 def stops_from_flags(times_gps_s, flags, min_duration_s: float = 0.0) -> list[tuple[float, float]]:

@@ -110,6 +110,9 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
         return spp.solve_standalone(camp.epochs, sp)
     if mode == "dgnss" and (camp.imu is None or solver == "wls"):
         return spp.solve_dgnss(camp.epochs, sp)
+    if solver == "ekf" and mode in ("fixed-rtk", "fixed-rtk-ins"):
+        raise ConfigError(f"ekf: not supported in mode {mode} (integer ambiguity resolution runs in the factor "
+                          f"graph: use solver batch, isam2 or fixed-lag)", cfg.path, "solver", "kind")
     if solver == "ekf":
         from .estimators import ekf
 
@@ -119,13 +122,39 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
     params = graph_params(cfg)
     from .estimators import graph
 
-    source = slip_source(cfg, mode) if mode in ("float-rtk", "float-rtk-ins") else None
+    source = slip_source(cfg, mode) if mode in ("float-rtk", "float-rtk-ins", "fixed-rtk", "fixed-rtk-ins") else None
     recorder = _SlipRecorder(source) if source is not None else None
+    hook = None
+    if mode in ("fixed-rtk", "fixed-rtk-ins"):
+        from .estimators.graph_fixing import GraphFixHook, fixer_params_from_config
+
+        hook = GraphFixHook(fixer_params_from_config(cfg.ambiguity), keep_phase_factors=solver == "batch")
     sol = graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init, slip_source=recorder,
-                            on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode))
+                            on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode), fix_hook=hook)
     if recorder is not None:
         sol.stats.update(recorder.report(cfg))
+    if hook is not None:
+        sol.stats["ambiguity_fixing"].update(_integer_truth_check(cfg, hook))
     return sol
+
+
+def _integer_truth_check(cfg: Config, hook) -> dict:
+    """Wrong-integer rate of the accepted fixes against the simulator's ambiguities.csv (simulations only)."""
+    sim = cfg.simulation if isinstance(getattr(cfg, "simulation", None), dict) else {}
+    path = sim.get("ambiguities")
+    if not path:
+        return {}
+    from .estimators.fixing import fix_metrics
+
+    p = Path(path)
+    if not p.is_absolute() and cfg.path is not None:
+        p = Path(cfg.path).parent / p
+    if not p.exists():
+        return {}
+    fixes = hook.fix_log()
+    sol = Solution.empty(0, "", "")
+    m = fix_metrics(sol, truth_ambiguities=p, fix_log=fixes)
+    return {k: m[k] for k in ("n_integers_checked", "n_wrong_integers", "wrong_integer_rate") if k in m}
 
 
 class _SlipRecorder:
@@ -286,7 +315,12 @@ _MODE_QUALITY = {"float-rtk": 2, "float-rtk-ins": 2, "gnss-ins": 4, "dgnss": 4, 
 
 def run(cfg: Config, out_dir: Path, mode: str | None = None, solver: str | None = None) -> RunResult:
     """Load, solve, write. Online solvers write solution.pos/solution.csv row by row (flushed), so an interrupted
-    or failing run leaves valid partial files and a :class:`RunFailed` saying at which epoch and why it stopped."""
+    or failing run leaves valid partial files and a :class:`RunFailed` saying at which epoch and why it stopped.
+
+    Batch writes the forward pass's filtered rows the same way while that pass runs (the ``.pos`` header says
+    so); a successful run then overwrites them with the smoothed solution. A batch run that fails or is
+    interrupted, in the forward pass or in Levenberg-Marquardt, keeps those filtered rows and adds
+    ``partial.json`` (``status``, ``stage``, ``stopped_at_epoch``, ``n_epochs``, ``reason``, ``rows``)."""
     from .output import SolutionWriter
 
     mode = mode or cfg.solver.mode
@@ -296,8 +330,10 @@ def run(cfg: Config, out_dir: Path, mode: str | None = None, solver: str | None 
     out = Path(out_dir)
     writer = None
     on_epoch = None
-    if solver in ONLINE_SOLVERS and (cfg.output.write_pos or cfg.output.write_csv):
-        writer = SolutionWriter(out, cfg.output.write_pos, cfg.output.write_csv, mode, solver)
+    batch = solver == "batch"
+    if (solver in ONLINE_SOLVERS or batch) and (cfg.output.write_pos or cfg.output.write_csv):
+        label = f"{solver}, forward pass: filtered rows, not smoothed" if batch else solver
+        writer = SolutionWriter(out, cfg.output.write_pos, cfg.output.write_csv, mode, label)
         quality = _MODE_QUALITY.get(mode, 2)
 
         def _write_row(i, row):
@@ -313,16 +349,28 @@ def run(cfg: Config, out_dir: Path, mode: str | None = None, solver: str | None 
             raise
         done = writer.n_written
         writer.close()
-        where = (f"the {done} epochs solved before are in {out / 'solution.pos'} and {out / 'solution.csv'}"
+        n = len(camp.epochs)
+        what = "epochs of the forward pass (filtered, not smoothed)" if batch else "epochs solved before"
+        where = (f"the {done} {what} are in {out / 'solution.pos'} and {out / 'solution.csv'}"
                  if done else "nothing was solved")
-        if isinstance(err, KeyboardInterrupt):
-            raise RunFailed(f"{mode}:{solver} interrupted at epoch {done} of {len(camp.epochs)}; {where}", done,
-                            interrupted=True) from None
+        # every epoch went through the forward pass: the batch stopped in the smoothing (Levenberg-Marquardt)
+        stage = ("Levenberg-Marquardt" if done >= n else "forward pass") if batch else None
+        at = f"in {stage} after the forward pass of all {n} epochs" if stage == "Levenberg-Marquardt" else (
+            f"at epoch {done} of {n}" + (" (forward pass)" if batch else ""))
+        interrupted = isinstance(err, KeyboardInterrupt)
+        reason = "interrupted (Ctrl-C)" if interrupted else f"{type(err).__name__}: {err}"
+        if batch:
+            (out / "partial.json").write_text(json_dump({
+                "status": "interrupted" if interrupted else "failed", "mode": mode, "solver": solver,
+                "stage": stage, "stopped_at_epoch": done, "n_epochs": n, "reason": reason,
+                "rows": "forward pass (filtered, not smoothed)"}) + "\n")
+        if interrupted:
+            raise RunFailed(f"{mode}:{solver} interrupted {at}; {where}", done, interrupted=True) from None
         log.debug("estimator failure", exc_info=True)
-        raise RunFailed(f"{mode}:{solver} stopped at epoch {done} of {len(camp.epochs)} "
-                        f"({type(err).__name__}: {err}); {where}", done) from err
+        raise RunFailed(f"{mode}:{solver} stopped {at} ({reason}); {where}", done) from err
     if writer is not None:
         writer.close()
+    (out / "partial.json").unlink(missing_ok=True)   # left by an earlier failed run into the same folder
     return write_results(camp, sol, out)
 
 

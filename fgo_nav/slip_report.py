@@ -18,8 +18,15 @@ jumps minus base jumps since the channel's previous decision:
 * *repaired_exact* = injected, ``ARC_CONTINUE`` and slip equal to the truth; *repaired_wrong* = any
   linked channel-epoch decided ``ARC_CONTINUE`` with a slip different from the truth, other than zero
   (a zero on a slipped channel is a miss);
-* ``nlos_*``: the same restricted to channel-epochs whose satellite was received by reflection (the
-  simulated NLOS excess path changes the phase but not the Doppler: no slip, yet an inconsistent phase).
+* ``nlos_*``: the same restricted to channel-epochs whose satellite was received by reflection at either
+  end of the interval. The reflected path's excess delay (0.5 m to tens of metres, changing with the street
+  geometry and heading) enters the phase as a non-integer, non-geometric jump: the ambiguity did not
+  change, yet the phase is inconsistent with the geometry, so flagging it is the detector doing its job on
+  a measurement fault, not a false slip alarm; and an integer "repair" of such a jump is wrong against the
+  ambiguity truth. They are therefore scored apart: ``false_alarms - nlos_false_alarms`` over the direct
+  (line-of-sight) slip-free channel-epochs is the false-alarm rate of the slip test proper
+  (``los_false_alarm_rate`` in :func:`run_on_simulation`), ``ge5_los_*`` the repair figures of slips on
+  direct signals, ``nlos_repaired_wrong`` the integer ties of reflected phases.
 """
 
 from __future__ import annotations
@@ -131,9 +138,11 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
         return any(a <= t1 + time_tol_s and b >= t0 - time_tol_s for a, b in nlos["rover"].get(sat, ()))
 
     out = dict(injected=0, detected=0, missed=0, false_alarms=0, satellite_epochs=0, repaired_exact=0,
-               nlos_satellite_epochs=0, nlos_false_alarms=0,
+               nlos_satellite_epochs=0, nlos_false_alarms=0, nlos_injected=0, nlos_detected=0,
+               nlos_repaired_exact=0, nlos_repaired_wrong=0, ge5_los_detected=0, ge5_los_repaired_exact=0,
+               ge5_los_repaired_wrong=0,
                repaired_wrong=0, ge5_detected=0, ge5_repaired_exact=0, ge5_repaired_wrong=0, relocks=0,
-               relocks_repaired_exact=0, relocks_new_arc=0, relocks_wrong=0,
+               relocks_repaired_exact=0, relocks_new_arc=0, relocks_wrong=0, relocks_wrong_nlos=0,
                decisions={ARC_CONTINUE: 0, ARC_CONTINUE_FLOAT: 0, ARC_NEW: 0})
     sat_n: dict[str, int] = defaultdict(int)
     sat_free: dict[str, int] = defaultdict(int)
@@ -164,6 +173,7 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
                     out["relocks_new_arc"] += 1
                 elif d.action == ARC_CONTINUE:
                     out["relocks_wrong"] += 1
+                    out["relocks_wrong_nlos"] += _nlos(key[0], t0, t)
                 continue
             sd = _sum(jumps["rover"].get(key, ()), prev_t, t) - _sum(jumps["base"].get(key, ()), prev_tb, tb)
             scored.append((key, d, sd, _nlos(key[0], prev_t, t)))
@@ -174,18 +184,26 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
             plain = _plain(d)
             wrong = d.action == ARC_CONTINUE and d.slip_cycles != sd and d.slip_cycles != 0.0
             out["repaired_wrong"] += wrong
+            out["nlos_repaired_wrong"] += wrong and is_nlos
             if sd != 0:
                 out["injected"] += 1
+                out["nlos_injected"] += is_nlos
                 if plain:
                     out["missed"] += 1
                 else:
                     out["detected"] += 1
+                    out["nlos_detected"] += is_nlos
                 exact = d.action == ARC_CONTINUE and d.slip_cycles == sd
                 out["repaired_exact"] += exact
+                out["nlos_repaired_exact"] += exact and is_nlos
                 if n_clean >= 5 and not plain:
                     out["ge5_detected"] += 1
                     out["ge5_repaired_exact"] += exact
                     out["ge5_repaired_wrong"] += wrong
+                    if not is_nlos:
+                        out["ge5_los_detected"] += 1
+                        out["ge5_los_repaired_exact"] += exact
+                        out["ge5_los_repaired_wrong"] += wrong
             elif not plain:
                 out["false_alarms"] += 1
                 out["nlos_false_alarms"] += is_nlos

@@ -76,10 +76,17 @@ def test_linearised_factor_rows_map_onto_the_error_state(earth_kind):
             fv.nhc_factor(keys.x, keys.v, 0.1, 0.2),
             fv.zupt_factor(keys.v, 0.1),
             fv.zaru_factor(keys.b, np.array([1e-3, 0, 0]), (1e-3, 1e-3, 1e-3))]
+    f.val[f.ic], f.val[f.id] = 1234.5, -3.25          # non-zero clock: the one-graph path must account for it
     vals = f.values(keys)
     H, r = f.map_rows(keys, [fa.linearize(vals) for fa in facs])
     e0 = np.concatenate([fa.whitenedError(vals) for fa in facs])
     assert np.allclose(r, -e0)
+    # one linear system for all factors: the same rows, with the scalars at their values ...
+    h1, r1 = f.linear_system(keys, facs, exact_scalars=True)
+    assert np.allclose(h1, H, rtol=1e-9, atol=1e-9) and np.allclose(r1, r, rtol=1e-9, atol=1e-7)
+    # ... and with the scalars left at zero and the (exactly linear) GNSS innovation corrected
+    h2, r2 = f.linear_system(keys, facs[:2])
+    assert np.allclose(h2, H[:2], rtol=1e-9, atol=1e-9) and np.allclose(r2, r[:2], rtol=1e-9, atol=1e-6)
     cols = list(range(15)) + [f.ic, f.id, f.extra[o_key]]
     for comp in cols:
         d = np.zeros(f.n)
@@ -301,3 +308,73 @@ def test_pipeline_solve_with_the_ekf_solver(zero_noise):
     assert sol.solver == "ekf" and len(rows) == len(camp.epochs)
     e = _enu_errors(sol, camp.reference)
     assert np.max(np.abs(e)) < 0.01
+
+
+def test_one_graph_linearisation_equals_the_per_factor_path_on_every_epoch(zero_noise, monkeypatch):
+    """Through a whole float-rtk-ins run (code, Doppler, DD phase with ambiguities, ISB, O): the zero-scalar one-
+    graph system equals per-factor ``linearize`` at the full state, epoch by epoch."""
+    camp, init = zero_noise
+    orig = ekf._Filter.linear_system
+    checked = []
+
+    def both(self, keys, factors, exact_scalars=False):
+        h, r = orig(self, keys, factors, exact_scalars)
+        if factors and not exact_scalars:
+            vals = self.values(keys)
+            h0, r0 = self.map_rows(keys, [f.linearize(vals) for f in factors])
+            assert np.allclose(h, h0, rtol=1e-9, atol=1e-9)
+            assert np.allclose(r, r0, rtol=1e-9, atol=1e-6), np.max(np.abs(r - r0))
+            checked.append(len(factors))
+        return h, r
+
+    monkeypatch.setattr(ekf._Filter, "linear_system", both)
+    ekf.solve_ekf(camp.epochs[:25], camp.imu, _params(camp), "float-rtk-ins", init=init)
+    assert len(checked) >= 24 and min(checked) > 10
+
+
+def test_innovation_test_makes_the_same_decisions_as_the_fde_module():
+    from fgo_nav.estimators import fde
+
+    rng = np.random.default_rng(4)
+    n_rej = 0
+    for trial in range(40):
+        m, n = int(rng.integers(3, 40)), int(rng.integers(4, 30))
+        a = rng.normal(size=(m, n)) * (rng.random((m, n)) < 0.3)
+        l = rng.normal(size=(n, n)) * 0.3
+        p = l @ l.T + np.eye(n) * 0.01
+        r = rng.normal(size=m) * np.sqrt(np.diag(a @ p @ a.T) + 1.0)
+        bad = rng.random(m) < 0.15
+        r[bad] += rng.choice([-1, 1], bad.sum()) * rng.uniform(4, 30, bad.sum())
+        got = ekf.innovation_test(a, r, p, 0.2, 0.03, min_keep=2)
+        assert got == fde.innovation_test(a, r, p, 0.2, 0.03, min_keep=2), trial
+        n_rej += len(got)
+    assert n_rej > 20
+
+
+def test_ekf_path_reports_cycle_slips_like_the_graph_path(zero_noise):
+    """``cycle_slips`` / ``cs_free_rate`` in the EKF's stats (metrics.json), scored against events.csv, and the
+    detector got the filter's rover position (three-argument call through the pipeline's recorder)."""
+    from fgo_nav import pipeline
+
+    camp, _ = zero_noise
+    seen = []
+    orig = pipeline._SlipRecorder.__call__
+
+    def spy(self, epoch, prediction=None, *args):
+        seen.append((prediction is not None, len(args) == 1 and args[0] is not None))
+        return orig(self, epoch, prediction, *args)
+
+    pipeline._SlipRecorder.__call__ = spy
+    try:
+        sol = pipeline.solve(camp, "float-rtk-ins", "ekf")
+    finally:
+        pipeline._SlipRecorder.__call__ = orig
+    cs = sol.stats["cycle_slips"]
+    for k in ("injected", "detected", "missed", "false_alarms", "satellite_epochs", "repaired_exact",
+              "epochs_with_slips"):
+        assert k in cs, k
+    assert cs["injected"] > 0 and cs["satellite_epochs"] > 100
+    assert cs["detected"] + cs["missed"] == cs["injected"]
+    assert sol.stats["cs_free_rate"]
+    assert len(seen) == len(camp.epochs) and all(b for a, b in seen[1:]) and all(a for a, b in seen[1:])
+    assert "cycle_slips" not in pipeline.solve(camp, "gnss-ins", "ekf").stats

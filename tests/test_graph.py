@@ -262,3 +262,100 @@ def test_innovation_test_single_and_double_blunder():
     assert innovation_test(a[:4], r4, p) == [2]
     assert innovation_test(a[:4], r4, np.eye(4) * 1e4) == []
     assert innovation_test(a, r1, p, min_keep=30) == []
+
+
+# ------------------------------------------------------------------------------------------------
+# Speed work (issue #4): the fast paths must give the same numbers as the plain GTSAM calls
+def test_double_values_equal_plain_inserts():
+    import gtsam
+    from factors import motion as fm
+
+    rng = np.random.default_rng(3)
+    items = [(gtsam.symbol("C", k), float(x)) for k, x in enumerate(rng.normal(scale=1e-3, size=20))]
+    items.append((gtsam.symbol("N", 7), -123456.789))
+    v = fm.double_values(items)
+    assert v.size() == len(items)
+    for k, x in items:
+        assert v.atDouble(k) == x                   # bit for bit (0.0 + x)
+    w = gtsam.Values()
+    w.insert(items[0][0], 5.0)
+    fm.set_double(w, items[0][0], 2.5)
+    fm.set_double(w, items[1][0], -1.0)
+    assert w.atDouble(items[0][0]) == 2.5 and w.atDouble(items[1][0]) == -1.0 and w.size() == 2
+    assert fm.double_values([]).size() == 0
+
+
+def test_fast_estimate_matches_calculate_estimate(zero_noise):
+    from fgo_nav.estimators import solvers as S
+
+    epochs, imu, truth, init = zero_noise
+    p = params(lever_arm_body_m=tuple(truth.lever_arm_body_m))
+    b = G.GraphBuilder(p, "float-rtk-ins", imu, init)
+    solver = S.Isam2Solver(S.isam2_params(wildfire=G.ONLINE_WILDFIRE))
+    st = None
+    import gtsam
+    for i, e in enumerate(epochs[:8]):
+        inc = b.build_epoch(i, e, st)
+        g = gtsam.NonlinearFactorGraph(inc.factors)
+        for r in inc.gnss:
+            g.add(r.factor)
+        solver.update(g, inc.values, inc.timestamps)
+        st = G._read_state(solver, inc.keys, b)
+        b.prev_state = st
+        k = inc.keys
+        isam = solver.isam
+        assert solver.estimate(k.c, "double") == isam.calculateEstimateDouble(k.c)
+        assert np.array_equal(solver.estimate(k.x, "pose").matrix(), isam.calculateEstimatePose3(k.x).matrix())
+        assert np.array_equal(solver.estimate(k.v, "vector"), isam.calculateEstimateVector(k.v))
+        assert np.array_equal(solver.estimate(k.b, "bias").vector(), isam.calculateEstimateConstantBias(k.b).vector())
+
+
+def test_preintegrate_vectorised_intervals_match_sample_loop():
+    import gtsam
+    from factors import motion as fm
+
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.uniform(0.005, 0.015, 300))
+    acc = rng.normal(size=(300, 3))
+    gyr = 0.1 * rng.normal(size=(300, 3))
+    prm = fm.imu_params(fm.ImuNoise(), np.array([4.0e6, 1.0e6, 4.8e6]))
+    for t0, t1 in [(t[10], t[20]), (t[10] + 1e-3, t[20] - 2e-3), (t[0] - 1.0, t[5]), (t[290], t[-1] + 3.0)]:
+        ref = gtsam.PreintegratedCombinedMeasurements(prm)
+        n_ref = 0
+        for j in range(len(t)):       # the sample-by-sample definition (zero-order hold, cut at t0 and t1)
+            ta, tb = max(t[j], t0), min(t[j + 1] if j + 1 < len(t) else t1, t1)
+            if tb - ta > 1e-9:
+                ref.integrateMeasurement(acc[j], gyr[j], tb - ta)
+                n_ref += 1
+        pim = gtsam.PreintegratedCombinedMeasurements(prm)
+        assert fm.preintegrate(pim, t, acc, gyr, t0, t1) == n_ref
+        assert pim.deltaTij() == ref.deltaTij()
+        assert np.array_equal(pim.deltaPij(), ref.deltaPij()) and np.array_equal(pim.preintMeasCov(), ref.preintMeasCov())
+
+
+def test_isam2_rekeying_keeps_the_solution():
+    """Re-keyed ambiguity arcs, O and ISB (exact ties) give the estimates of the single-variable model."""
+    epochs, imu, truth = syn.generate(duration_s=20, code_sigma_m=0.3, phase_sigma_m=0.003, doppler_sigma_mps=0.05,
+                                      seed=4)
+    init = syn.noisy_init(truth, 1.0)
+    p0 = params(lever_arm_body_m=tuple(truth.lever_arm_body_m), isam2_rekey_s=None)
+    p1 = params(lever_arm_body_m=tuple(truth.lever_arm_body_m), isam2_rekey_s=3.0)
+    counts = {}
+
+    def spy(i, t, keys, predicted, builder):
+        counts["rekey"] = builder._n_rekey
+        counts["o"] = builder.current_key(G.O_KEY)
+        return []
+
+    ref = G.solve_graph(epochs, imu, p0, "float-rtk-ins", "isam2", init=init)
+    sol = G.solve_graph(epochs, imu, p1, "float-rtk-ins", "isam2", init=init, providers=[spy])
+    assert counts["rekey"] >= 6 and counts["o"] != G.O_KEY        # O and the ISBs were re-keyed
+    assert sol.stats["solver_fallbacks"] == 0
+    d = np.linalg.norm(sol.pos_ecef_m - ref.pos_ecef_m, axis=1)
+    assert d.max() < 2e-3, d.max()
+    assert np.abs(sol.clock_m - ref.clock_m).max() < 0.02
+    # zero noise: the re-keyed model still recovers the truth within 1 cm
+    epochs, imu, truth = syn.generate(duration_s=20)
+    init = syn.noisy_init(truth, 1.0)
+    sol = G.solve_graph(epochs, imu, p1, "float-rtk-ins", "isam2", init=init)
+    assert np.abs(syn.enu_errors(sol, truth)).max() < 0.01

@@ -127,3 +127,27 @@ def test_bad_inputs():
         detect_stationary(imu, np.array([1.0, 1.5]), speeds_mps=np.zeros(3))
     with pytest.raises(ValueError):
         ImmobilityParams(acc_std_mode="max")
+
+
+def test_edge_trim_removes_creeping_epochs_at_both_ends_of_a_stop():
+    from fgo_nav.immobility import trim_stop_edges
+
+    # arrival and departure creep at 2 cm/s^2 (specific-force std stays at its static level), then 1 m/s^2
+    segs = [(20, 0.0, 0.0), (5, 1.0, 0.0), (10, 0.0, 0.0), (4.94, -1.0, 0.0), (3, -0.02, 0.0),
+            (25, 0.0, 0.0), (3, 0.02, 0.0), (5, 1.0, 0.0), (10, 0.0, 0.0)]
+    sim = simulate_planar(segs, accel_noise_density=1e-3, gyro_noise_density=1e-4, seed=2)
+    idx = sim.every(100)
+    te = sim.t_s[idx]
+    sigma0 = learn_sigma_acc0(sim.imu, te[0] + 1, te[0] + 19)
+    speeds = sim.speed_mps[idx]
+    raw = detect_stationary(sim.imu, te, speeds, ImmobilityParams(sigma_acc0_mps2=sigma0, edge_trim=False))
+    flags = detect_stationary(sim.imu, te, speeds, ImmobilityParams(sigma_acc0_mps2=sigma0))
+    creeping = (speeds > 0.01) & (speeds < 0.5)
+    assert np.sum(raw & creeping) >= 4          # the window tests alone accept the creep
+    assert np.sum(flags & creeping) == 0        # the integrated specific force does not
+    still = speeds < 1e-9
+    # the stops themselves are kept (the first epoch has no window; the epoch right after a constant-
+    # deceleration arrival still holds its last centimetres per second)
+    assert np.sum(still & ~flags) <= np.sum(still & ~raw) + 2
+    np.testing.assert_array_equal(trim_stop_edges(sim.imu, te, raw, ImmobilityParams(sigma_acc0_mps2=sigma0)),
+                                  flags)

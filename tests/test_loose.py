@@ -156,22 +156,23 @@ def test_project_sim_stop_detection_and_drift_over_a_60s_stop():
     con = r["NHC+ZUPT+ZARU"]
     assert con["stop_drift_m"] < 0.2, con
     assert r["IMU only"]["stop_drift_m"] > 10.0
-    # wrong epochs against "slower than the 0.2 m/s Doppler threshold" (the creeping ends of the stops are
-    # counted as moving by the strict speed < 1 mm/s truth: measured 1.6 % wrong there, see the report)
-    assert con["wrong_vs_slow"] < 0.01, con
+    # against the strict truth (speed < 1 mm/s at the epoch): the creeping ends of the stops (a few cm/s,
+    # invisible to the window tests) are caught by the integrated-specific-force edge test
+    assert con["wrong_stationary"] < 0.01, con
 
 
 @pytest.mark.slow
 def test_project_sim_nhc_halves_end_of_outage_error():
-    """3 seeds x 1800 s, 18 outages of 30 s. Measured pooled medians: IMU only 14.0 m, NHC with the paper's
-    sigmas 8.2 m (ratio 0.58: target missed), with half the paper's sigmas (+ZUPT/ZARU) 5.7 m (0.40). The
-    simulated car never slips (``slip_gain_s = 0``), so the tighter sigmas are checked against the target."""
+    """3 seeds x 1800 s, 18 outages of 30 s. Measured pooled medians: IMU only 14.0 m; NHC with the paper's
+    sigmas at 10 Hz (default) 5.0 m (ratio 0.36), the same once per 1 s epoch 8.2 m (0.58: the NHC sees the
+    pitch error only as speed x angle at 0.08 x speed, too weak once a second to hold the gyro's pitch random
+    walk that leaks gravity into the forward axis)."""
     bench = _bench_vehicle()
-    err = {"IMU only": [], "NHC": [], "NHC/2+ZUPT+ZARU": []}
+    err = {"IMU only": [], "NHC": [], "NHC 1/epoch": []}
     for seed in range(3):
         r = bench.project_sim_acceptance(seed=seed, names=tuple(err))
         for k in err:
             err[k] += list(r[k]["end_m"])
     med = {k: float(np.median(v)) for k, v in err.items()}
-    assert med["NHC/2+ZUPT+ZARU"] <= 0.5 * med["IMU only"], med
-    assert med["NHC"] < 0.6 * med["IMU only"], med  # the paper setting, guarded at its measured 0.58
+    assert med["NHC"] <= 0.5 * med["IMU only"], med
+    assert med["NHC"] < med["NHC 1/epoch"], med

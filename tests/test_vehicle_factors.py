@@ -386,5 +386,124 @@ def test_provider_hook_for_the_graph_builder():
     assert kinds.count("PriorFactorVector") == len(sim.every(100)) + 10  # the test's priors + ZUPT
     slots = prov.nhc_slots(graph)
     assert len(slots) == len(sim.every(100))
-    # the truth satisfies NHC: the containers' exact error there is ~0 (mid-step lag of the simulator aside)
-    assert slots.exact_error(values) < 1e-3
+    # the truth satisfies NHC: the IMU-rate rows' exact error there is far below one sigma per row (the
+    # 0.3 m/s^2 road vibration integrated back over < 1 s aside); with the single-point form it is ~0
+    for k in range(len(sim.every(100))):
+        values.update(B(k), gtsam.imuBias.ConstantBias(np.zeros(3), np.array([0.0, 0.0, 1e-3])))
+    n_rows = sum(len(s) for s in slots.samples if s is not None)
+    assert n_rows >= 9 * len(sim.every(100))
+    assert slots.exact_error(values) / n_rows < 0.01
+    single = VehicleConstraintProvider(VehicleConstraintParams(nhc_rate_hz=None),
+                                       immobility=ImmobilityParams(sigma_acc0_mps2=0.03))
+    g1 = gtsam.NonlinearFactorGraph()
+    for k, i in enumerate(sim.every(100)):
+        keys = SimpleNamespace(x=X(k), v=V(k), b=B(k), pose=True)
+        pred = gtsam.Values()
+        for key in (X(k), V(k), B(k)):
+            pred.insert(key, values.atPose3(key) if key == X(k) else
+                        (values.atVector(key) if key == V(k) else values.atConstantBias(key)))
+        for f in single(k, sim.t_s[i], keys, pred, builder):
+            g1.add(f)
+    assert single.nhc_slots(g1).exact_error(values) < 1e-3
+
+
+# --------------------------------------------------------------------------------------------------
+# NHC at the IMU rate (one folded container per epoch)
+def _rate_setup():
+    from factors.vehicle import nhc_rate_samples
+
+    sim = simulate_planar([(3, 1.0, 0.0), (5, 0.0, 0.2), (4, -0.5, -0.1)])
+    k, kp = 800, 700
+    samples = nhc_rate_samples(sim.imu, [sim.t_s[kp]], [sim.t_s[k]], 10.0)[0]
+    return sim, k, kp, samples
+
+
+def test_nhc_rate_rows_are_the_truth_body_velocity_and_jacobians_match_differences():
+    from factors.vehicle import nhc_rate_error_and_jacobians, nhc_rate_samples
+
+    sim, k, kp, s = _rate_setup()
+    np.testing.assert_allclose(s.tau_s, np.arange(10) * 0.1, atol=1e-9)
+    R, v = sim.nav_R_body[k], sim.vel_nav_mps[k]
+    e, Hr, Hv, Hb, y = nhc_rate_error_and_jacobians(R, v, np.zeros(6), s, G_MPS2)
+    for i in range(len(s)):   # backward integration reproduces the truth at each row's time
+        j = k - int(round(s.tau_s[i] * 100))
+        np.testing.assert_allclose(y[i], sim.nav_R_body[j].T @ sim.vel_nav_mps[j], atol=1e-6)
+    assert np.abs(e).max() < 1e-5
+    # Jacobians at a bias away from the reference, with boresight and lever arm
+    rng = np.random.default_rng(1)
+    b0 = rng.normal(size=6) * np.r_[[0.02] * 3, [2e-3] * 3]
+    M = gtsam.Rot3.Ypr(0.02, -0.01, 0.03).matrix()
+    lever = np.array([-1.0, 0.2, 0.3])
+
+    def f(RR, vv, bb):
+        return nhc_rate_error_and_jacobians(RR, vv, bb, s, G_MPS2, M, lever)[0].reshape(-1)
+
+    _, Hr, Hv, Hb, _ = nhc_rate_error_and_jacobians(R, v, b0, s, G_MPS2, M, lever)
+    h = 1e-6
+    num = np.zeros((2 * len(s), 12))
+    for c in range(3):
+        d = np.zeros(3)
+        d[c] = h
+        num[:, c] = (f(R @ gtsam.Rot3.Expmap(d).matrix(), v, b0) - f(R @ gtsam.Rot3.Expmap(-d).matrix(), v, b0)) / (2 * h)
+        num[:, 3 + c] = (f(R, v + d, b0) - f(R, v - d, b0)) / (2 * h)
+    for c in range(6):
+        d = np.zeros(6)
+        d[c] = h
+        num[:, 6 + c] = (f(R, v, b0 + d) - f(R, v, b0 - d)) / (2 * h)
+    ana = np.concatenate([Hr, Hv, Hb], axis=2).reshape(2 * len(s), 12)
+    np.testing.assert_allclose(ana, num, atol=1e-7)
+    # first-order bias model against integrating again at that bias: second-order residue only
+    s_b = nhc_rate_samples(sim.imu, [sim.t_s[kp]], [sim.t_s[k]], 10.0, bias_ref=b0)[0]
+    e_b = nhc_rate_error_and_jacobians(R, v, b0, s_b, G_MPS2, M, lever)[0]
+    assert np.abs(e_b.reshape(-1) - f(R, v, b0)).max() < 1e-4
+
+
+def test_nhc_rate_container_holds_the_rows_information():
+    from factors.vehicle import nhc_rate_error_and_jacobians, nhc_rate_linear_factor, nhc_rate_set_sigmas
+
+    sim, k, _, s = _rate_setup()
+    R = sim.nav_R_body[k] @ gtsam.Rot3.Expmap(np.array([0.01, -0.02, 0.03])).matrix()
+    v = sim.vel_nav_mps[k] + np.array([0.1, -0.2, 0.05])
+    nhc_rate_set_sigmas(s, R, v)
+    assert s.sigmas.shape == (10, 2) and np.all(s.sigmas >= 0.05)
+    vals = gtsam.Values()
+    vals.insert(X(0), gtsam.Pose3(gtsam.Rot3(R), sim.pos_nav_m[k]))
+    vals.insert(V(0), v)
+    bias = np.r_[0.01, -0.02, 0.0, 1e-3, 0.0, -2e-3]
+    vals.insert(B(0), gtsam.imuBias.ConstantBias(bias[:3], bias[3:]))
+    c = nhc_rate_linear_factor(X(0), V(0), B(0), vals, s, G_MPS2)
+    e, Hr, Hv, Hb, _ = nhc_rate_error_and_jacobians(R, v, bias, s, G_MPS2)
+    w = (1.0 / s.sigmas).reshape(-1, 1)
+    A = np.hstack([Hr.reshape(-1, 3), np.zeros((20, 3)), Hv.reshape(-1, 3), Hb.reshape(-1, 6)]) * w
+    b = -e.reshape(-1, 1) * w
+    aug = np.hstack([A, b])
+    info = c.linearize(vals).augmentedInformation()
+    # same Hessian and gradient as the 20 stacked rows (only the constant residual is dropped)
+    np.testing.assert_allclose(info[:-1, :], (aug.T @ aug)[:-1, :], rtol=1e-9, atol=1e-9)
+
+
+def test_provider_stop_tie_asks_the_builder_to_drop_the_imu_factor():
+    from types import SimpleNamespace
+
+    from factors.vehicle import VehicleConstraintProvider
+    from fgo_nav.immobility import ImmobilityParams
+
+    sim = simulate_planar([(10, 0.0, 0.0), (4, 2.5, 0.0), (6, 0.0, 0.1)], accel_noise_density=2e-3,
+                          gyro_noise_density=2e-4, vibration_mps2=0.3, idle_vibration_mps2=0.01, seed=3)
+    prov = VehicleConstraintProvider(immobility=ImmobilityParams(sigma_acc0_mps2=0.03), stop_tie=True)
+    builder = SimpleNamespace(imu=sim.imu)
+    kinds = []
+    for k, i in enumerate(sim.every(100)):
+        pred = gtsam.Values()
+        pred.insert(X(k), gtsam.Pose3(gtsam.Rot3(sim.nav_R_body[i]), sim.pos_nav_m[i]))
+        pred.insert(V(k), sim.vel_nav_mps[i])
+        pred.insert(B(k), gtsam.imuBias.ConstantBias())
+        out = prov(k, sim.t_s[i], SimpleNamespace(x=X(k), v=V(k), b=B(k), pose=True), pred, builder)
+        kinds.append([type(f).__name__ for f in out])
+    flags = np.array(list(prov.stationary.values()))
+    tied = np.array([prov.replaces_motion(k) for k in range(len(flags))])
+    # tied = stationary and the previous epoch stationary too; each tie holds the zero-motion factors
+    np.testing.assert_array_equal(tied[1:], flags[1:] & flags[:-1])
+    assert tied.sum() >= 8 and not tied[0]
+    for k in np.flatnonzero(tied):
+        assert {"BetweenFactorPose3", "BetweenFactorConstantBias", "PriorFactorVector"} <= set(kinds[k])

@@ -68,7 +68,6 @@ from fgo_nav.frames import nav_R_body_to_rpy
 from fgo_nav.gnss.constants import C_MPS
 from fgo_nav.immobility import ImmobilityParams, detect_stationary
 from fgo_nav.records import GnssEpoch, ImuData, MotionPrediction, Solution
-from fgo_nav.estimators import fde as fde_mod
 from fgo_nav.estimators import ins
 from fgo_nav.estimators.graph import (MODES, O_KEY, QUALITY, EpochState, GraphBuilder, GraphParams, LliSlipSource,
                                       IMU_REQUIRED)
@@ -153,8 +152,10 @@ class _SlipSourceAdapter:
     def __init__(self, source):
         self.source = source or LliSlipSource()
         try:
-            n = len([p for p in inspect.signature(self.source).parameters.values()
-                     if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)])
+            ps = list(inspect.signature(self.source).parameters.values())
+            n = len([p for p in ps if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)])
+            if any(p.kind == p.VAR_POSITIONAL for p in ps):      # e.g. the pipeline's _SlipRecorder
+                n = 3
         except (TypeError, ValueError):
             n = 3
         self.three_args = n >= 3
@@ -260,6 +261,7 @@ class _Filter:
                                    params.imu_noise.gyro_b, params.imu_noise.tau_s, ep.scale_q_per_s,
                                    ep.scale_tau_s)
         self.amb_last_t: dict[int, float] = {}
+        self.nhc_cache: _NhcRateCache | None = None     # IMU-rate NHC rows (factors.vehicle), built in chunks
         self.omega_b = np.zeros(3)
         self._zero_tpl = gtsam.Values()
         self._tpl_keys: set = set()
@@ -327,22 +329,29 @@ class _Filter:
         return j
 
     # ------------------------------------------------------------------ GTSAM values and Jacobian mapping
-    def values(self, keys, needed=None) -> gtsam.Values:
-        """GTSAM values of the current estimate: epoch keys and every scalar state.
+    def values(self, keys, needed=None, zero_scalars: bool = False) -> gtsam.Values:
+        """GTSAM values of the current estimate: the epoch keys in ``needed`` (all when None) and the scalars.
 
-        ``Values.insert`` of a Python float costs about 45 us (pybind11 tries the double overload after two dozen
-        others), so the scalars are produced by retracting a persistent all-zero template by a
-        ``VectorValues`` (vector inserts are fast): about 0.1 ms for 60 scalars instead of 3 ms.
+        ``Values.insert`` of a Python float (or an IMU bias) costs about 45-200 us (pybind11 tries the double
+        overload after two dozen others), so the scalars are produced by retracting a persistent all-zero
+        template by a ``VectorValues``; with ``zero_scalars`` the template itself is used (copied) and every
+        scalar is zero (:meth:`linear_system`).
         """
         v = gtsam.Values()
+        want = (lambda k: True) if needed is None else (lambda k: k in needed)
         if self.use_imu:
-            v.insert(keys.x, self.pose_flat())
-            v.insert(keys.v, self.graph_C_local() @ self.ins.vel_nav_mps)
-            v.insert(keys.b, gtsam.imuBias.ConstantBias(self.ins.accel_bias_mps2, self.ins.gyro_bias_radps))
+            if want(keys.x):
+                v.insert(keys.x, self.pose_flat())
+            if want(keys.v):
+                v.insert(keys.v, self.graph_C_local() @ self.ins.vel_nav_mps)
+            if want(keys.b):
+                v.insert(keys.b, gtsam.imuBias.ConstantBias(self.ins.accel_bias_mps2, self.ins.gyro_bias_radps))
         else:
-            v.insert(keys.x, self.val[0:3].copy())
-            v.insert(keys.v, self.val[3:6].copy())
-            v.insert(keys.a, self.val[6:9].copy())
+            for k, sl in ((keys.x, slice(0, 3)), (keys.v, slice(3, 6)), (keys.a, slice(6, 9))):
+                if want(k):
+                    v.insert(k, self.val[sl].copy())
+        if needed is not None and not any(k == keys.c or k == keys.d or k in self.extra for k in needed):
+            return v                                # no scalar involved (vehicle constraints)
         scal = {keys.c: self.val[self.ic] / C_MPS, keys.d: self.val[self.id] / C_MPS}
         for k, j in self.extra.items():
             scal[k] = self.val[j] / C_MPS if k == O_KEY else self.val[j]
@@ -351,14 +360,84 @@ class _Filter:
             if k not in scal:
                 tpl.erase(k)
                 self._tpl_keys.discard(k)
-        delta = gtsam.VectorValues()
-        for k, x in scal.items():
+        for k in scal:
             if k not in self._tpl_keys:
                 tpl.insert(k, 0.0)
                 self._tpl_keys.add(k)
+        if zero_scalars:
+            v.insert(tpl)
+            return v
+        delta = gtsam.VectorValues()
+        for k, x in scal.items():
             delta.insert(k, np.array([float(x)]))
         v.insert(tpl.retract(delta))
         return v
+
+    def _key_column(self, keys, k) -> tuple[int, float]:
+        """Filter index and GTSAM-unit factor (value_gtsam = value_filter * factor) of a scalar key."""
+        if k == keys.c:
+            return self.ic, 1.0 / C_MPS
+        if k == keys.d:
+            return self.id, 1.0 / C_MPS
+        return self.extra[k], (1.0 / C_MPS if k == O_KEY else 1.0)
+
+    def linear_system(self, keys, factors, exact_scalars: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened Jacobian ``H`` (over the filter state) and innovation ``r`` of factors at the current state.
+
+        All factors go into one graph, linearised in one call and read back as one dense system
+        (``GaussianFactorGraph.jacobian``) instead of one ``factor.linearize`` and one Python block loop per
+        factor. Unless ``exact_scalars`` (or a robust kernel is configured), the scalar states (clock, drift,
+        ambiguities, inter-system and GLONASS biases, base drift) are left at zero in the linearisation point and
+        the innovation is corrected by ``-A_s x_s``: the GNSS models are exactly linear in them, so this is the
+        same system (tests/test_ekf.py checks it against the per-factor path), and no scalar has to be written
+        into a ``gtsam.Values`` (about 10 us per scalar through pybind11).
+        """
+        if not factors:
+            return np.zeros((0, self.n)), np.zeros(0)
+        g = gtsam.NonlinearFactorGraph()
+        fkeys: set = set()
+        for f in factors:
+            g.add(f)
+            fkeys.update(f.keys())
+        exact = exact_scalars or self.p.robust is not None
+        vals = self.values(keys, fkeys, zero_scalars=not exact)
+        order = [k for k in (keys.x, keys.v, keys.b, keys.a) if k is not None and k in fkeys]
+        scal = [k for k in fkeys if k not in order]
+        ordering = gtsam.Ordering()
+        for k in order + scal:
+            ordering.push_back(k)
+        A, b = g.linearize(vals).jacobian(ordering)
+        b = np.asarray(b, float).ravel()
+        H = np.zeros((A.shape[0], self.n))
+        col = 0
+        for k in order:
+            if k == keys.x:
+                if self.use_imu:
+                    rt = self.nav_R_body().T
+                    H[:, ins.IA] = A[:, col:col + 3] @ rt
+                    H[:, ins.IP] = A[:, col + 3:col + 6] @ rt
+                    col += 6
+                else:
+                    H[:, 0:3] = A[:, col:col + 3]
+                    col += 3
+            elif k == keys.v:
+                H[:, 3:6] = A[:, col:col + 3] @ self.graph_C_local() if self.use_imu else A[:, col:col + 3]
+                col += 3
+            elif k == keys.b:
+                H[:, ins.IBA] = A[:, col:col + 3]
+                H[:, ins.IBG] = A[:, col + 3:col + 6]
+                col += 6
+            else:                                   # keys.a (constant-acceleration model)
+                H[:, 6:9] = A[:, col:col + 3]
+                col += 3
+        if scal:
+            idx_fac = np.array([self._key_column(keys, k) for k in scal])
+            idx = idx_fac[:, 0].astype(int)
+            a_s = A[:, col:col + len(scal)]
+            H[:, idx] = a_s * idx_fac[:, 1]
+            if not exact:
+                b = b - a_s @ (self.val[idx] * idx_fac[:, 1])
+        return H, b
 
     def map_rows(self, keys, jf_list) -> tuple[np.ndarray, np.ndarray]:
         """Stack linearised factors into (H, r) over the filter state."""
@@ -415,13 +494,14 @@ class _Filter:
         PHt = P @ H.T
         S = H @ PHt + np.eye(H.shape[0])
         try:
-            cf = np.linalg.cholesky(S)
-            K = np.linalg.solve(cf.T, np.linalg.solve(cf, PHt.T)).T
+            K = np.linalg.solve(S, PHt.T).T
         except np.linalg.LinAlgError:
             K = PHt @ np.linalg.pinv(S)
         dx = K @ r
-        ikh = np.eye(self.n) - K @ H
-        self.P = ikh @ P @ ikh.T + K @ K.T
+        # Joseph form (I - K H) P (I - K H)^T + K K^T, evaluated in O(n^2 m) instead of O(n^3):
+        # with A = P - K (P H^T)^T = (I - K H) P, the first term is A - (A H^T) K^T
+        a = P - K @ PHt.T
+        self.P = a - (a @ H.T) @ K.T + K @ K.T
         self.P = 0.5 * (self.P + self.P.T)
         self.feedback(dx)
         return dx
@@ -497,8 +577,14 @@ def solve_campaign(camp, mode: str, on_epoch=None, ekf_params: EkfParams | None 
             immobility=ImmobilityParams(window_s=c.immobility_window_s, speed_threshold_mps=c.immobility_speed_mps,
                                         acc_std_factor=c.immobility_acc_std_factor,
                                         sigma_acc0_mps2=getattr(c, "sigma_acc0_mps2", None)))
-    return solve_ekf(camp.epochs, camp.imu, params, mode, init=init, slip_source=pipeline.slip_source(cfg, mode),
-                     on_epoch=on_epoch, ekf_params=ekf_params)
+    # the detector's decisions are recorded as on the graph path: metrics.json gets the same cycle_slips block
+    source = pipeline.slip_source(cfg, mode) if mode in ("float-rtk", "float-rtk-ins") else None
+    recorder = pipeline._SlipRecorder(source) if source is not None else None
+    sol = solve_ekf(camp.epochs, camp.imu, params, mode, init=init, slip_source=recorder, on_epoch=on_epoch,
+                    ekf_params=ekf_params)
+    if recorder is not None:
+        sol.stats.update(recorder.report(cfg))
+    return sol
 
 
 def solve_ekf(epochs: list[GnssEpoch], imu: ImuData | None = None, params: GraphParams | None = None,
@@ -565,6 +651,9 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
     imu_pos = np.full((n, 3), np.nan) if ep.keep_covariance else None
     imu_vel = np.full((n, 3), np.nan) if ep.keep_covariance else None
     t_epochs = np.array([e.t_gps_s for e in epochs], float)
+    if use_imu and ep.nhc and ep.vehicle.nhc_rate_hz:
+        flt.nhc_cache = _NhcRateCache(imu, ep.vehicle.nhc_rate_hz)
+        flt.nhc_cache.t_epochs = t_epochs
     stationary = np.zeros(n, bool)
     if use_imu and (ep.zupt or ep.zaru) and n:
         stationary = detect_stationary(imu, t_epochs, None, ep.immobility)
@@ -585,8 +674,6 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
             _initialise(flt, inc, priors_d, pose_priors, builder)
         _ambiguities(flt, inc, e, priors_d, between_d, t)
         _constants(flt, inc, keys, priors_d, linear)
-        if not first:
-            _clock_jump_check(flt, inc, counts)
         # ---------------- GNSS rows, linearised at the predicted state
         rows = inc.gnss
         needed = set()
@@ -599,16 +686,17 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
         n_iter = ep.first_epoch_iterations if first else 1
         used_rows = list(range(len(rows)))
         if rows:
-            vals = flt.values(keys, needed)
-            jfs = [row.factor.linearize(vals) for row in rows]
-            H, r = flt.map_rows(keys, jfs)
+            H, r = flt.linear_system(keys, [row.factor for row in rows])
+            if not first:
+                r = _clock_jump_check(flt, inc, rows, H, r, counts)
             if params.fde and not first:
-                rej = fde_mod.innovation_test(H, r, flt.P, params.fde_pfa_global, params.fde_pfa_local,
-                                              min_keep=params.fde_min_keep)
+                rej = innovation_test(H, r, flt.P, params.fde_pfa_global, params.fde_pfa_local,
+                                      min_keep=params.fde_min_keep)
                 for j in rej:
                     rejected[rows[j].kind] += 1
                     fde_list.append({"t_gps_s": t, "sat": rows[j].sat, "band": rows[j].band, "kind": rows[j].kind})
-                used_rows = [j for j in range(len(rows)) if j not in set(rej)]
+                rej_set = set(rej)
+                used_rows = [j for j in range(len(rows)) if j not in rej_set]
             if log.isEnabledFor(logging.DEBUG):
                 kinds = np.array([row.kind for row in rows])
                 log.debug("epoch %d: innovations rms code %.3f doppler %.3f phase %.3f (sigma units)", i,
@@ -624,7 +712,7 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
         has_gnss[i] = len(used_sats) > 0
         # ---------------- vehicle constraints
         if use_imu:
-            _constraints(flt, keys, imu, t, bool(stationary[i]), counts)
+            _constraints(flt, keys, imu, t, bool(stationary[i]), counts, prev_t)
         prev_state = flt.epoch_state(keys)
         prev_t = t
         _write(sol, i, t, flt)
@@ -638,9 +726,15 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
     sol.n_sats = n_sats
     q = QUALITY[mode]
     sol.quality = np.where(has_gnss, q, 6 if use_imu else q).astype(int)
+    if builder.fallback_epochs:
+        # base fallback (standalone code while the base is missing): RTKLIB's single-point quality
+        fb = np.zeros(n, bool)
+        fb[sorted(builder.fallback_epochs)] = True
+        sol.quality[fb & has_gnss] = 5
     sol.epoch_latency_s = latency
     sol.runtime_s = time.perf_counter() - t_start
     sol.stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "constraints": counts,
+                 "base_fallback_epochs": len(builder.fallback_epochs),
                  "earth_model": ep.earth_model if use_imu else None}
     if cov_pv is not None:
         sol.stats.update(cov_pv_enu=cov_pv, imu_pos_ecef_m=imu_pos, imu_vel_enu_mps=imu_vel)
@@ -748,27 +842,31 @@ def _predict(flt: _Filter, imu: ImuData | None, t_prev: float, t: float, builder
     return MotionPrediction(flt.antenna_ecef() - ant0, cov_d, float(flt.val[id_] * dt), var_c)
 
 
-def _clock_jump_check(flt: _Filter, inc, counts) -> bool:
+def _clock_jump_check(flt: _Filter, inc, rows, H: np.ndarray, r: np.ndarray, counts) -> np.ndarray:
     """Receiver clock jump (millisecond resets): the median code innovation at the predicted state departs
     from zero by more than ``clock_jump_m``; the clock bias state is then restarted at the predicted clock
     plus that median. The median of the innovations is used, not the builder's code-fix clock, which a
-    poor fix in a canyon can throw off by kilometres for one epoch. Returns True when reset."""
-    codes = [row.factor for row in inc.gnss if row.kind == "code"]
-    if len(codes) < 3:
-        return False
-    vals = flt.values(inc.keys)
-    innov = np.array([-f.unwhitenedError(vals)[0] for f in codes])
-    med = float(np.median(innov))
-    if abs(med) <= flt.p.clock_jump_m:
-        return False
-    log.info("t=%.1f: receiver clock jump of %.0f m, clock state restarted", inc.t_gps_s, med)
+    poor fix in a canyon can throw off by kilometres for one epoch. Returns the innovations (corrected for the
+    restarted clock: every GNSS model is linear in it)."""
     ic = flt.ic
+    code = np.array([row.kind == "code" for row in rows], bool)
+    hc = H[:, ic]
+    code &= np.abs(hc) > 0
+    # the builder switched the clock's meaning this epoch (base fallback on/off: rover-base <-> rover clock)
+    forced = bool(getattr(flt.b, "clock_switched", False))
+    if code.sum() < (1 if forced else 3):
+        return r
+    # whitened code row: d(error)/d(clock [m]) = 1 / sigma, so the innovation in metres is r / H_clock
+    med = float(np.median(r[code] / hc[code]))
+    if abs(med) <= flt.p.clock_jump_m and not forced:
+        return r
+    log.info("t=%.1f: receiver clock jump of %.0f m, clock state restarted", inc.t_gps_s, med)
     flt.P[ic, :] = 0.0
     flt.P[:, ic] = 0.0
     flt.P[ic, ic] = flt.p.clock_prior_sigma_m ** 2
     flt.val[ic] += med
     counts["clock_resets"] += 1
-    return True
+    return r - hc * med
 
 
 def _ambiguities(flt: _Filter, inc, e: GnssEpoch, priors_d, between_d, t: float) -> None:
@@ -824,8 +922,7 @@ def _constants(flt: _Filter, inc, keys, priors_d, linear) -> None:
         return
     ties = [f for f in linear if all(k in flt.extra for k in f.keys()) and any(k in added for k in f.keys())]
     if ties:
-        vals = flt.values(keys, {k for f in ties for k in f.keys()})
-        H, r = flt.map_rows(keys, [f.linearize(vals) for f in ties])
+        H, r = flt.linear_system(keys, ties, exact_scalars=True)
         flt.update(H, r)
 
 
@@ -836,8 +933,7 @@ def _iterated_update(flt: _Filter, keys, rows, needed, n_iter: int) -> None:
     P0 = flt.P.copy()
     acc = np.zeros(flt.n)            # accumulated correction from the prior mean
     for it in range(n_iter):
-        vals = flt.values(keys, needed)
-        H, r = flt.map_rows(keys, [row.factor.linearize(vals) for row in rows])
+        H, r = flt.linear_system(keys, [row.factor for row in rows])
         # x_{i+1} - x_prior = K (r + H (x_i - x_prior)); apply the difference to the current state
         PHt = P0 @ H.T
         S = H @ PHt + np.eye(H.shape[0])
@@ -853,9 +949,47 @@ def _iterated_update(flt: _Filter, keys, rows, needed, n_iter: int) -> None:
     flt.P = 0.5 * (flt.P + flt.P.T)
 
 
-@functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=1024)
 def _chi2_threshold(dof: int, pfa: float) -> float:
     return float(chi2.ppf(1.0 - pfa, dof))
+
+
+def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: float = 0.2, pfa_local: float = 0.03,
+                    min_keep: int = 0, max_reject: int | None = None) -> list[int]:
+    """Section 4.3 innovation test, the same decisions as :func:`fgo_nav.estimators.fde.innovation_test`.
+
+    Global chi-square test of ``r`` against ``C = A P A^T + I``, then the largest normalised innovation
+    ``|r_i| / sqrt(C_ii)`` is rejected and the test repeated until it passes. Written for the filter's dense
+    matrices: the chi-square quantiles are cached (``scipy.stats.chi2.ppf`` costs about 0.2 ms a call, one
+    call per rejection) and ``C`` is factored with numpy (the filter runs OpenBLAS single-threaded).
+
+    Returns:
+        Indices of the rejected rows, in rejection order.
+    """
+    r = np.asarray(r, float)
+    m = r.shape[0]
+    if m == 0:
+        return []
+    ap = a @ p
+    c_full = ap @ a.T + np.eye(m)
+    c_full = 0.5 * (c_full + c_full.T)
+    keep = np.ones(m, bool)
+    rejected: list[int] = []
+    limit = m if max_reject is None else max_reject
+    while keep.sum() > max(min_keep, 0) and len(rejected) < limit:
+        idx = np.flatnonzero(keep)
+        c = c_full[np.ix_(idx, idx)]
+        ri = r[idx]
+        try:
+            sse = float(ri @ np.linalg.solve(c, ri))
+        except np.linalg.LinAlgError:
+            break
+        if sse <= _chi2_threshold(len(idx), pfa_global):
+            break
+        j = int(np.argmax(np.abs(ri) / np.sqrt(np.diag(c))))
+        keep[idx[j]] = False
+        rejected.append(int(idx[j]))
+    return rejected
 
 
 def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> None:
@@ -881,7 +1015,43 @@ def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> 
             run.pop(ch)
 
 
-def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, counts) -> None:
+class _NhcRateCache:
+    """:func:`factors.vehicle.nhc_rate_samples` of the coming epoch intervals, computed in chunks.
+
+    That function is vectorised over intervals and loops over the IMU samples of an interval; called for one
+    interval per epoch it cost about 10 ms (more than the rest of the filter). The filter therefore asks it for
+    the next ``chunk`` intervals at once (the epoch times are the schedule, the samples of interval k use only the
+    IMU data inside it, so every output stays causal), at the bias estimate of the first epoch of the chunk. The
+    rows carry first-order bias sensitivities, so a reference bias a little older than the current estimate
+    changes them only in second order (|db_g|^2 tau^2 |v|, 1e-6 m/s for 2e-4 rad/s); the chunk is recomputed
+    when the estimate has moved by more than ``gyro_tol_radps`` / ``accel_tol_mps2`` since.
+    """
+
+    def __init__(self, imu: ImuData, rate_hz: float, chunk: int = 64, gyro_tol_radps: float = 2e-4,
+                 accel_tol_mps2: float = 2e-3):
+        self.imu, self.rate_hz, self.chunk = imu, rate_hz, chunk
+        self.tol = np.r_[np.full(3, accel_tol_mps2), np.full(3, gyro_tol_radps)]
+        self.t_epochs: np.ndarray | None = None
+        self.samples: dict = {}
+        self.bias_ref = None
+
+    def get(self, t_prev: float, t: float, bias6: np.ndarray):
+        hit = self.samples.get(t)
+        if hit is not None and hit[0] == t_prev and np.all(np.abs(bias6 - self.bias_ref) <= self.tol):
+            return hit[1]
+        t1 = [t]
+        if self.t_epochs is not None:
+            k = int(np.searchsorted(self.t_epochs, t))
+            if k < len(self.t_epochs) and self.t_epochs[k] == t:
+                t1 = list(self.t_epochs[k:k + self.chunk])
+        t0 = [t_prev] + t1[:-1]
+        out = fv.nhc_rate_samples(self.imu, t0, t1, self.rate_hz, bias6)
+        self.samples = {b: (a, smp) for a, b, smp in zip(t0, t1, out)}
+        self.bias_ref = np.array(bias6, float)
+        return out[0]
+
+
+def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, counts, prev_t=None) -> None:
     ep = flt.ep
     speed = float(np.linalg.norm(flt.ins.vel_nav_mps))
     facs = []
@@ -902,20 +1072,33 @@ def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, c
     elif ep.nhc and speed > ep.nhc_min_speed_mps:
         sig = fv.nhc_sigmas(speed, ep.vehicle.nhc_speed_factors, ep.vehicle.nhc_floor_mps)
         body_R_vehicle = np.asarray(ep.vehicle.vehicle_R_body, float).T
-        off = fv.nhc_offset_body_mps(flt.omega_b, ep.vehicle.nhc_lever_arm_body_m)
-        facs.append(fv.nhc_factor(keys.x, keys.v, float(sig[0]), float(sig[1]), body_R_vehicle, off))
+        if ep.vehicle.nhc_rate_hz and prev_t is not None:
+            # the smoother's IMU-rate NHC rows (factors.vehicle.NhcRateSamples): all functions of this epoch's
+            # pose, velocity and bias, so one update holds them
+            bias = np.concatenate([flt.ins.accel_bias_mps2, flt.ins.gyro_bias_radps])
+            if flt.nhc_cache is None:
+                flt.nhc_cache = _NhcRateCache(imu, ep.vehicle.nhc_rate_hz)
+            smp = flt.nhc_cache.get(prev_t, t, bias)
+            g = float(-flt.earth.rates(flt.ins.pos_ecef_m, np.zeros(3))[2][2])
+            pose = flt.pose_flat()
+            vel = flt.graph_C_local() @ flt.ins.vel_nav_mps
+            fv.nhc_rate_set_sigmas(smp, pose.rotation().matrix(), vel, ep.vehicle.nhc_speed_factors,
+                                   ep.vehicle.nhc_floor_mps, g)
+            facs.append(fv.nhc_rate_factor(keys.x, keys.v, keys.b, smp, g, ep.vehicle.vehicle_R_body,
+                                           ep.vehicle.nhc_lever_arm_body_m))
+        else:
+            off = fv.nhc_offset_body_mps(flt.omega_b, ep.vehicle.nhc_lever_arm_body_m)
+            facs.append(fv.nhc_factor(keys.x, keys.v, float(sig[0]), float(sig[1]), body_R_vehicle, off))
         counts["nhc"] += 1
     if not facs:
         return
-    vals = flt.values(keys)
     for f in facs:
-        H, r = flt.map_rows(keys, [f.linearize(vals)])
+        H, r = flt.linear_system(keys, [f])
         s_mat = H @ flt.P @ H.T + np.eye(H.shape[0])
         if float(r @ np.linalg.solve(s_mat, r)) > _chi2_threshold(H.shape[0], ep.constraint_pfa):
             counts["rejected"] += 1
             continue
         flt.update(H, r)
-        vals = flt.values(keys)
 
 
 def _write(sol: Solution, i: int, t: float, flt: _Filter) -> None:

@@ -15,10 +15,23 @@ Carrier phases are included, so a large slip on a reference satellite shows up a
 
 from __future__ import annotations
 
+import functools
+
 import gtsam
 import numpy as np
 from scipy import sparse
 from scipy.stats import chi2, norm
+
+
+@functools.lru_cache(maxsize=4096)
+def _chi2_quantile(q: float, dof: int) -> float:
+    # scipy's ppf costs ~50 us a call (argument checking); the FDE asks for the same few values every epoch
+    return float(chi2.ppf(q, dof))
+
+
+@functools.lru_cache(maxsize=64)
+def _norm_quantile(q: float) -> float:
+    return float(norm.ppf(q))
 
 
 def _sse(c: np.ndarray, r: np.ndarray) -> float:
@@ -60,7 +73,7 @@ def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: flo
     c_full = 0.5 * (c_full + c_full.T)
     keep = np.ones(m, bool)
     rejected: list[int] = []
-    local_thr = norm.ppf(1.0 - pfa_local / 2.0)
+    local_thr = _norm_quantile(1.0 - pfa_local / 2.0)
     limit = m if max_reject is None else max_reject
     while keep.sum() > max(min_keep, 0) and len(rejected) < limit:
         idx = np.flatnonzero(keep)
@@ -70,7 +83,7 @@ def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: flo
             sse = _sse(c, ri)
         except RuntimeError:
             break
-        if sse <= chi2.ppf(1.0 - pfa_global, len(idx)):
+        if sse <= _chi2_quantile(1.0 - pfa_global, len(idx)):
             break
         w = np.abs(ri) / np.sqrt(np.diag(c))
         j = int(np.argmax(w))

@@ -51,7 +51,9 @@ Extra factor providers (hook for ZUPT/NHC/ZARU): callables
 ``provider(i, t_gps_s, keys: EpochKeys, predicted: gtsam.Values, builder) -> list[gtsam.NonlinearFactor]``
 called once per epoch after the motion factors are built; ``predicted`` holds the initial values of this
 epoch's new keys (pose, velocity, bias), ``builder.imu`` the IMU data. Returned factors go into the same
-increment (and into the batch graph).
+increment (and into the batch graph). A provider with a method ``replaces_motion(i) -> bool`` returning True
+for this epoch (it tied the epoch to the previous one with zero-motion factors, a stop) has the epoch's
+``CombinedImuFactor`` dropped.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ from fgo_nav.gnss.constants import C_MPS
 from fgo_nav.records import (ARC_CONTINUE, ARC_NEW, LLI_SLIP, GnssEpoch, ImuData, MotionPrediction, SlipDecision,
                              Solution)
 from fgo_nav.estimators import fde as fde_mod
-from fgo_nav.estimators.solvers import FixedLagSolver, Isam2Solver, batch_optimize, isam2_params
+from fgo_nav.estimators.solvers import FixedLagSolver, Isam2Solver, batch_optimize, isam2_params, lm_signal_hook
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +83,8 @@ MODES = ("float-rtk", "gnss-ins", "float-rtk-ins", "standalone", "dgnss")
 SOLVERS = ("batch", "isam2", "fixed-lag")
 IMU_REQUIRED = ("gnss-ins", "float-rtk-ins")
 PHASE_MODES = ("float-rtk", "float-rtk-ins")
-QUALITY = {"float-rtk": 2, "float-rtk-ins": 2, "gnss-ins": 4, "dgnss": 4, "standalone": 5}
+QUALITY = {"float-rtk": 2, "float-rtk-ins": 2, "gnss-ins": 4, "dgnss": 4, "standalone": 5,
+           "fixed-rtk": 2, "fixed-rtk-ins": 2}   # fixed modes: 2 float epochs, 1 fixed (graph_fixing)
 
 X = lambda k: gtsam.symbol("X", k)  # noqa: E731
 P = lambda k: gtsam.symbol("P", k)  # noqa: E731
@@ -97,8 +100,22 @@ K_KEY = gtsam.symbol("K", 0)
 SYS_INDEX = {"G": 0, "R": 1, "E": 2, "C": 3, "J": 4}
 
 
+# iSAM2 wildfire threshold of the causal online solver (solve_graph)
+ONLINE_WILDFIRE = 1e3
+
+# ties of re-keyed long-lived variables (GraphBuilder.rekey_s): effectively exact equalities
+REKEY_AMB_SIGMA_CYC = 1e-4          # the paper's slip-free 1e-8 cycle^2
+REKEY_O_SIGMA = 1e-4 / C_MPS        # base drift [s/s]: 0.1 mm/s (1 um/s made Cholesky indeterminate)
+REKEY_ISB_SIGMA_M = 1e-4
+
+
 def I_KEY(system: str) -> int:  # noqa: N802
     return gtsam.symbol("I", SYS_INDEX[system])
+
+
+def I_SA_KEY(system: str) -> int:  # noqa: N802
+    """Inter-system bias of the rover's undifferenced code (base-fallback epochs of the differential modes)."""
+    return gtsam.symbol("I", 10 + SYS_INDEX[system])
 
 
 def G_KEY(k: int) -> int:  # noqa: N802
@@ -120,6 +137,10 @@ class GraphParams:
         drift_prior_sigma_mps: prior on the first drift [m/s]; base_drift_sigma_mps: prior on O [m/s].
         clock_jump_m: a code clock that departs from the clock prediction by more than this breaks the bias
             chain (receiver millisecond jumps) [m].
+        base_fallback: in the differential modes, epochs without a base epoch (base dropout, beyond
+            ``max_base_age_s``) use the rover's undifferenced code of the CDMA systems (standalone, own
+            inter-system biases, quality 5) instead of no code at all; the clock variable then holds the rover
+            clock and its chain is broken at each switch (both ways); phase resumes with the base.
         ca_jerk_psd_enu: constant-acceleration model PSD [m^2/s^5] (paper [0.7, 0.7, 0.2]).
         amb_prior_sigma_cyc: prior of a new SD ambiguity arc [cycles] (pitfall 3).
         amb_same_key_sigma2_cyc2: an ARC_CONTINUE with zero slip and a tie variance at most this keeps the
@@ -140,8 +161,14 @@ class GraphParams:
         lag_s: fixed-lag smoother lag [s]; batch_forward_lag_s: lag of the forward (FDE/initialisation) pass
             of the batch solver.
         fde: innovation tests on (pfa_global, pfa_local paper 0.2/0.03); fde_min_keep: minimum rows kept.
+        fde_max_reject: when the test at the prediction would reject more rows than this, the prediction
+            (not the measurements) is taken to be at fault and the epoch is re-tested with its state
+            covariance inflated, at most this many rows then rejected ([fde] max_rejections; None: off).
         robust: None, "huber" or "cauchy" on the GNSS factors; robust_k: kernel parameter (whitened units).
         batch_max_iterations: LM iterations.
+        isam2_rekey_s: with the ``isam2`` solver, ambiguity arcs, the base-drift offset O and the inter-system
+            biases get a new variable every this many seconds, tied to the previous one by an exact equality
+            (GraphBuilder._rekey_constants); None or 0: off. Same model, bounded per-variable factor lists.
     """
 
     noise: fg.GnssNoise = field(default_factory=fg.GnssNoise)
@@ -156,6 +183,7 @@ class GraphParams:
     drift_prior_sigma_mps: float = 100.0
     base_drift_sigma_mps: float = 30.0
     clock_jump_m: float = 1000.0
+    base_fallback: bool = True
     ca_jerk_psd_enu: tuple = (0.7, 0.7, 0.2)
     amb_prior_sigma_cyc: float = 20.0
     amb_same_key_sigma2_cyc2: float = 1e-6
@@ -184,9 +212,11 @@ class GraphParams:
     fde_pfa_global: float = 0.2
     fde_pfa_local: float = 0.03
     fde_min_keep: int = 4
+    fde_max_reject: int | None = 10
     robust: str | None = None
     robust_k: float = 1.345
     batch_max_iterations: int = 100
+    isam2_rekey_s: float | None = 30.0
 
 
 @dataclass
@@ -272,6 +302,7 @@ class _Arc:
     key: int
     last_t: float
     metres: bool
+    born_t: float | None = None     # creation time of ``key`` (re-keying of long arcs, GraphBuilder.rekey_s)
 
 
 def _code_fix(sat_pos: np.ndarray, meas: np.ndarray, x0: np.ndarray, w: np.ndarray, n_iter: int = 10):
@@ -313,6 +344,11 @@ class GraphBuilder:
         self.origin = None if origin_ecef_m is None else np.asarray(origin_ecef_m, float)
         self.lever = np.asarray(params.lever_arm_body_m, float) if self.use_imu else np.zeros(3)
         self.max_key_age_s = np.inf
+        # re-keying of long-lived scalar variables (iSAM2, see _rekey_constants): None = off
+        self.rekey_s: float | None = None
+        self.estimate_fn = None         # key -> current estimate (initial value of a re-keyed variable)
+        self._current: dict = {}        # base key (O_KEY, I_KEY(s)) -> (current key, creation time)
+        self._n_rekey = 0
         self.arcs: dict = {}
         self.refs: dict = {}
         self.n_amb = 0
@@ -322,6 +358,10 @@ class GraphBuilder:
         self.prev_state: EpochState | None = None
         self.yaw_known = False
         self.clock_sys = None
+        self.standalone_now = False     # this epoch: base fallback (rover undifferenced code)
+        self.clock_kind = None          # "sd" or "rx": what the clock variable held at the last epoch with code
+        self.fallback_epochs: set = set()
+        self.clock_switched = False     # this epoch: the clock variable changed meaning (chain broken)
         self._imu_params = None
         if init is not None and len(init.t_gps_s):
             self._init_t = np.asarray(init.t_gps_s, float)
@@ -415,6 +455,8 @@ class GraphBuilder:
         if self.differential and e.has_base:
             ok &= np.isfinite(e.base_code_m) | np.isfinite(e.base_phase_cyc)
         use_base = self.differential and e.has_base and e.base_pos_ecef_m is not None
+        self.standalone_now = self.differential and not use_base and p.base_fallback
+        self.clock_switched = False
 
         # ---------------- predicted antenna position (for geometry and initial values)
         first = self.prev_keys is None
@@ -446,6 +488,7 @@ class GraphBuilder:
         pred_vel = None
         pred_bias = None
         pim = None
+        imu_factor_index = None
         if pose_mode:
             if first:
                 rpy, self.yaw_known = self._initial_attitude(t)
@@ -479,6 +522,7 @@ class GraphBuilder:
                     pred_pose, pred_vel = nav.pose(), np.asarray(nav.velocity(), float)
                     factors.add(gtsam.CombinedImuFactor(self.prev_keys.x, self.prev_keys.v, keys.x, keys.v,
                                                         self.prev_keys.b, keys.b, pim))
+                    imu_factor_index = factors.size() - 1
                     proc["imu"] = _imu_error_propagation(pim, prev.pose, pred_pose, dt)
                 else:
                     # no IMU samples in the interval: keep the chain determinate with loose ties
@@ -544,6 +588,9 @@ class GraphBuilder:
         sat = np.asarray(e.sat_pos_ecef_m, float)
         rho_rov = np.linalg.norm(sat - rx0, axis=1)
         code_meas, code_sig, code_sel = self._code_measurements(e, ok, use_base)
+        clock_kind = "rx" if self.standalone_now else "sd"
+        if self.standalone_now and code_sel.any():
+            self.fallback_epochs.add(i)
         clk0 = None
         rx_fix = rx0
         if code_sel.any():
@@ -571,18 +618,19 @@ class GraphBuilder:
         else:
             qclk = fm.clock_process_noise(dt, p.clock_h) + fm.clock_process_noise(dt, p.base_clock_h)
             clk_pred = prev.clock_s + prev.drift * dt
-            jump = clk0 is not None and abs(clk0 - clk_pred) * C_MPS > p.clock_jump_m
+            # base fallback on/off: the clock variable changes meaning (rover-base <-> rover clock)
+            switched = bool(code_sel.any()) and self.clock_kind not in (None, clock_kind)
+            self.clock_switched = switched
+            jump = clk0 is not None and (switched or abs(clk0 - clk_pred) * C_MPS > p.clock_jump_m)
             if jump:
-                log.info("epoch %d: receiver clock jump of %.0f m, clock bias chain broken", i,
-                         (clk0 - clk_pred) * C_MPS)
+                proc["clock_reset"] = True
+                log.info("epoch %d: %s, clock bias chain broken", i, "base fallback switched" if switched else
+                         f"receiver clock jump of {(clk0 - clk_pred) * C_MPS:.0f} m")
                 factors.add(gtsam.BetweenFactorDouble(self.prev_keys.d, keys.d, 0.0,
                                                       gtsam.noiseModel.Isotropic.Sigma(1, math.sqrt(qclk[1, 1]))))
             else:
-                lp = gtsam.Values()
-                lp.insert(self.prev_keys.c, prev.clock_s)
-                lp.insert(self.prev_keys.d, prev.drift)
-                lp.insert(keys.c, clk_pred)
-                lp.insert(keys.d, prev.drift)
+                lp = fm.double_values(((self.prev_keys.c, prev.clock_s), (self.prev_keys.d, prev.drift),
+                                       (keys.c, clk_pred), (keys.d, prev.drift)))
                 factors.add(fm.clock_factor(self.prev_keys.c, self.prev_keys.d, keys.c, keys.d, dt, qclk, lp))
                 clk0 = clk_pred if clk0 is None else clk0
             drift0 = prev.drift
@@ -592,20 +640,33 @@ class GraphBuilder:
             proc["clock"] = (dt, qclk)
             if clk0 is None:
                 clk0 = clk_pred
-        values.insert(keys.c, float(clk0))
-        values.insert(keys.d, float(drift0))
+        if code_sel.any():
+            self.clock_kind = clock_kind
+        values.insert(fm.double_values(((keys.c, float(clk0)), (keys.d, float(drift0)))))
         ts[keys.c] = ts[keys.d] = t
         factors.add(gtsam.PriorFactorDouble(keys.c, float(clk0), gtsam.noiseModel.Isotropic.Sigma(
             1, p.clock_prior_sigma_m / C_MPS)))
 
         # ---------------- extra factor providers (vehicle constraints)
+        replace_motion = False
         for prov in self.providers:
             for f in prov(i, t, keys, values, self) or []:
                 factors.add(f)
+            # a provider that tied this epoch to the previous one (zero-motion factors of a stop) asks for the
+            # IMU factor to be dropped
+            replace_motion |= bool(getattr(prov, "replaces_motion", lambda _i: False)(i))
+        if replace_motion and imu_factor_index is not None:
+            kept = gtsam.NonlinearFactorGraph()
+            for j in range(factors.size()):
+                if j != imu_factor_index:
+                    kept.add(factors.at(j))
+            factors = kept
 
         # ---------------- GNSS factors
         rows: list[GnssRow] = []
         new_amb_sigma: dict = {}
+        if self.rekey_s is not None and not first:
+            self._rekey_constants(t, values, factors, new_amb_sigma)
         # nominal position for the Doppler line of sight and the Sagnac compensation: the filter prediction,
         # except at the start (or after a bad prediction) where this epoch's code fix is better
         rx_nom = rx_fix if (first or np.linalg.norm(rx_fix - rx0) > p.init_reset_m) else rx0
@@ -697,7 +758,8 @@ class GraphBuilder:
         n = e.n
         vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
         code = np.asarray(e.code_m, float)
-        if self.differential:
+        fallback = self.differential and not use_base and self.standalone_now
+        if self.differential and not fallback:
             if not use_base:
                 return np.zeros(n), np.ones(n), np.zeros(n, bool)
             bsat = np.asarray(e.base_sat_pos_ecef_m, float)
@@ -716,6 +778,9 @@ class GraphBuilder:
             glo = np.asarray(e.systems) == "R"
             meas = meas - np.where(glo, [p.glo_icb_table_m.get(int(kk), 0.0) for kk in k], 0.0)
         sel = ok & np.isfinite(meas)
+        if fallback:
+            # GLONASS undifferenced code carries the receiver's ICBs and the GLONASS time offset: left out
+            sel &= np.asarray(e.systems) != "R"
         return meas, sig, sel
 
     def _add_code(self, e, keys, meas, sig, sel, rx0, values, factors, rows, clk0):
@@ -726,20 +791,24 @@ class GraphBuilder:
             cdma = [s for s in p.systems if s != "R"]
             self.clock_sys = next((s for s in cdma if np.any(sel & (systems == s))), None)
         clock_sys = self.clock_sys
+        # Sagnac terms of the native factors for all satellites at once (same values as one by one)
+        sag = fg.sagnac_m(np.asarray(e.sat_pos_ecef_m, float), np.asarray(rx0, float))
         for j in np.flatnonzero(sel):
             s = str(systems[j])
             corr = None
             if s == "R":
                 corr = self._glonass_code_key(int(e.glo_freq_num[j]), values, factors)
             elif s != clock_sys and clock_sys is not None and p.estimate_isb:
-                corr = I_KEY(s)
+                corr = I_SA_KEY(s) if self.standalone_now else I_KEY(s)
                 if corr not in self.constant_keys:
                     values.insert(corr, 0.0)
-                    sd = p.isb_prior_sigma_m if self.differential else 100.0 * p.isb_prior_sigma_m
+                    sd = p.isb_prior_sigma_m if (self.differential and not self.standalone_now) else \
+                        100.0 * p.isb_prior_sigma_m
                     factors.add(gtsam.PriorFactorDouble(corr, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, sd)))
                     self.constant_keys.add(corr)
+                corr = self.current_key(corr)
             f = fg.code_factor(self.geom, keys.x, keys.c, float(meas[j]), e.sat_pos_ecef_m[j], rx0, float(sig[j]),
-                               corr, p.robust)
+                               corr, p.robust, sagnac=sag[j])
             rows.append(GnssRow("code", e.sats[j], str(e.bands[j]), f))
 
     def _glonass_code_key(self, k: int, values, factors) -> int:
@@ -776,11 +845,14 @@ class GraphBuilder:
         p = self.p
         sel = ok & np.isfinite(e.doppler_hz)
         vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        o_key = self.current_key(O_KEY)
+        sag_rate = fg.sagnac_rate_mps(np.asarray(e.sat_pos_ecef_m, float), np.asarray(e.sat_vel_ecef_mps, float),
+                                      np.asarray(rx0, float), np.asarray(vel_ecef0, float))
         for j in np.flatnonzero(sel):
-            f = fg.doppler_factor(self.geom, keys.x, keys.v, O_KEY, keys.d, float(e.doppler_hz[j]),
+            f = fg.doppler_factor(self.geom, keys.x, keys.v, o_key, keys.d, float(e.doppler_hz[j]),
                                   float(e.wavelength_m[j]), e.sat_pos_ecef_m[j], e.sat_vel_ecef_mps[j],
                                   float(e.sat_clk_drift_sps[j]), rx0, vel_ecef0, omega_b, 1.0,
-                                  p.noise.doppler_sigma_mps * math.sqrt(vf[j]), p.robust)
+                                  p.noise.doppler_sigma_mps * math.sqrt(vf[j]), p.robust, sagnac_rate=sag_rate[j])
             rows.append(GnssRow("doppler", e.sats[j], str(e.bands[j]), f))
 
     def _add_phase(self, e, ok, keys, rx0, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma):
@@ -798,6 +870,8 @@ class GraphBuilder:
         base = np.asarray(e.base_pos_ecef_m, float)
         rho_b = np.linalg.norm(bsat - base, axis=1)
         rho_r = np.linalg.norm(sat - rx_fix, axis=1)
+        sag_r = fg.sagnac_m(sat, np.asarray(rx0, float))
+        sag_b = fg.sagnac_m(bsat, base)
         sd_m = ph_r - ph_b
         vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
         vfb = fg.variance_factor(e.el_rad, e.base_cn0_dbhz if e.base_cn0_dbhz is not None else e.cn0_dbhz,
@@ -838,7 +912,8 @@ class GraphBuilder:
                     continue
                 f = fg.dd_phase_factor(self.geom, keys.x, amb[ref], amb[j],
                                        (ph_r[ref], ph_b[ref], ph_r[j], ph_b[j]), (sat[ref], sat[j], bsat[ref], bsat[j]),
-                                       base, rx0, float(lam[j]), math.sqrt(var_sd[ref] + var_sd[j]), p.robust)
+                                       base, rx0, float(lam[j]), math.sqrt(var_sd[ref] + var_sd[j]), p.robust,
+                                       sagnac=(sag_r[ref], sag_b[ref], sag_r[j], sag_b[j]))
                 rows.append(GnssRow("phase", e.sats[j], str(bands[j]), f))
 
     def _ambiguity(self, ch, t, dec: SlipDecision | None, metres, unit, geo0, values, factors, new_amb_sigma) -> int:
@@ -849,14 +924,27 @@ class GraphBuilder:
         if arc is not None and dec.action != ARC_NEW and (t - arc.last_t) <= self.max_key_age_s:
             if dec.action == ARC_CONTINUE and dec.slip_cycles == 0 and dec.sigma2_cyc2 <= p.amb_same_key_sigma2_cyc2:
                 arc.last_t = t
-                return arc.key
+                born = arc.born_t if arc.born_t is not None else t
+                if self.rekey_s is None or t - born < self.rekey_s:
+                    return arc.key
+                # long arc (iSAM2): a new variable tied slip-free (section 4.4: 1e-8 cycle^2) to the old one,
+                # started at its estimate, so that no variable collects the factors of the whole campaign
+                key = N(self.n_amb)
+                self.n_amb += 1
+                x0 = self.estimate_fn(arc.key) if self.estimate_fn is not None else float(geo0)
+                values.insert(fm.double_values(((key, x0),)))
+                sig = REKEY_AMB_SIGMA_CYC * unit
+                factors.add(fm.ambiguity_tie(arc.key, key, 0.0, sig))
+                new_amb_sigma[key] = (arc.key, sig)
+                self.arcs[ch] = _Arc(key, t, metres, t)
+                return key
             key = N(self.n_amb)
             self.n_amb += 1
             values.insert(key, float(geo0))
             sig = math.sqrt(max(dec.sigma2_cyc2, 1e-12)) * unit
             factors.add(fm.ambiguity_tie(arc.key, key, dec.slip_cycles * unit, sig))
             new_amb_sigma[key] = (arc.key, sig)
-            self.arcs[ch] = _Arc(key, t, metres)
+            self.arcs[ch] = _Arc(key, t, metres, t)
             return key
         key = N(self.n_amb)
         self.n_amb += 1
@@ -864,8 +952,41 @@ class GraphBuilder:
         sig = p.amb_prior_sigma_cyc * unit
         factors.add(gtsam.PriorFactorDouble(key, float(geo0), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
         new_amb_sigma[key] = (None, sig)
-        self.arcs[ch] = _Arc(key, t, metres)
+        self.arcs[ch] = _Arc(key, t, metres, t)
         return key
+
+    # -------------------------------------------------------------------------------------------
+    def current_key(self, base_key: int) -> int:
+        """The variable currently standing for a long-lived scalar (``O_KEY``, ``I_KEY(s)``): itself unless
+        re-keyed (:meth:`_rekey_constants`)."""
+        cur = self._current.get(base_key)
+        return base_key if cur is None else cur[0]
+
+    def _rekey_constants(self, t: float, values, factors, new_amb_sigma) -> None:
+        """Re-key the base-drift offset O and the inter-system biases I(s) every ``rekey_s`` (iSAM2 only).
+
+        Every epoch's Doppler touches O and every code row an I(s): in a full-history iSAM2 each update then
+        scans the factor lists of those variables (all their factors since the start) to find the affected
+        factors, which grew to ~10 ms an epoch within 15 minutes (measured). A new variable every ``rekey_s``,
+        tied to the previous one by an (effectively exact) equality and started at its estimate, keeps the
+        lists short; the model is unchanged (the FDE predicts the new variable from the old one through
+        ``new_amb_sigma``).
+        """
+        for base in [O_KEY] + [I_KEY(s) for s in SYS_INDEX if I_KEY(s) in self.constant_keys]:
+            if base not in self.constant_keys:
+                continue
+            cur, born = self._current.setdefault(base, (base, t))
+            if t - born < self.rekey_s:
+                continue
+            is_o = base == O_KEY
+            new = gtsam.symbol("O" if is_o else "I", 1000 + self._n_rekey)
+            self._n_rekey += 1
+            x0 = self.estimate_fn(cur) if self.estimate_fn is not None else 0.0
+            values.insert(fm.double_values(((new, x0),)))
+            sig = REKEY_O_SIGMA if is_o else REKEY_ISB_SIGMA_M
+            factors.add(gtsam.BetweenFactorDouble(cur, new, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, sig)))
+            new_amb_sigma[new] = (cur, sig)
+            self._current[base] = (new, t)
 
 
 
@@ -903,7 +1024,7 @@ def _imu_error_propagation(pim, pose0: gtsam.Pose3, pose1: gtsam.Pose3, dt: floa
 # ------------------------------------------------------------------------------------------------
 # Driver
 def _read_state(solver, keys: EpochKeys, builder: GraphBuilder) -> EpochState:
-    offset = solver.estimate(O_KEY, "double")
+    offset = solver.estimate(builder.current_key(O_KEY), "double")
     if keys.pose:
         pose = solver.estimate(keys.x, "pose")
         vel = solver.estimate(keys.v, "vector")
@@ -940,20 +1061,21 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     keys = inc.keys
     # values: predicted new keys + current estimates of the existing keys the rows touch
     vals = gtsam.Values(inc.values)
-    if "clock_pred" in inc.process_cov:
+    clock_reset = bool(inc.process_cov.get("clock_reset", False))
+    if "clock_pred" in inc.process_cov and not clock_reset:
         # the initial clock comes from this epoch's code fix, which outliers contaminate: test against the
-        # clock PREDICTION, consistent with the predicted covariance
-        vals.update(keys.c, float(inc.process_cov["clock_pred"]))
+        # clock PREDICTION, consistent with the predicted covariance (not after a clock jump / base-fallback
+        # switch: the chain is broken, the code fix is all there is)
+        fm.set_double(vals, keys.c, float(inc.process_cov["clock_pred"]))
     existing = []
     for row in inc.gnss:
         for k in row.factor.keys():
             if not vals.exists(k) and k not in existing:
                 existing.append(k)
     for k in existing:
-        if solver.has(k):
-            vals.insert(k, solver.estimate(k, "double"))
-        else:
+        if not solver.has(k):
             return []
+    vals.insert(fm.double_values((k, solver.estimate(k, "double")) for k in existing))
     # predicted covariance: joint marginal of the previous state and existing keys, shifted to the new
     # state keys and inflated by the process noise (cross-covariances kept, dynamics coupling approximated)
     state_map = [(prev.x, keys.x), (prev.v, keys.v), (prev.c, keys.c), (prev.d, keys.d)]
@@ -999,6 +1121,11 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
         ic, id_ = idx[keys.c][0], idx[keys.d][0]
         pm = _block_transform(pm, np.array([ic, id_]), np.array([[1.0, dt], [0.0, 1.0]]))
         pm[np.ix_([ic, id_], [ic, id_])] += qclk
+        if clock_reset:
+            # chain broken: the clock is known only through its weak prior at the code fix
+            pm[ic, :] = 0.0
+            pm[:, ic] = 0.0
+            pm[ic, ic] = (params.clock_prior_sigma_m / C_MPS) ** 2
     for k_new, sig in tie_sig.items():
         a, _ = idx[k_new]
         pm[a, a] += sig ** 2
@@ -1029,12 +1156,48 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
             a_rows[ir, lo:hi] = amat[0, col:col + w]
             col += w
         r[ir] = b[0]
-    return fde_mod.innovation_test(a_rows, r, pm, params.fde_pfa_global, params.fde_pfa_local,
-                                   min_keep=params.fde_min_keep)
+    rej = fde_mod.innovation_test(a_rows, r, pm, params.fde_pfa_global, params.fde_pfa_local,
+                                  min_keep=params.fde_min_keep)
+    limit = params.fde_max_reject
+    if limit is not None and len(rej) > limit:
+        # A cascade (ucr: 12-30 of 35-43 rows at once, all kinds) means the PREDICTION is off, not the
+        # measurements: hard braking beyond the constant-acceleration model put the predicted position 0.3-0.6 m
+        # and velocity 0.5-0.9 m/s away (3 sigma), every phase row failed and good rows were thrown away one
+        # by one. Re-test with the epoch's state made diffuse: what remains is the rows' mutual consistency.
+        pm2 = _diffuse_epoch_state(pm, idx, keys)
+        rej = fde_mod.innovation_test(a_rows, r, pm2, params.fde_pfa_global, params.fde_pfa_local,
+                                      min_keep=params.fde_min_keep, max_reject=limit)
+        log.info("epoch %d: FDE cascade at the prediction; re-tested with a diffuse state, %d rows rejected",
+                 inc.index, len(rej))
+    return rej
+
+
+# variances added to the epoch state by the cascade re-test: position 10 m, velocity 3 m/s, acceleration
+# 3 m/s^2, attitude 2 deg, clock 30 m, drift 3 m/s (far beyond any prediction error, small enough to stay
+# well conditioned next to 1-sigma whitened rows)
+_DIFFUSE_VAR = {"P": 100.0, "V": 9.0, "A": 9.0, "C": (30.0 / C_MPS) ** 2, "D": (3.0 / C_MPS) ** 2}
+_DIFFUSE_ROT_VAR = np.radians(2.0) ** 2
+
+
+def _diffuse_epoch_state(pm: np.ndarray, idx: dict, keys: EpochKeys) -> np.ndarray:
+    """Predicted covariance with large variances added to this epoch's own state (pose/position, velocity,
+    acceleration, clock, drift); ambiguities and biases keep their covariance."""
+    out = pm.copy()
+    for key, ch in ((keys.x, "X" if keys.pose else "P"), (keys.v, "V"), (keys.a, "A"), (keys.c, "C"), (keys.d, "D")):
+        if key is None or key not in idx:
+            continue
+        lo, hi = idx[key]
+        if ch == "X":
+            out[lo:lo + 3, lo:lo + 3] += np.eye(3) * _DIFFUSE_ROT_VAR
+            out[lo + 3:hi, lo + 3:hi] += np.eye(3) * _DIFFUSE_VAR["P"]
+        else:
+            out[lo:hi, lo:hi] += np.eye(hi - lo) * _DIFFUSE_VAR[ch]
+    return out
 
 
 def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParams, mode: str, solver: str,
-                init: Solution | None = None, slip_source=None, on_epoch=None, providers=None) -> Solution:
+                init: Solution | None = None, slip_source=None, on_epoch=None, providers=None,
+                fix_hook=None) -> Solution:
     """Factor-graph estimation of a campaign.
 
     Args:
@@ -1046,8 +1209,13 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             initial values) and then Levenberg-Marquardt over the graph of accepted measurements.
         init: initial trajectory (standalone/DGNSS solution), matched to epochs by time; optional.
         slip_source: ``callable(epoch, prediction) -> {(sat, band): SlipDecision}``; default LLI rule.
-        on_epoch: ``callable(i, row: dict)`` called by online solvers after each epoch.
+        on_epoch: ``callable(i, row: dict)`` called after each epoch's update (row: ``t_gps_s``,
+            ``pos_ecef_m``, ``vel_enu_mps``, ``rpy_rad``, ``clock_m``, ``std_enu_m``, ``n_sats``, optional
+            ``quality``); for batch, with the forward pass's filtered rows (``forward_pass: True``) before LM.
         providers: extra factor providers (module docstring).
+        fix_hook: integer ambiguity resolution of the modes ``fixed-rtk``/``fixed-rtk-ins``
+            (:class:`fgo_nav.estimators.graph_fixing.GraphFixHook`; a default one when None). Fixed epochs get
+            quality 1; ``stats["ambiguity_fixing"]`` (and ``stats["batch_fixing"]`` for batch) report it.
 
     Returns:
         :class:`fgo_nav.records.Solution` with one row per epoch. ``std_enu_m`` comes from the marginal of
@@ -1059,13 +1227,28 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
     if solver not in SOLVERS:
         raise ConfigError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}", key="solver")
     t_start = time.perf_counter()
-    builder = GraphBuilder(params, mode, imu, init, slip_source, providers)
+    from fgo_nav.estimators import graph_fixing
+
+    # fixed-rtk(-ins): the float problem of float-rtk(-ins) plus integer resolution (graph_fixing.GraphFixHook)
+    if mode in graph_fixing.FIXED_MODES:
+        if fix_hook is None:
+            fix_hook = graph_fixing.GraphFixHook(keep_phase_factors=solver == "batch")
+    else:
+        fix_hook = None
+    builder = GraphBuilder(params, graph_fixing.FIXED_MODES.get(mode, mode), imu, init, slip_source, providers)
     if solver == "isam2":
-        online = Isam2Solver(isam2_params())
+        # the output is causal (the newest state, always in the re-eliminated top of the Bayes tree): do not
+        # back-substitute into the untouched past (wildfire), it cost O(campaign) an epoch (4-7 ms after
+        # 10 min) and doubled the memory growth, for the same outputs (bench_graph.py)
+        online = Isam2Solver(isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None))
     else:
         lag = params.lag_s if solver == "fixed-lag" else params.batch_forward_lag_s
-        online = FixedLagSolver(lag, isam2_params())
+        online = FixedLagSolver(lag, isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None))
     builder.max_key_age_s = online.max_key_age_s
+    if solver == "isam2" and fix_hook is None and params.isam2_rekey_s:
+        # full history: keep every variable's factor list short (GraphBuilder._rekey_constants)
+        builder.rekey_s = float(params.isam2_rekey_s)
+        builder.estimate_fn = lambda k: online.estimate(k, "double")
     n = len(epochs)
     sol = Solution.empty(n, mode, solver)
     latency = np.full(n, np.nan)
@@ -1077,10 +1260,17 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
     n_sats = np.zeros(n, int)
     has_gnss = np.zeros(n, bool)
     state = None
+    # CPU seconds per stage (stats["timing_s"]): the development machine is shared, CPU time is what compares
+    cpu = {"build": 0.0, "fde": 0.0, "update": 0.0, "read": 0.0}
     for i, e in enumerate(epochs):
         t0 = time.perf_counter()
+        c0 = time.process_time()
         inc = builder.build_epoch(i, e, state)
+        c1 = time.process_time()
         rej = _fde_filter(inc, online, builder, params) if params.fde else []
+        c2 = time.process_time()
+        cpu["build"] += c1 - c0
+        cpu["fde"] += c2 - c1
         rej_set = set(rej)
         g = gtsam.NonlinearFactorGraph(inc.factors)
         used_sats = set()
@@ -1094,22 +1284,40 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                 used_sats.add(row.sat)
         # new keys touched only by rejected rows must not enter without a factor: they always have a prior
         online.update(g, inc.values, inc.timestamps)
+        c3 = time.process_time()
+        cpu["update"] += c3 - c2
+        if fix_hook is not None:
+            fix_hook.after_update(i, e, inc, online, builder, rej_set)
         state = _read_state(online, inc.keys, builder)
         builder.prev_state = state
         n_sats[i] = len(used_sats)
         has_gnss[i] = len(used_sats) > 0
         _write_row(sol, i, inc, state, builder, online, std=True)
         latency[i] = time.perf_counter() - t0
+        cpu["read"] += time.process_time() - c3
         epoch_keys.append(inc.keys)
         if full_graph is not None:
             full_graph.push_back(g)
             vals = gtsam.Values(inc.values)
             _overwrite_state(vals, inc.keys, state)
             full_values.insert(vals)
-        elif on_epoch is not None:
-            on_epoch(i, _row_dict(sol, i))
-    stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "solver_fallbacks": online.fallbacks}
+        if on_epoch is not None:
+            row = _row_dict(sol, i)
+            row["n_sats"] = int(n_sats[i])
+            if not has_gnss[i] and builder.use_imu:
+                row["quality"] = 6
+            if fix_hook is not None:
+                row["quality"] = 1 if fix_hook.epoch_fixed(i) else QUALITY[mode]
+            if i in builder.fallback_epochs and has_gnss[i]:
+                row["quality"] = 5   # base fallback: standalone code
+            if full_graph is not None:
+                # batch: the forward pass's filtered estimate (what a failed/interrupted run can still keep)
+                row["forward_pass"] = True
+            on_epoch(i, row)
+    stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "solver_fallbacks": online.fallbacks,
+             "timing_s": cpu}
     if full_graph is not None:
+        c_lm = time.process_time()
         # refresh the ambiguity/constant initial values from the forward pass where still available
         for k in list(builder.constant_keys) + [a.key for a in builder.arcs.values()]:
             if online.has(k):
@@ -1122,6 +1330,7 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
 
             lm = gtsam.LevenbergMarquardtParams()
             lm.setMaxIterations(int(params.batch_max_iterations))
+            lm.iterationHook = lm_signal_hook   # Ctrl-C is raised between LM iterations, not after LM
             lm.setOrderingType("COLAMD")
             e0 = float(full_graph.error(full_values))
             result, ninfo = optimize_with_nhc(full_graph, full_values, nhc[0].nhc_slots(full_graph), lm)
@@ -1134,6 +1343,9 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             stats["lm_iterations"] = info.iterations
             stats["lm_initial_error"] = info.initial_error
             stats["lm_final_error"] = info.final_error
+        cpu["lm"] = time.process_time() - c_lm
+        if fix_hook is not None:
+            result, stats["batch_fixing"] = fix_hook.after_batch(full_graph, result, params.batch_max_iterations)
         for i, keys in enumerate(epoch_keys):
             st = _state_from_values(result, keys, builder)
             _write_row(sol, i, None, st, builder, None, std=False, keys=keys)
@@ -1143,6 +1355,14 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
     sol.n_sats = n_sats
     q = QUALITY[mode]
     sol.quality = np.where(has_gnss, q, 6 if builder.use_imu else q).astype(int)
+    if fix_hook is not None:
+        sol.quality[np.asarray(fix_hook.fixed_online, bool) & has_gnss] = 1
+        stats["ambiguity_fixing"] = fix_hook.report()
+    if builder.fallback_epochs:
+        fb = np.zeros(n, bool)
+        fb[sorted(builder.fallback_epochs)] = True
+        sol.quality[fb & has_gnss] = 5
+        stats["base_fallback_epochs"] = int(fb.sum())
     sol.runtime_s = time.perf_counter() - t_start
     sol.stats = stats
     return sol
@@ -1156,8 +1376,8 @@ def _overwrite_state(vals: gtsam.Values, keys: EpochKeys, st: EpochState) -> Non
         vals.update(keys.x, st.pos_ecef_m)
         vals.update(keys.a, st.accel)
     vals.update(keys.v, st.vel)
-    vals.update(keys.c, st.clock_s)
-    vals.update(keys.d, st.drift)
+    fm.set_double(vals, keys.c, st.clock_s)
+    fm.set_double(vals, keys.d, st.drift)
 
 
 def _state_from_values(v: gtsam.Values, keys: EpochKeys, builder: GraphBuilder) -> EpochState:

@@ -19,15 +19,15 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from factors.vehicle import NhcSlots, VehicleConstraintParams, epoch_constraints, optimize_with_nhc
+from factors.vehicle import NhcSlots, VehicleConstraintParams, epoch_constraints, nhc_rate_samples, optimize_with_nhc
 
-from ..immobility import ImmobilityParams, detect_stationary
+from ..immobility import EdgeTester, ImmobilityParams, detect_stationary
 from ..records import ImuData
 
 log = logging.getLogger(__name__)
@@ -201,12 +201,23 @@ class _Builder:
         self.values = gtsam.Values()
         vp = p.vehicle
         self.body_R_vehicle = np.asarray(vp.vehicle_R_body, float).T
-        self.nhc_slots = NhcSlots(self.graph, self.body_R_vehicle)
+        self.nhc_slots = NhcSlots(self.graph, self.body_R_vehicle, vp.nhc_lever_arm_body_m, p.gravity_mps2)
+        t = np.asarray(prob.t_gps_s, float)
+        # the IMU-rate NHC rows of every interval, integrated backwards from its end at a zero reference bias
+        self.nhc_samples = (nhc_rate_samples(prob.imu, t[:-1], t[1:], vp.nhc_rate_hz)
+                            if p.nhc and vp.nhc_rate_hz and len(t) > 1 else None)
         self.lever = np.asarray(p.lever_arm_body_m, float)
         self.floor = np.asarray(p.fix_sigma_floor_m, float)
-        self.imu_flags = (detect_stationary(prob.imu, prob.t_gps_s, None, p.immobility)
+        # window tests only: the creep tests at the ends of a stop need the speed test first (self._edges)
+        self.imu_flags = (detect_stationary(prob.imu, prob.t_gps_s, None, replace(p.immobility, edge_trim=False))
                           if (p.zupt or p.zaru or p.stop_tie) else np.zeros(len(prob.t_gps_s), bool))
         self.stationary = np.zeros(len(prob.t_gps_s), bool)
+        imm = p.immobility
+        self.edge = (EdgeTester(prob.imu, imm) if imm.edge_trim and prob.stationary is None
+                     and (p.zupt or p.zaru or p.stop_tie) else None)
+        self._run_start: int | None = None   # first epoch of the current stop (after arrival trimming)
+        self._deferred: list[int] = []       # first epochs of the stop awaiting their arrival-creep test
+        self._confirmed = False
         self.speeds = np.full(len(prob.t_gps_s), np.nan)
 
     def _is_stationary(self, k: int, speed_mps: float) -> bool:
@@ -228,6 +239,50 @@ class _Builder:
         s = self.speeds[i0:k + 1]
         return bool(np.all(~np.isfinite(s) | (s < self.p.immobility.speed_threshold_mps)))
 
+    def _edges(self, k: int, stat: bool) -> tuple[bool, list[int]]:
+        """Creep tests at both ends of a stop (:class:`fgo_nav.immobility.EdgeTester`).
+
+        Departure end, causal: an epoch continuing a stop must not have moved relative to the last epochs of
+        the stop. Arrival end: the first ``edge_max_epochs`` epochs of a stop are held back until
+        ``edge_ref_epochs`` later epochs of the same stop exist, then tested against them (from the first
+        on, as :func:`fgo_nav.immobility.trim_stop_edges`); their ZUPT/ZARU are added when confirmed.
+
+        Returns:
+            (flag of epoch k now, earlier epochs confirmed stationary at this epoch).
+        """
+        imm = self.p.immobility
+        t = self.prob.t_gps_s
+        if stat and self._confirmed:
+            refs = np.arange(max(self._run_start, k - imm.edge_ref_epochs), k)
+            if refs.size and self.edge.moving(t[k], t[refs], t[self._run_start], t[k - 1]):
+                stat = False
+        if not stat:
+            self._run_start, self._deferred, self._confirmed = None, [], False
+            return False, []
+        if self._run_start is None:
+            self._run_start = k
+        if self._confirmed:
+            return True, []
+        self._deferred.append(k)
+        late: list[int] = []
+        while self._deferred and k >= self._deferred[0] + imm.edge_ref_epochs:
+            d = self._deferred[0]
+            refs = np.arange(d + 1, d + 1 + imm.edge_ref_epochs)
+            if self.edge.moving(t[d], t[refs], t[d + 1], t[k]):
+                self._deferred.pop(0)
+                self._run_start = d + 1
+                if len(self._deferred) == 0 or self._deferred[0] - self._run_start >= imm.edge_max_epochs:
+                    break
+                continue
+            late, self._deferred, self._confirmed = [x for x in self._deferred if x < k], [], True
+            break
+        if not self._deferred and not self._confirmed and self._run_start is not None \
+                and k - self._run_start >= imm.edge_max_epochs:
+            self._confirmed = True   # trimmed the most allowed: the rest of the stop is stationary
+        for d in late:
+            self.stationary[d] = True
+        return self._confirmed, late
+
     def epoch(self, k: int, pose_guess: gtsam.Pose3, vel_guess: np.ndarray, bias_guess):
         """Factors and initial values of epoch k (returned graph = the new factors; also kept in self.graph)."""
         p, prob = self.p, self.prob
@@ -245,6 +300,9 @@ class _Builder:
             bsig = np.array([p.bias_prior_sigma_acc_mps2] * 3 + [p.bias_prior_sigma_gyro_radps] * 3)
             new.add(gtsam.PriorFactorConstantBias(B(0), bias_guess, gtsam.noiseModel.Diagonal.Sigmas(bsig)))
         stat = self._is_stationary(k, float(np.linalg.norm(vel_guess)))
+        late = []
+        if self.edge is not None:
+            stat, late = self._edges(k, stat)
         self.stationary[k] = stat
         gyro_mean = _segment_gyro_mean(prob.imu, t[k - 1], t[k]) if k > 0 else None
         omega = None if gyro_mean is None else gyro_mean - bias_guess.gyroscope()
@@ -253,7 +311,9 @@ class _Builder:
                                 prev_stationary=bool(k > 0 and self.stationary[k - 1]), gyro_mean_radps=gyro_mean,
                                 interval_s=(t[k] - t[k - 1]) if k > 0 else None,
                                 gyro_noise_density=p.gyro_noise_density, params=p.vehicle, nhc=p.nhc,
-                                zupt=p.zupt, zaru=p.zaru and k > 0, stop_tie=p.stop_tie, omega_body_radps=omega)
+                                zupt=p.zupt, zaru=p.zaru and k > 0, stop_tie=p.stop_tie, omega_body_radps=omega,
+                                nhc_samples=None if (self.nhc_samples is None or k == 0) else self.nhc_samples[k - 1],
+                                bias_guess=bias_guess, gravity_mps2=p.gravity_mps2)
         if k > 0 and not con.tied:
             pim = gtsam.PreintegratedCombinedMeasurements(self.pp, bias_guess)
             _preintegrate(pim, prob.imu, t[k - 1], t[k])
@@ -265,6 +325,14 @@ class _Builder:
             new.add(gtsam.GPSFactorArm(X(k), fix, self.lever, model))
         for f in con.factors:
             new.add(f)
+        for d in late:   # stop epochs confirmed now: their ZUPT/ZARU join this increment (keys already exist)
+            gm = _segment_gyro_mean(prob.imu, t[d - 1], t[d]) if d > 0 else None
+            lc = epoch_constraints(X(d), V(d), B(d), None, None, True, gyro_mean_radps=gm,
+                                   interval_s=(t[d] - t[d - 1]) if d > 0 else None,
+                                   gyro_noise_density=p.gyro_noise_density, params=p.vehicle, nhc=False,
+                                   zupt=p.zupt, zaru=p.zaru and d > 0)
+            for f in lc.factors:
+                new.add(f)
         self.values.insert(vals)
         for i in range(new.size()):
             self.graph.add(new.at(i))
@@ -349,12 +417,16 @@ def solve_batch(prob: LooseProblem, p: LooseParams | None = None, n_epochs: int 
     lm.setMaxIterations(50)
     info: dict = {"causal_runtime_s": causal.runtime_s}
     if p.nhc and exact_nhc:
-        from factors.vehicle import nhc_factor
+        from factors.vehicle import nhc_factor, nhc_rate_factor
 
         s = bld.nhc_slots
         for i, slot in enumerate(s.slots):
-            bld.graph.replace(slot, nhc_factor(s.x_keys[i], s.v_keys[i], *s.sigmas[i], bld.body_R_vehicle,
-                                               s.offsets[i]))
+            if s.samples[i] is not None:
+                f = nhc_rate_factor(s.x_keys[i], s.v_keys[i], s.b_keys[i], s.samples[i], p.gravity_mps2,
+                                    p.vehicle.vehicle_R_body, p.vehicle.nhc_lever_arm_body_m)
+            else:
+                f = nhc_factor(s.x_keys[i], s.v_keys[i], *s.sigmas[i], bld.body_R_vehicle, s.offsets[i])
+            bld.graph.replace(slot, f)
         opt = gtsam.LevenbergMarquardtOptimizer(bld.graph, init, lm)
         est = opt.optimize()
         info["lm_iterations"] = [int(opt.iterations())]

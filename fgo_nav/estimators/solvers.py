@@ -28,7 +28,8 @@ LINEAR_KEY_CHARS = "CDONIGRK"
 
 def isam2_params(rot_threshold: float = 5e-3, pos_threshold: float = 0.05, vel_threshold: float = 0.05,
                  bias_threshold: float = 1e-3, relinearize_skip: int = 1, qr: bool = False,
-                 wildfire: float | None = None, partial_check: bool = False, relinearize: bool = True) -> gtsam.ISAM2Params:
+                 wildfire: float | None = None, partial_check: bool = False, relinearize: bool = True,
+                 find_unused_factor_slots: bool = False) -> gtsam.ISAM2Params:
     """ISAM2 parameters with per-variable relinearisation thresholds (pitfall 6).
 
     The attitude threshold must be small (5 mrad): with 0.05 rad the IMU factors stayed linearised at a
@@ -49,11 +50,35 @@ def isam2_params(rot_threshold: float = 5e-3, pos_threshold: float = 0.05, vel_t
     p.relinearizeSkip = int(relinearize_skip)
     p.enablePartialRelinearizationCheck = bool(partial_check)
     p.enableRelinearization = bool(relinearize)
+    p.findUnusedFactorSlots = bool(find_unused_factor_slots)
     if qr:
         p.setFactorization("QR")
     if wildfire is not None:
         p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(wildfire))
     return p
+
+
+def _estimate_isam(isam: gtsam.ISAM2, key: int, kind: str):
+    """One variable's estimate, linearisation point retracted by its delta (what ``calculateEstimate(key)``
+    does, bit for bit).
+
+    The wrapper's ``ISAM2.calculateEstimateDouble(key)`` & co. cost O(number of variables) per call (50 us
+    at 10k variables, 220 us at 40k, measured: they evaluate the whole estimate), and the driver reads some
+    30 variables an epoch; ``getLinearizationPoint``/``getDelta`` return references (1-2 us, any size).
+    """
+    theta = isam.getLinearizationPoint()
+    d = isam.getDelta().at(key)
+    if kind == "double":
+        return float(theta.atDouble(key) + d[0])
+    if kind == "pose":
+        return theta.atPose3(key).retract(d)
+    if kind == "vector":
+        return np.asarray(theta.atVector(key), float) + d
+    if kind == "point":
+        return np.asarray(theta.atPoint3(key), float) + d
+    if kind == "bias":
+        return theta.atConstantBias(key).retract(d)
+    raise ValueError(kind)
 
 
 def _estimate(obj, key: int, kind: str):
@@ -112,7 +137,7 @@ class Isam2Solver:
             self.fallbacks += 1
 
     def estimate(self, key: int, kind: str):
-        return _estimate(self.isam, key, kind)
+        return _estimate_isam(self.isam, key, kind)
 
     def marginal(self, key: int) -> np.ndarray:
         return np.asarray(self.isam.marginalCovariance(key))
@@ -159,7 +184,7 @@ class FixedLagSolver(Isam2Solver):
             self.fallbacks += 1
 
     def estimate(self, key: int, kind: str):
-        return _estimate(self.smoother, key, kind)
+        return _estimate_isam(self.smoother.getISAM2(), key, kind)
 
     def marginal(self, key: int) -> np.ndarray:
         return np.asarray(self.smoother.marginalCovariance(key))
@@ -172,6 +197,12 @@ class FixedLagSolver(Isam2Solver):
 
     def full_estimate(self) -> gtsam.Values:
         return self.smoother.calculateEstimate()
+
+
+def lm_signal_hook(iteration: int, error_before: float, error_after: float) -> None:
+    """LM ``iterationHook``: a call into Python after each iteration, where a pending Ctrl-C is raised (inside
+    one C++ ``optimize()`` call it would only surface after the last iteration); tests replace it to
+    simulate a failure or an interrupt during LM."""
 
 
 @dataclass
@@ -196,6 +227,7 @@ def batch_optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max
         p.setOrderingType(ordering)
     except Exception:  # pragma: no cover - depends on the wheel
         pass
+    p.iterationHook = lm_signal_hook
     opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, p)
     e0 = graph.error(initial)
     result = opt.optimize()

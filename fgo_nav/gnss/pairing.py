@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import DataMismatchError
-from ..records import GnssEpoch, NavData, ObsData, ObsEpoch
+from ..records import EPOCH_POWER_FAILURE, LLI_SLIP, GnssEpoch, NavData, ObsData, ObsEpoch
 from . import atmosphere, ephemeris
 from .constants import C_MPS, FREQ_L1, carrier_frequency_hz
 from .geodesy import ecef_to_geodetic, elevation_azimuth, sagnac_rotate
@@ -32,11 +32,18 @@ class PairingParams:
         systems: constellations kept.
         max_base_age_s: largest |rover time - base time| accepted for a pair.
         approx_rover_pos_ecef_m: starting point of the rough position (else the header's, else Earth's centre).
+        repair_clock_jumps: detect millisecond receiver-clock jumps of rover and base and align the phase with
+            the code where only the code jumped (:mod:`fgo_nav.gnss.clock_jump`).
+        blunder_m: a satellite whose code residual from the rough position exceeds this (and 10 times the
+            median residual) is marked unusable at that epoch (a broken orbit or clock in the broadcast
+            ephemeris, which no weighting handles) [m]; None disables the check.
     """
 
     systems: tuple[str, ...] = ("G", "E", "C", "R", "J")
     max_base_age_s: float = 30.0
     approx_rover_pos_ecef_m: tuple[float, float, float] | None = None
+    repair_clock_jumps: bool = True
+    blunder_m: float | None = 500.0
 
 
 def _glo_freq_num(sat: str, nav: NavData, slots: dict[str, int]) -> int | None:
@@ -158,6 +165,13 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
     Raises:
         DataMismatchError: no navigation data for any observed satellite, or rover and base without common time.
     """
+    if params.repair_clock_jumps:
+        from .clock_jump import repair_clock_jumps
+
+        glo = dict(nav.glonass_freq_num)
+        rover, _ = repair_clock_jumps(rover, glo)
+        if base is not None:
+            base, _ = repair_clock_jumps(base, glo)
     bands = rover.bands
     slots = dict(rover.header.glonass_slots)
     systems = tuple(s for s in params.systems)
@@ -183,6 +197,7 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
     out: list[GnssEpoch] = []
     n_no_eph = 0
     n_ok = 0
+    n_blunders = 0
     for ep in rover.epochs:
         si, bi, lam, kk = _channel_table(ep, bands, systems, nav, slots, rover.signals)
         n = si.size
@@ -200,6 +215,15 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
         code_corr = np.where(ok, code + C_MPS * clk, np.nan)
         x, _ = rough_position(np.where(ok[:, None], states.pos_ecef_m, np.nan), code_corr, sys_arr,
                               x_prev if x_prev is not None else None)
+        if x is not None and params.blunder_m is not None:
+            bad = _screen_blunders(states.pos_ecef_m, code_corr, sys_arr, ok, x, params.blunder_m)
+            if bad.any():
+                log.info("t=%.1f: %s excluded (code residual beyond %.0f m: broken broadcast orbit or clock?)",
+                         ep.t_gps_s, ", ".join(sats[j] for j in np.flatnonzero(bad)), params.blunder_m)
+                n_blunders += int(bad.sum())
+                ok = ok & ~bad
+                code_corr = np.where(ok, code_corr, np.nan)
+                x, _ = rough_position(np.where(ok[:, None], states.pos_ecef_m, np.nan), code_corr, sys_arr, x)
         if x is None:
             x = x_prev
         if x is None:
@@ -218,13 +242,13 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
         g = GnssEpoch(
             t_gps_s=ep.t_gps_s, sats=sats, systems=sys_arr, bands=band_arr, wavelength_m=lam, glo_freq_num=kk,
             code_m=code, phase_cyc=ep.phase_cyc[si, bi], doppler_hz=ep.doppler_hz[si, bi],
-            cn0_dbhz=ep.cn0_dbhz[si, bi], lli=ep.lli[si, bi].astype(np.int8),
+            cn0_dbhz=ep.cn0_dbhz[si, bi], lli=_epoch_lli(ep, si, bi),
             sat_pos_ecef_m=sat_pos, sat_vel_ecef_mps=sat_vel, sat_clk_s=clk,
             sat_clk_drift_sps=np.asarray(states.clk_drift_sps, float), el_rad=el, az_rad=az,
             iono_m=iono, tropo_m=tropo, sat_ok=ok, flag=ep.flag)
         j = _nearest_base(base_times, ep.t_gps_s, params.max_base_age_s) if base is not None else None
         if j is not None:
-            _attach_base(g, base.epochs[j], base, nav, base_pos_ecef_m)
+            _attach_base(g, base.epochs[j], base, nav, base_pos_ecef_m, params.blunder_m)
         out.append(g)
     if n_ok == 0:
         paths = ", ".join(nav.paths) or "the navigation files"
@@ -237,10 +261,48 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
             f"or fewer than 4 satellites); check [inputs] nav covers {rover.header.path}")
     if n_no_eph:
         log.info("%d satellite-epochs without a valid ephemeris were marked unusable", n_no_eph)
+    if n_blunders:
+        log.warning("%s: %d satellite-epoch(s) excluded for a code residual beyond %.0f m (broadcast ephemeris "
+                    "blunder?)", rover.header.path, n_blunders, params.blunder_m)
     return out
 
 
-def _attach_base(g: GnssEpoch, bep: ObsEpoch, base: ObsData, nav: NavData, base_pos: np.ndarray) -> None:
+def _screen_blunders(sat_pos, code_corr, systems, ok, x, thr_m: float, max_out: int = 3) -> np.ndarray:
+    """Satellites whose code disagrees with all the others by more than ``thr_m`` (and 10 times the median
+    deviation): one at a time, worst first, re-solving the rough position without it."""
+    bad = np.zeros(len(ok), bool)
+    for _ in range(max_out):
+        use = ok & ~bad & np.isfinite(code_corr)
+        if use.sum() < 6:
+            break
+        x1, clk = rough_position(np.where(use[:, None], sat_pos, np.nan), np.where(use, code_corr, np.nan),
+                                 systems, x)
+        if x1 is None:
+            break
+        tau = np.linalg.norm(sat_pos - x1, axis=1) / C_MPS
+        rho = np.linalg.norm(sagnac_rotate(sat_pos, tau) - x1, axis=1)
+        res = code_corr - rho - np.array([clk.get(s, np.nan) for s in systems])
+        dev = np.where(use, np.abs(res - np.nanmedian(np.where(use, res, np.nan))), np.nan)
+        if not np.isfinite(dev).any():
+            break
+        j = int(np.nanargmax(dev))
+        if dev[j] <= max(thr_m, 10.0 * float(np.nanmedian(dev))):
+            break
+        bad[j] = True
+    return bad
+
+
+def _epoch_lli(ep: ObsEpoch, si, bi) -> np.ndarray:
+    """LLI of the channels; a power-failure epoch (flag 1) breaks every phase (RINEX: slips are possible on
+    all satellites since the previous epoch)."""
+    lli = np.asarray(ep.lli)[si, bi].astype(np.int8)
+    if ep.flag == EPOCH_POWER_FAILURE:
+        lli |= LLI_SLIP
+    return lli
+
+
+def _attach_base(g: GnssEpoch, bep: ObsEpoch, base: ObsData, nav: NavData, base_pos: np.ndarray,
+                 blunder_m: float | None = None) -> None:
     idx = {s: i for i, s in enumerate(bep.sats)}
     bidx = {b: k for k, b in enumerate(base.bands)}
     n = g.n
@@ -256,7 +318,7 @@ def _attach_base(g: GnssEpoch, bep: ObsEpoch, base: ObsData, nav: NavData, base_
         code[r] = bep.code_m[i, k]
         phase[r] = bep.phase_cyc[i, k]
         cn0[r] = bep.cn0_dbhz[i, k]
-        lli[r] = bep.lli[i, k]
+        lli[r] = bep.lli[i, k] | (LLI_SLIP if bep.flag == EPOCH_POWER_FAILURE else 0)
     have = np.isfinite(code)
     pos = np.full((n, 3), np.nan)
     clk = np.full(n, np.nan)
@@ -276,6 +338,13 @@ def _attach_base(g: GnssEpoch, bep: ObsEpoch, base: ObsData, nav: NavData, base_
         _, _, _, _, io, tr = _geometry(st, base_pos, g.wavelength_m[have], bep.t_gps_s, nav.ion_alpha, nav.ion_beta)
         iono[have] = io
         tropo[have] = tr
+        if blunder_m is not None and have.sum() >= 5:
+            # the base position is known: a code far from the common clock is a broken broadcast orbit/clock
+            r = code + C_MPS * clk - np.linalg.norm(pos - base_pos, axis=1) - iono - tropo
+            dev = np.abs(r - np.nanmedian(r))
+            bad = np.isfinite(dev) & (dev > max(blunder_m, 10.0 * float(np.nanmedian(dev))))
+            pos[bad] = np.nan
+            clk[bad] = np.nan
     g.base_t_gps_s = bep.t_gps_s
     g.base_age_s = g.t_gps_s - bep.t_gps_s
     g.base_code_m = code

@@ -362,7 +362,7 @@ def _looks_like_sat(line: bytes) -> bool:
     return _SAT_RE.match(line) is not None
 
 
-def _scan_v3(lines, start, path, time_system, warn: _Warnings) -> list[_Epoch]:
+def _scan_v3(lines, start, path, time_system, warn: _Warnings, slip_records: list | None = None) -> list[_Epoch]:
     epochs: list[_Epoch] = []
     n = len(lines)
     i = start
@@ -397,7 +397,17 @@ def _scan_v3(lines, start, path, time_system, warn: _Warnings) -> list[_Epoch]:
             elif flag != 6:
                 warn.add(i + 1, f"special record (epoch flag {flag}) with {nrec} header line(s) skipped")
                 _check_event_block(lines, i + 1, nrec, warn)
-            i = _skip_records(lines, i + 1, nrec, lambda b: b.startswith(b">"))
+            j6 = _skip_records(lines, i + 1, nrec, lambda b: b.startswith(b">"))
+            if flag == 6 and slip_records is not None:
+                # cycle-slip records: the satellites listed slipped at this epoch (their LLI is set later)
+                try:
+                    y, mo, d, h, mi = (int(v) for v in s[1:18].split())
+                    t6 = _epoch_time(y, mo, d, h, mi, s[18:29], time_system, day_cache)
+                    slip_records.append((t6, {lines[k][:3].decode("latin-1") for k in range(i + 1, j6)
+                                              if _looks_like_sat(lines[k])}, i + 1))
+                except (ValueError, OverflowError):
+                    warn.malformed(i + 1, f"bad epoch line {s.rstrip()!r}")
+            i = j6
             continue
         if flag > 6:
             warn.malformed(i + 1, f"epoch flag {flag} not in 0-6")
@@ -656,8 +666,9 @@ def read_rinex_obs(path, bands=("L1",), systems=None, signal_priority=None) -> O
     warn = _Warnings(str(path))
     for line_no, msg in hdr["warnings"]:
         warn.add(line_no, msg)
+    slip_records: list = []
     if v3:
-        epochs = _scan_v3(lines, data_start, path, time_system, warn)
+        epochs = _scan_v3(lines, data_start, path, time_system, warn, slip_records)
     else:
         epochs = _scan_v2(lines, data_start, path, len(hdr["v2_types"]), time_system, warn)
 
@@ -681,6 +692,8 @@ def read_rinex_obs(path, bands=("L1",), systems=None, signal_priority=None) -> O
         out.append(ObsEpoch(e.t_gps_s, e.flag, sats_arr[a:b].tolist(), code[a:b], phase[a:b], dopp[a:b],
                             cn0[a:b], lli[a:b], e.clk_s))
 
+    if slip_records:
+        _apply_slip_records(out, slip_records, warn)
     if warn.n_malformed:
         logger.warning("%s: %d malformed epoch(s) skipped", path, warn.n_malformed)
 
@@ -692,6 +705,25 @@ def read_rinex_obs(path, bands=("L1",), systems=None, signal_priority=None) -> O
         interval_s=hdr["interval"], time_system=ts, glonass_slots=dict(hdr["glonass_slots"]),
         receiver_type=hdr["receiver_type"])
     return ObsData(header=header, bands=bands, epochs=out, signals=signals, warnings=warn.finish())
+
+
+def _apply_slip_records(out: list[ObsEpoch], slip_records: list, warn: _Warnings) -> None:
+    """Epoch-flag-6 records: set the slip bit of the listed satellites' phases at the epoch of the same time."""
+    times = np.array([e.t_gps_s for e in out])
+    n_set = 0
+    for t6, sats, line_no in slip_records:
+        k = int(np.searchsorted(times, t6 - 1e-6))
+        if k >= len(out) or abs(times[k] - t6) > 1e-6:
+            warn.add(line_no, "cycle-slip record (epoch flag 6) without an observation epoch of the same time")
+            continue
+        ep = out[k]
+        for i, sat in enumerate(ep.sats):
+            if sat in sats:
+                has = ~np.isnan(ep.phase_cyc[i])
+                ep.lli[i, has] |= LLI_SLIP
+                n_set += int(has.any())
+    warn.add(None, f"{len(slip_records)} cycle-slip record(s) (epoch flag 6): loss of lock set on {n_set} "
+             "satellite phase(s)")
 
 
 def _decode(lines, epochs, obs_types, scale, version, bands, wanted, priority, warn: _Warnings):

@@ -561,8 +561,12 @@ def _obsdata(rs: ReceiverSim, p: ScenarioParams, glo_k: dict, marker: str, appro
 
 
 def run_campaign(scenario: str = "urban-canyon", seed: int = 0, duration_s: float = 600.0, zero_noise: bool = False,
-                 params: ScenarioParams | None = None, **overrides) -> CampaignResult:
-    """Simulate a campaign in memory (see :func:`simulate_campaign` for the files)."""
+                 params: ScenarioParams | None = None, faults=None, **overrides) -> CampaignResult:
+    """Simulate a campaign in memory (see :func:`simulate_campaign` for the files).
+
+    ``faults``: fault switches (:mod:`fgo_nav.sim.faults`); only the clock stage is applied here, the
+    receiver stage by :func:`fgo_nav.sim.faults.apply_receiver_faults`.
+    """
     p = params if params is not None else scenario_params(scenario, **overrides)
     if int(seed) != seed or seed < 0:
         raise ConfigError(f"seed {seed!r}: expected a non-negative integer", key="seed")
@@ -596,6 +600,10 @@ def run_campaign(scenario: str = "urban-canyon", seed: int = 0, duration_s: floa
     d0_b = crng.normal(0.0, 1e-10)
     rover_clk = clock_process(n_ep, p.epoch_interval_s, *p.rover_h, b0_r, d0_r, crng)
     base_clk = clock_process(n_ep, p.epoch_interval_s, *p.base_h, b0_b, d0_b, crng)
+    if faults:
+        from .faults import apply_clock_faults
+
+        rover_clk, base_clk = apply_clock_faults(faults, t_tag, rover_clk, base_clk)
     # GLONASS ICBs
     irng = _rng(seed, "glonass-icb")
     slope = irng.uniform(-0.5, 0.5)
@@ -807,7 +815,7 @@ def write_campaign(res: CampaignResult, out_dir) -> CampaignFiles:
 
 
 def simulate_campaign(out_dir, scenario: str = "urban-canyon", seed: int = 0, duration_s: float = 600.0,
-                      zero_noise: bool = False, **overrides) -> CampaignFiles:
+                      zero_noise: bool = False, faults=None, **overrides) -> CampaignFiles:
     """Simulate a campaign and write its files.
 
     Args:
@@ -818,11 +826,22 @@ def simulate_campaign(out_dir, scenario: str = "urban-canyon", seed: int = 0, du
             with relaxed ephemeris validity).
         zero_noise: no measurement noise, multipath, NLOS, C/N0 fluctuation, residual atmosphere, GLONASS
             ICBs or IMU errors; cycle slips and re-acquisitions stay (truth ambiguities include them).
+        faults: receiver faults / degenerate geometry, specs such as ``"clock-jump:t=30,phase=no"`` or
+            :class:`fgo_nav.sim.faults.Fault` (see that module); ``faults.csv`` lists them as applied.
         **overrides: any :class:`ScenarioParams` or :class:`TrajectoryParams` field.
 
     Returns:
         The paths written.
     """
+    if faults:
+        from . import faults as fault_mod
+
+        faults = fault_mod.parse_faults(faults)
+        res = run_campaign(scenario, seed, duration_s, zero_noise, faults=faults, **overrides)
+        resolved = fault_mod.apply_receiver_faults(res, faults, seed)
+        files = write_campaign(res, out_dir)
+        fault_mod.apply_file_faults(files, resolved)
+        return files
     res = run_campaign(scenario, seed, duration_s, zero_noise, **overrides)
     return write_campaign(res, out_dir)
 
