@@ -120,6 +120,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="open-sky")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=300.0)
+    ap.add_argument("--slip-method", default=None, help="override [cycle_slip] method (e.g. lli-only)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     with tempfile.TemporaryDirectory() as tmp:
@@ -135,6 +136,18 @@ def main(argv=None) -> int:
 
             cfg = simulate_campaign(tmp / "sim", scenario=args.scenario, seed=args.seed,
                                     duration_s=args.duration).config
+        if args.slip_method:
+            import re
+
+            text = Path(cfg).read_text()
+            if re.search(r"^\[cycle_slip\]", text, re.M):
+                text = re.sub(r'(?ms)^(\[cycle_slip\].*?^method\s*=\s*)"[^"]*"', rf'\1"{args.slip_method}"', text)
+                if f'"{args.slip_method}"' not in text:
+                    text = text.replace("[cycle_slip]", f'[cycle_slip]\nmethod = "{args.slip_method}"', 1)
+            else:
+                text += f'\n[cycle_slip]\nmethod = "{args.slip_method}"\n'
+            cfg = Path(cfg).parent / "bench_config.toml"   # relative input paths stay valid
+            cfg.write_text(text)
         m = run_case(Path(cfg), args.mode, args.solver)
         report(args.case if args.case != "sim" else f"sim {args.scenario} seed {args.seed} {args.duration:.0f} s", m)
     return 0

@@ -1,6 +1,6 @@
 """Receiver faults (issue 10, items 2-3): horizontal p95 with and without each fault, per solver.
 
-    python3 benchmarks/bench_receiver_faults.py [--scenario suburban] [--duration 120] [--seed 1]
+    python3 benchmarks/bench_receiver_faults.py [--scenario suburban] [--duration 90] [--seed 5] [--max-base-age 5]
         [--mode float-rtk-ins] [--solvers batch,isam2,fixed-lag,ekf] [--faults clock-jump,base-dropout,...]
 
 Each fault campaign is the same simulated campaign (scenario, seed) with one fault switch
@@ -12,6 +12,7 @@ ratio to the fault-free run, plus CPU seconds.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import tempfile
@@ -27,10 +28,13 @@ from fgo_nav.sim.campaign import simulate_campaign  # noqa: E402
 from fgo_nav.sim.faults import FAULT_KINDS  # noqa: E402
 
 
-def run_one(out: Path, scenario: str, seed: int, duration: float, fault, mode: str, solvers):
+def run_one(out: Path, scenario: str, seed: int, duration: float, fault, mode: str, solvers, max_base_age_s=None):
     files = simulate_campaign(out, scenario=scenario, seed=seed, duration_s=duration,
                               faults=[fault] if fault else None)
-    camp = load_campaign(load_config(files.config), need_imu=True)
+    cfg = load_config(files.config)
+    if max_base_age_s is not None:
+        cfg = dataclasses.replace(cfg, gnss=dataclasses.replace(cfg.gnss, max_base_age_s=max_base_age_s))
+    camp = load_campaign(cfg, need_imu=True)
     rows = {}
     for s in solvers:
         t = time.process_time()
@@ -46,17 +50,18 @@ def run_one(out: Path, scenario: str, seed: int, duration: float, fault, mode: s
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="suburban")
-    ap.add_argument("--duration", type=float, default=120.0)
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--duration", type=float, default=90.0)
+    ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--mode", default="float-rtk-ins")
     ap.add_argument("--solvers", default="batch,isam2,fixed-lag,ekf")
     ap.add_argument("--faults", default=",".join(FAULT_KINDS), help="comma-separated kinds (';' between specs)")
+    ap.add_argument("--max-base-age", type=float, default=None, help="[gnss] max_base_age_s override [s]")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     solvers = a.solvers.split(",")
     specs = a.faults.split(";") if ";" in a.faults else a.faults.split(",")
     with tempfile.TemporaryDirectory() as tmp:
-        ref = run_one(Path(tmp) / "none", a.scenario, a.seed, a.duration, None, a.mode, solvers)
+        ref = run_one(Path(tmp) / "none", a.scenario, a.seed, a.duration, None, a.mode, solvers, a.max_base_age)
         print(f"{a.scenario} {a.duration:.0f} s seed {a.seed}, mode {a.mode}")
         print(f"{'fault':34s} {'solver':10s} {'p95_h_m':>8s} {'no-fault':>8s} {'ratio':>6s} {'avail':>6s} {'cpu_s':>6s}")
         for s in solvers:
@@ -64,7 +69,7 @@ def main(argv=None) -> int:
                   f"{ref[s][2]:6.1f} {ref[s][3]}")
         for spec in specs:
             rows = run_one(Path(tmp) / spec.replace(":", "_").replace(",", "_"), a.scenario, a.seed, a.duration,
-                           spec, a.mode, solvers)
+                           spec, a.mode, solvers, a.max_base_age)
             for s in solvers:
                 p95, av, cpu, err = rows[s]
                 print(f"{spec:34s} {s:10s} {p95:8.3f} {ref[s][0]:8.3f} {p95 / ref[s][0]:6.2f} {av:6.3f} {cpu:6.1f} "

@@ -921,7 +921,8 @@ class VehicleConstraintProvider:
     :func:`optimize_with_nhc` re-linearises them.
 
     The NHC rows run at ``params.nhc_rate_hz`` inside each epoch interval (one container on X, V, B per
-    epoch). Stops: the departure creep test of :class:`fgo_nav.immobility.EdgeTester` is applied (causal);
+    epoch). Stops: the creep tests of :class:`fgo_nav.immobility.StopEdgeTracker` trim both ends (the first
+    epochs of a stop get their ZUPT/ZARU a few epochs late, returned with a later epoch's factors);
     the states of a stop stay one per epoch, each tied to the previous one by its IMU factor plus ZUPT/ZARU,
     or (``stop_tie``) by the zero-motion factors of :func:`stationary_tie` that replace the IMU factor.
 
@@ -952,8 +953,8 @@ class VehicleConstraintProvider:
         self.stationary: dict[float, bool] = {}
         self._recent: list[tuple[float, float]] = []  # (t, predicted speed) of the last window
         self._t_prev: float | None = None
-        self._run: list[float] = []   # epoch times of the current stop
-        self._edge = None
+        self._edge = None   # fgo_nav.immobility.StopEdgeTracker, created with the first IMU seen
+        self._info: dict[int, tuple] = {}   # recent epochs: keys, gyro mean, interval (late ZUPT/ZARU)
         self.stop_tie = bool(stop_tie)
         self._prev_keys: tuple[int, int] | None = None
         self._tied: set[int] = set()
@@ -1022,15 +1023,15 @@ class VehicleConstraintProvider:
         if still and p.use_doppler and self.doppler_speed_mps is not None:
             d = float(self.doppler_speed_mps(t))
             still = not (np.isfinite(d) and d >= p.doppler_speed_threshold_mps)
-        if still and self.immobility.edge_trim and len(self._run) >= 2:
-            # departure creep (causal): moved since the last epochs of the stop?
+        late: list[int] = []
+        if self.immobility.edge_trim:
+            # creep at both ends of a stop (the first epochs of a stop are confirmed a few epochs late)
             if self._edge is None:
-                from fgo_nav.immobility import EdgeTester
+                from fgo_nav.immobility import EdgeTester, StopEdgeTracker
 
-                self._edge = EdgeTester(imu, self.immobility)
-            refs = self._run[-self.immobility.edge_ref_epochs:]
-            still = not self._edge.moving(t, refs, self._run[0] - self.immobility.window_s, self._run[-1])
-        self._run = self._run + [t] if still else []
+                self._edge = StopEdgeTracker(EdgeTester(imu, self.immobility))
+            still, late = self._edge.update(int(i), t, still)
+        prev_still = bool(self._t_prev is not None and self.stationary.get(self._t_prev, False))
         self.stationary[t] = still
         t_prev = self._t_prev
         gyro_mean, interval = None, None
@@ -1056,12 +1057,24 @@ class VehicleConstraintProvider:
                                 zaru=self.zaru and gyro_mean is not None, exact_nhc=self.exact_nhc,
                                 omega_body_radps=omega, nhc_samples=samples, bias_guess=bias,
                                 gravity_mps2=self._gravity(builder), stop_tie=self.stop_tie,
-                                prev_keys=self._prev_keys, prev_stationary=still and len(self._run) >= 2)
+                                prev_keys=self._prev_keys, prev_stationary=prev_still)
         self._prev_keys = (keys.x, keys.b)
         if con.tied:
             self._tied.add(i)
         self._gravity_seen = self._gravity(builder)
         out = list(con.factors)
+        self._info[int(i)] = (keys.x, keys.v, keys.b, gyro_mean, interval)
+        for old in [j for j in self._info if j < int(i) - 30]:
+            del self._info[old]
+        for d in late:   # stop epochs confirmed now: their ZUPT/ZARU on the (existing) keys of epoch d
+            if d not in self._info:
+                continue
+            xk, vk, bk, gm, iv = self._info[d]
+            self.stationary[self._edge.t[d]] = True
+            lc = epoch_constraints(xk, vk, bk, None, None, True, gyro_mean_radps=gm, interval_s=iv,
+                                   gyro_noise_density=self.gyro_noise_density, params=self.params, nhc=False,
+                                   zupt=self.zupt, zaru=self.zaru and gm is not None)
+            out += lc.factors
         if con.nhc is not None:
             out.append(con.nhc)
             self.nhc_specs.append(con.nhc_spec)

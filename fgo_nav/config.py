@@ -181,8 +181,12 @@ class GnssConfig:
         elevation_weight_threshold_deg: T_elev of the elevation factor; paper: 25 deg.
         weighting: ``cn0-elevation`` (default), ``elevation``, ``cn0`` or ``none``.
         cn0_ref_dbhz: C/N0 at and above which the sigma applies unscaled [dB-Hz].
-        code_sigma_m: one-way code sigma [m]; 0.5 m suits a u-blox M8T on a patch antenna (SD code
-            residuals of about 0.7 m at high C/N0, the paper's Figure 1).
+        code_sigma_m: one-way code sigma [m]. 1.0 m for a u-blox M8T on a patch antenna: its one-epoch SD code
+            residuals are about 0.3-0.45 m at high C/N0 (ucr; the paper's Figure 1 about 0.7 m), but they are
+            correlated over 10-60 s (autocorrelation 0.84 at 1 s, 0.52 at 10 s on ucr), and a filter or
+            smoother that integrates code over time with the white sigma weights it about 3x too strongly:
+            on ucr float-rtk (lli-only) fixed-lag p68/p95 0.103/0.213 m at 0.5 m, 0.059/0.150 at 1.0 m,
+            0.185/0.289 at 5 m. The snapshot WLS (standalone/dgnss) barely changes (p95 +2 mm).
         phase_sigma_m: one-way carrier-phase sigma [m] (about 0.03 cycles on L1).
         doppler_sigma_mps: one-way Doppler (range-rate) sigma [m/s].
         max_base_age_s: largest rover-base time difference accepted for pairing [s].
@@ -200,7 +204,7 @@ class GnssConfig:
     elevation_weight_threshold_deg: float = _fld(25.0, minimum=0.0, unit="deg")
     weighting: str = _fld("cn0-elevation", choices=("cn0-elevation", "elevation", "cn0", "none"))
     cn0_ref_dbhz: float = _fld(45.0, minimum=0.0, unit="dB-Hz")
-    code_sigma_m: float = _fld(0.5, positive=True, unit="m")
+    code_sigma_m: float = _fld(1.0, positive=True, unit="m")
     phase_sigma_m: float = _fld(0.005, positive=True, unit="m")
     doppler_sigma_mps: float = _fld(0.1, positive=True, unit="m/s")
     max_base_age_s: float = _fld(30.0, minimum=0.0, unit="s")

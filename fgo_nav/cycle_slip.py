@@ -26,9 +26,13 @@ The four steps, per epoch:
    paper (each measured on the synthetic tests, see tests/test_cycle_slip.py):
 
    * data snooping when the test fails: removing row i lowers the chi-square by exactly its w-test
-     squared; the row whose removal alone makes the test pass is removed (several such rows: the
-     culprit is not identifiable, stop), else the largest w-test (the prediction rows are never removed);
-     at least 2 redundancies must remain after a removal;
+     squared; the row whose removal alone makes the test pass is removed, else the largest w-test when it
+     exceeds the step-1 critical value and is not too correlated with the second largest (the prediction
+     rows are never removed); at least 2 redundancies must remain after a removal. (Stopping whenever
+     several single removals would pass, the normal case when the chi-square fails by a little, sent 12 of
+     the first 600 real ucr epochs to case b, every channel float, on one 3.7-sigma multipath row.);
+   * a prediction that conflicts with the phases (S not confirmed with it) is dropped and S searched
+     again from the phases alone before case b;
    * control: an S row of low redundancy absorbs its own slip into dX; rows whose minimal detectable
      slip exceeds ``max_mdb_cycles`` are moved to F (their slips are estimated like the others);
    * recovery: at pfa 0.2 one slip-free S in five fails; without an identifiable culprit S is still
@@ -46,11 +50,17 @@ The four steps, per epoch:
    ``reset``/``lli-only`` rules, estimate less precise than the float tie).
 
 Integer repair: the float slips whose standard deviation is below ``repair_max_sigma_cyc`` are fixed by
-integer bootstrapping (sequential conditional rounding, most precise first) on their full covariance.
-The largest prefix whose bootstrapping success rate (Teunissen's lower bound of the integer
-least-squares success rate) is at least ``repair_min_success_rate`` is kept, and it is accepted only when
-the fixed residual ``(a - z)^T Q^-1 (a - z)`` passes a chi-square test at ``repair_pfa``. Half-cycle
-flagged channels are searched on a half-integer grid (``allow_half_cycle``); all others on integers.
+integer bootstrapping (sequential conditional rounding, most precise first) on their full covariance,
+scaled by the a-posteriori variance factor of the recent confirmed S sets (``repair_variance_window``:
+the a-priori 5 mm is 2-3 times the real time-differenced noise, which left most simulated slips float).
+A value failing its own residual test is left float (a non-integer jump); of the rest, the largest prefix
+whose bootstrapping success rate (Teunissen's lower bound of the integer least-squares success rate) is
+at least ``repair_min_success_rate`` is kept, and it is accepted only when the fixed residual
+``(a - z)^T Q^-1 (a - z)`` passes a chi-square test at ``repair_pfa``. Channels whose half-cycle LLI
+state is or was set are searched on a half-integer grid (``allow_half_cycle``); all others on integers.
+
+LLI: bit 0 (loss of lock) flags a possible slip; bit 1 (half-cycle unresolved) is a state that u-blox
+receivers hold for many epochs, so only its transitions flag one (as RTKLIB reads it, see ``_lli_flags``).
 
 The BASE (static, known position ``epoch.base_pos_ecef_m``) has exactly known between-epoch geometry and
 no Doppler in :class:`GnssEpoch`: its only common unknown is its clock change, estimated robustly (median,
@@ -929,8 +939,7 @@ class CycleSlipDetector:
         phase = np.asarray(epoch.base_phase_cyc, float)
         lli = np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(n, int)
         t_b = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else epoch.t_gps_s)
-        sat_pos = np.asarray(epoch.base_sat_pos_ecef_m if epoch.base_sat_pos_ecef_m is not None
-                             else epoch.sat_pos_ecef_m, float)
+        sat_pos, bclk_all = _base_geometry(epoch)
         have = np.flatnonzero(np.isfinite(phase) & np.isfinite(lam))
         # the base epoch may repeat (lower base rate): a zero interval is a valid link
         link, prev = self._links(self._base, have, keys, t_b + 1e-9, lam, sat_pos)
@@ -957,7 +966,7 @@ class CycleSlipDetector:
         pr = [prev[i] for i in L]
         s_r = np.array([c.sat_pos for c in pr])
         rho = np.linalg.norm(sat_pos[L] - xb, axis=1) - np.linalg.norm(s_r - xb, axis=1)
-        clk = _nz(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else epoch.sat_clk_s)[L]
+        clk = bclk_all[L]
         atmo = _tropo_mapped(sat_pos[L], xb)
         chain_dt = np.array([c[0][3] for c in chain])
         chain_var = np.array([c[1][3, 3] for c in chain])
@@ -1073,9 +1082,7 @@ class CycleSlipDetector:
         if has_base:
             bp = np.asarray(epoch.base_phase_cyc, float)
             blli = (np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(epoch.n, int))
-            bpos = np.asarray(epoch.base_sat_pos_ecef_m if epoch.base_sat_pos_ecef_m is not None
-                              else epoch.sat_pos_ecef_m, float)
-            bclk = _nz(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else epoch.sat_clk_s)
+            bpos, bclk = _base_geometry(epoch)
             tb = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else t)
             batmo = (_tropo_mapped(bpos, np.asarray(epoch.base_pos_ecef_m, float))
                      if epoch.base_pos_ecef_m is not None else np.full(epoch.n, np.nan))
@@ -1141,6 +1148,31 @@ def _consensus_offset(r: np.ndarray, thr: np.ndarray) -> float:
     if j == 0 and cnt[0] == 0:
         return 0.0
     return float(np.median(r[inl[:, j]]))
+
+
+def _base_geometry(epoch: GnssEpoch) -> tuple[np.ndarray, np.ndarray]:
+    """Satellite positions [m] and clocks [s] for the base side (rover's where the base has none).
+
+    The pairing leaves the base side of unhealthy satellites without a position; when the base epoch is
+    (nearly) simultaneous with the rover's, the rover's satellite state is the base's to within the
+    satellite's motion over that offset, common to both epochs of a between-epoch difference (< 1 mm).
+    Without it such channels were never linked on the base side and opened a new arc at every epoch
+    (1147 of the 1189 new arcs of the first 600 ucr epochs, on two unhealthy satellites).
+    """
+    rov_pos = np.asarray(epoch.sat_pos_ecef_m, float)
+    rov_clk = np.asarray(epoch.sat_clk_s, float)
+    if epoch.base_sat_pos_ecef_m is None:
+        return rov_pos, _nz(rov_clk)
+    pos = np.asarray(epoch.base_sat_pos_ecef_m, float)
+    clk = np.asarray(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else rov_clk, float)
+    t_b = epoch.base_t_gps_s if epoch.base_t_gps_s is not None else epoch.t_gps_s
+    if abs(float(t_b) - float(epoch.t_gps_s)) < 0.05:
+        miss = ~np.all(np.isfinite(pos), axis=1)
+        if miss.any():
+            pos = pos.copy()
+            pos[miss] = rov_pos[miss]
+        clk = np.where(np.isfinite(clk), clk, rov_clk)
+    return pos, _nz(clk)
 
 
 def _lli_flags(lli: np.ndarray, link: np.ndarray, prev: list) -> tuple[np.ndarray, np.ndarray]:

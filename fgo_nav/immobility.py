@@ -232,6 +232,63 @@ class EdgeTester:
         return bool(np.linalg.norm(dv) > thr)
 
 
+class StopEdgeTracker:
+    """The creep tests of :class:`EdgeTester` applied epoch by epoch (online estimators).
+
+    Departure end, causal: an epoch continuing a confirmed stop must not have moved relative to the last
+    ``edge_ref_epochs`` epochs of the stop. Arrival end: the first epochs of a stop are held back until
+    ``edge_ref_epochs`` later epochs of the same stop exist, then tested against them from the first on (as
+    :func:`trim_stop_edges`); :meth:`update` returns them once confirmed, so their ZUPT/ZARU can be added
+    late (a factor on existing keys; the online estimate of those epochs is made without them).
+
+    Args:
+        tester: :class:`EdgeTester`.
+    """
+
+    def __init__(self, tester: EdgeTester):
+        self.tester = tester
+        self.p = tester.p
+        self.t: dict[int, float] = {}
+        self.run_start: int | None = None
+        self.deferred: list[int] = []
+        self.confirmed = False
+
+    def update(self, k: int, t_k: float, stat: bool) -> tuple[bool, list[int]]:
+        """Epoch ``k`` at ``t_k`` with the window tests' verdict ``stat``.
+
+        Returns:
+            (flag of epoch k now, earlier epochs confirmed stationary at this epoch).
+        """
+        p = self.p
+        self.t[k] = float(t_k)
+        for old in [j for j in self.t if j < k - 4 * (p.edge_ref_epochs + p.edge_max_epochs) - 10]:
+            if self.run_start is None or old < self.run_start:
+                del self.t[old]
+        if stat and self.confirmed:
+            refs = [j for j in range(max(self.run_start, k - p.edge_ref_epochs), k) if j in self.t]
+            if refs and self.tester.moving(t_k, [self.t[j] for j in refs], self.t[self.run_start], self.t[k - 1]):
+                stat = False
+        if not stat:
+            self.run_start, self.deferred, self.confirmed = None, [], False
+            return False, []
+        if self.run_start is None:
+            self.run_start = k
+        if self.confirmed:
+            return True, []
+        self.deferred.append(k)
+        late: list[int] = []
+        while self.deferred and k >= self.deferred[0] + p.edge_ref_epochs:
+            d = self.deferred[0]
+            refs = [self.t[j] for j in range(d + 1, d + 1 + p.edge_ref_epochs)]
+            if self.tester.moving(self.t[d], refs, self.t[d + 1], t_k):
+                self.deferred.pop(0)
+                self.run_start = d + 1
+                continue
+            late, self.deferred, self.confirmed = [x for x in self.deferred if x < k], [], True
+            break
+        return self.confirmed, late
+
+
 def trim_stop_edges(imu: ImuData, epoch_times_gps_s, flags, params: ImmobilityParams | None = None,
                     sigma_acc0_mps2: float | None = None) -> np.ndarray:
     """Unflag the creeping epochs at both ends of each detected stop (:class:`EdgeTester`).

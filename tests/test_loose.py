@@ -68,22 +68,20 @@ _HALF = replace(_PAPER, vehicle=replace(_BASE.vehicle, nhc_speed_factors=(0.02, 
 
 
 def test_nhc_halves_the_error_at_the_end_of_30s_outages():
-    """Simulated Xsens MTi (the paper's IMU grade), suburban-like drive, 4 outages of 30 s, 3 seeds.
-
-    The simulated car never slips; NHC sigmas half the paper's (see the slow test for the paper's).
-    """
-    med = _outage_end_errors(range(3), {"without": _BASE.without_constraints(), "half": _HALF})
-    assert med["half"] <= 0.5 * med["without"], med
+    """Simulated Xsens MTi (the paper's IMU grade), suburban-like drive, 4 outages of 30 s, 3 seeds, the
+    paper's NHC sigmas at the default 10 Hz. Measured: 20.8 m without, 8.1 m with NHC (0.39)."""
+    med = _outage_end_errors(range(3), {"without": _BASE.without_constraints(), "paper": _PAPER})
+    assert med["paper"] <= 0.5 * med["without"], med
 
 
 @pytest.mark.slow
 def test_nhc_outage_errors_8_seeds_paper_and_half_sigmas():
     """8 seeds, 32 outages. Measured pooled medians: without constraints 20.8 m; NHC with the paper's sigmas
-    [0.04, 0.08] x speed 10.5 m (ratio 0.51: the "at most half" target is narrowly missed); half the
-    paper's sigmas 8.4 m (0.40). The paper setting is guarded at its measured level."""
+    [0.04, 0.08] x speed at 10 Hz 7.8 m (0.38; once per epoch it was 10.5 m, 0.51); half the paper's
+    sigmas 5.9 m (0.28)."""
     med = _outage_end_errors(range(8), {"without": _BASE.without_constraints(), "paper": _PAPER, "half": _HALF})
     assert med["half"] <= 0.5 * med["without"], med
-    assert med["paper"] <= 0.52 * med["without"], med
+    assert med["paper"] <= 0.5 * med["without"], med
 
 
 def test_stop_tie_replaces_imu_factors_during_stops():
@@ -96,7 +94,9 @@ def test_stop_tie_replaces_imu_factors_during_stops():
     assert sol.stationary[gaps[0][3:-2]].all()
     causal, bld, _ = solve_causal(prob, p)
     kinds = [type(bld.graph.at(i)).__name__ for i in range(bld.graph.size())]
-    n_tied = int(np.sum(sol.stationary[1:] & sol.stationary[:-1]))
+    n_tied = int(bld.tied.sum())
+    # ties only inside stops (the first epochs of a stop are confirmed late and keep their IMU factor)
+    assert n_tied >= 20 and not np.any(bld.tied[1:] & ~(sol.stationary[1:] & sol.stationary[:-1]))
     assert kinds.count("CombinedImuFactor") == len(idx) - 1 - n_tied
     assert kinds.count("BetweenFactorPose3") == n_tied
     stop = gaps[0][-3]

@@ -154,23 +154,29 @@ def test_clock_jump_every_solver_path(sim_dir):
     assert sol.stats["outliers_rejected"]["code"] == 0
 
 
-def test_clock_jump_unrepaired_graph_breaks_chain_and_keeps_code(sim_dir):
-    """Without the repair (a jump the detector could not see), the graph's own jump handling must cope: the
-    clock chain is broken and the FDE tests the code against the restarted clock, not the old prediction."""
+@pytest.mark.parametrize("spec, solver", [("clock-jump:t=30", "fixed-lag"), ("clock-jump:t=30,phase=yes", "ekf")])
+def test_clock_jump_unrepaired_estimators_cope(sim_dir, spec, solver):
+    """Without the repair (a jump the detector could not see), the estimators' own jump handling must cope: the
+    clock chain is broken, the FDE tests the code against the restarted clock (not the old prediction), and the
+    GLONASS SD phase arcs restart (the phase need not have jumped: 1.7 km p95 in the graph before that)."""
     from fgo_nav.gnss.pairing import PairingParams, build_epochs
     from fgo_nav.pipeline import Campaign
 
-    camp = _camp(sim_dir, "clock-jump:t=30,phase=yes")
+    camp = _camp(sim_dir, spec)
     cfg = camp.cfg
     pp = PairingParams(systems=tuple(cfg.gnss.systems), max_base_age_s=cfg.gnss.max_base_age_s,
                        repair_clock_jumps=False)
     epochs = build_epochs(camp.rover, camp.nav, camp.base, np.asarray(cfg.inputs.base_position_ecef_m), pp)
     raw = dataclasses.replace(camp, epochs=epochs) if dataclasses.is_dataclass(camp) else Campaign(
         cfg, camp.rover, camp.nav, camp.base, epochs, camp.imu, camp.reference)
-    sol = solve(raw, MODE, "ekf")
+    tt = np.array([g.t_gps_s for g in epochs]) - epochs[0].t_gps_s
+    assert np.allclose(tt, np.round(tt), rtol=0, atol=1e-6)        # tags on the grid: nothing repaired
+    sol = solve(raw, MODE, solver)
     m = evaluate.evaluate(sol, raw.reference)
-    assert sol.stats["constraints"]["clock_resets"] == 1
-    assert m["horizontal_error_m"]["p95"] <= 1.2 * _baseline_p95(sim_dir, "ekf")
+    if solver == "ekf":
+        assert sol.stats["constraints"]["clock_resets"] == 1
+    assert sol.stats["outliers_rejected"]["code"] == 0
+    assert m["horizontal_error_m"]["p95"] <= 1.2 * _baseline_p95(sim_dir, solver)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -221,7 +227,7 @@ def test_power_failure_flag_breaks_every_arc(sim_dir):
 
 def test_gap_of_half_a_minute(sim_dir):
     spec = "gap:t=30,duration=30"
-    sol, _ = _check_within_20pct(sim_dir, spec, "fixed-lag")
+    sol, _ = _check_within_20pct(sim_dir, spec, "ekf")
     t = sol.t_gps_s - sol.t_gps_s[0]
     assert not np.any((t > 30.5) & (t < 59.5)) and t[-1] == pytest.approx(90.0)
 
@@ -248,7 +254,7 @@ def test_orbit_blunder_screened_out(sim_dir):
     assert all(g.sat_ok[g.sats.index(sat)] for g in clean.epochs if sat in g.sats)
     assert sum(int(np.sum(~g.sat_ok)) for g in clean.epochs) == sum(int(np.sum(~g.sat_ok)) for g in camp.epochs) - \
         len(rows)
-    _check_within_20pct(sim_dir, spec, "fixed-lag")
+    _check_within_20pct(sim_dir, spec, "ekf")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -311,7 +317,7 @@ def test_narrow_street(sim_dir):
     t = np.array([g.t_gps_s for g in camp.epochs]) - camp.epochs[0].t_gps_s
     n_in = [g.n for g, tt in zip(camp.epochs, t) if 30 <= tt <= 60]
     assert max(n_in) < 12
-    _check_within_20pct(sim_dir, spec, "fixed-lag")
+    _check_within_20pct(sim_dir, spec, "ekf")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -678,6 +678,12 @@ class GraphBuilder:
             if self.prev_state is not None and not first:
                 prediction = MotionPrediction(rx0 - self.prev_state.pos_ecef_m, self._prediction_cov(proc))
             decisions = self.slip_source(e, prediction) or {}
+            if proc.get("clock_reset"):
+                # a clock jump seen in the code need not be in the phase (u-blox): the GLONASS SD phase, which
+                # sees the clock, restarts its arcs (the DD phase does not see the clock at all)
+                decisions = dict(decisions)
+                for j in np.flatnonzero(np.asarray(e.systems) == "R"):
+                    decisions[(e.sats[j], str(e.bands[j]))] = SlipDecision(action=ARC_NEW, detected=True)
             self._add_phase(e, ok, keys, rx_nom, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma)
         for k in self.constant_keys:
             ts[k] = t
@@ -1222,7 +1228,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         each epoch's pose right after its update (online solvers; for batch, that of the forward pass, i.e.
         filtered and conservative). ``stats``: ``outliers_rejected`` {code, phase, doppler},
         ``fde_rejections`` [{t_gps_s, sat, band, kind}], ``solver_fallbacks`` and, for batch,
-        ``lm_iterations``/``lm_initial_error``/``lm_final_error``. Quality 6 marks IMU-only epochs.
+        ``lm_iterations``/``lm_initial_error``/``lm_final_error``, ``timing_s`` (CPU seconds per stage:
+        ``build``, ``fde``, ``update``, ``read`` and, for batch, ``lm``). Quality 6 marks IMU-only epochs.
     """
     if solver not in SOLVERS:
         raise ConfigError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}", key="solver")
@@ -1243,7 +1250,10 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         online = Isam2Solver(isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None))
     else:
         lag = params.lag_s if solver == "fixed-lag" else params.batch_forward_lag_s
-        online = FixedLagSolver(lag, isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None))
+        # reuse the factor slots the marginalisation frees: with an ever-growing factor array the update cost
+        # grew through the campaign (10 s lag: 5.2 ms median and 7.5 ms after 20 min, against a flat 3.6 ms)
+        online = FixedLagSolver(lag, isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None,
+                                                  find_unused_factor_slots=fix_hook is None))
     builder.max_key_age_s = online.max_key_age_s
     if solver == "isam2" and fix_hook is None and params.isam2_rekey_s:
         # full history: keep every variable's factor list short (GraphBuilder._rekey_constants)

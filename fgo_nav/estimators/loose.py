@@ -27,7 +27,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from factors.vehicle import NhcSlots, VehicleConstraintParams, epoch_constraints, nhc_rate_samples, optimize_with_nhc
 
-from ..immobility import EdgeTester, ImmobilityParams, detect_stationary
+from ..immobility import EdgeTester, ImmobilityParams, StopEdgeTracker, detect_stationary
 from ..records import ImuData
 
 log = logging.getLogger(__name__)
@@ -212,12 +212,10 @@ class _Builder:
         self.imu_flags = (detect_stationary(prob.imu, prob.t_gps_s, None, replace(p.immobility, edge_trim=False))
                           if (p.zupt or p.zaru or p.stop_tie) else np.zeros(len(prob.t_gps_s), bool))
         self.stationary = np.zeros(len(prob.t_gps_s), bool)
+        self.tied = np.zeros(len(prob.t_gps_s), bool)   # epochs tied to the previous one (no IMU factor)
         imm = p.immobility
-        self.edge = (EdgeTester(prob.imu, imm) if imm.edge_trim and prob.stationary is None
-                     and (p.zupt or p.zaru or p.stop_tie) else None)
-        self._run_start: int | None = None   # first epoch of the current stop (after arrival trimming)
-        self._deferred: list[int] = []       # first epochs of the stop awaiting their arrival-creep test
-        self._confirmed = False
+        self.edges = (StopEdgeTracker(EdgeTester(prob.imu, imm)) if imm.edge_trim and prob.stationary is None
+                      and (p.zupt or p.zaru or p.stop_tie) else None)
         self.speeds = np.full(len(prob.t_gps_s), np.nan)
 
     def _is_stationary(self, k: int, speed_mps: float) -> bool:
@@ -240,48 +238,15 @@ class _Builder:
         return bool(np.all(~np.isfinite(s) | (s < self.p.immobility.speed_threshold_mps)))
 
     def _edges(self, k: int, stat: bool) -> tuple[bool, list[int]]:
-        """Creep tests at both ends of a stop (:class:`fgo_nav.immobility.EdgeTester`).
-
-        Departure end, causal: an epoch continuing a stop must not have moved relative to the last epochs of
-        the stop. Arrival end: the first ``edge_max_epochs`` epochs of a stop are held back until
-        ``edge_ref_epochs`` later epochs of the same stop exist, then tested against them (from the first
-        on, as :func:`fgo_nav.immobility.trim_stop_edges`); their ZUPT/ZARU are added when confirmed.
+        """Creep tests at both ends of a stop (:class:`fgo_nav.immobility.StopEdgeTracker`).
 
         Returns:
             (flag of epoch k now, earlier epochs confirmed stationary at this epoch).
         """
-        imm = self.p.immobility
-        t = self.prob.t_gps_s
-        if stat and self._confirmed:
-            refs = np.arange(max(self._run_start, k - imm.edge_ref_epochs), k)
-            if refs.size and self.edge.moving(t[k], t[refs], t[self._run_start], t[k - 1]):
-                stat = False
-        if not stat:
-            self._run_start, self._deferred, self._confirmed = None, [], False
-            return False, []
-        if self._run_start is None:
-            self._run_start = k
-        if self._confirmed:
-            return True, []
-        self._deferred.append(k)
-        late: list[int] = []
-        while self._deferred and k >= self._deferred[0] + imm.edge_ref_epochs:
-            d = self._deferred[0]
-            refs = np.arange(d + 1, d + 1 + imm.edge_ref_epochs)
-            if self.edge.moving(t[d], t[refs], t[d + 1], t[k]):
-                self._deferred.pop(0)
-                self._run_start = d + 1
-                if len(self._deferred) == 0 or self._deferred[0] - self._run_start >= imm.edge_max_epochs:
-                    break
-                continue
-            late, self._deferred, self._confirmed = [x for x in self._deferred if x < k], [], True
-            break
-        if not self._deferred and not self._confirmed and self._run_start is not None \
-                and k - self._run_start >= imm.edge_max_epochs:
-            self._confirmed = True   # trimmed the most allowed: the rest of the stop is stationary
+        stat, late = self.edges.update(k, float(self.prob.t_gps_s[k]), stat)
         for d in late:
             self.stationary[d] = True
-        return self._confirmed, late
+        return stat, late
 
     def epoch(self, k: int, pose_guess: gtsam.Pose3, vel_guess: np.ndarray, bias_guess):
         """Factors and initial values of epoch k (returned graph = the new factors; also kept in self.graph)."""
@@ -301,7 +266,7 @@ class _Builder:
             new.add(gtsam.PriorFactorConstantBias(B(0), bias_guess, gtsam.noiseModel.Diagonal.Sigmas(bsig)))
         stat = self._is_stationary(k, float(np.linalg.norm(vel_guess)))
         late = []
-        if self.edge is not None:
+        if self.edges is not None:
             stat, late = self._edges(k, stat)
         self.stationary[k] = stat
         gyro_mean = _segment_gyro_mean(prob.imu, t[k - 1], t[k]) if k > 0 else None
@@ -314,6 +279,7 @@ class _Builder:
                                 zupt=p.zupt, zaru=p.zaru and k > 0, stop_tie=p.stop_tie, omega_body_radps=omega,
                                 nhc_samples=None if (self.nhc_samples is None or k == 0) else self.nhc_samples[k - 1],
                                 bias_guess=bias_guess, gravity_mps2=p.gravity_mps2)
+        self.tied[k] = con.tied
         if k > 0 and not con.tied:
             pim = gtsam.PreintegratedCombinedMeasurements(self.pp, bias_guess)
             _preintegrate(pim, prob.imu, t[k - 1], t[k])

@@ -10,6 +10,12 @@ ISAM2 parameters use per-variable relinearisation thresholds (pitfall 6): clocks
 the other linear nuisance variables get a huge threshold (they enter the factors linearly, relinearising
 them is pointless and was the cause of the latency spikes and memory growth), poses/velocities/biases the
 usual small ones.
+
+Speed notes (1 h campaign, benchmarks/bench_graph.py): the driver (graph.solve_graph) runs the causal online
+solvers with a wildfire threshold that stops the back-substitution at the re-eliminated top of the Bayes tree
+(the outputs are the newest states, which are always there), the fixed-lag smoother with
+``find_unused_factor_slots`` (otherwise the factor array and the update cost grow through the campaign), and
+reads single estimates through :func:`_estimate_isam` (the wrapper's ``calculateEstimateX(key)`` is O(size)).
 """
 
 from __future__ import annotations
@@ -150,6 +156,9 @@ class Isam2Solver:
         return self.isam.valueExists(key)
 
     def full_estimate(self) -> gtsam.Values:
+        """All estimates. With a large wildfire threshold (the driver's causal setting) the variables outside
+        the last re-eliminated part keep their older deltas (GTSAM_NOTES pitfall 7): re-solve before using
+        the history."""
         return self.isam.calculateEstimate()
 
 

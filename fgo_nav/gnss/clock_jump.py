@@ -59,17 +59,22 @@ class ClockJump:
     n_sats: int
 
 
-def _wavelengths(obs: ObsData, sats, band_index: int, glo_k: dict) -> np.ndarray:
+def _wavelengths(obs: ObsData, sats, band_index: int, glo_k: dict, cache: dict | None = None) -> np.ndarray:
     band = obs.bands[band_index]
     out = np.full(len(sats), np.nan)
+    cache = {} if cache is None else cache
     for i, s in enumerate(sats):
-        try:
-            k = glo_k.get(s) if s[0] == "R" else None
-            if s[0] == "R" and k is None:
-                continue
-            out[i] = C_MPS / carrier_frequency_hz(s[0], band, k, obs.signals.get((s[0], band)))
-        except (KeyError, ValueError):
-            continue
+        lam = cache.get((s, band_index))
+        if lam is None:
+            lam = np.nan
+            try:
+                k = glo_k.get(s) if s[0] == "R" else None
+                if s[0] != "R" or k is not None:
+                    lam = C_MPS / carrier_frequency_hz(s[0], band, k, obs.signals.get((s[0], band)))
+            except (KeyError, ValueError):
+                pass
+            cache[(s, band_index)] = lam
+        out[i] = lam
     return out
 
 
@@ -89,6 +94,7 @@ def detect_clock_jumps(obs: ObsData, glo_k: dict | None = None, tol_ms: float = 
     prev = None          # (sats array, code, phase, doppler, lli, t)
     prev_rate = None     # (sats, code rate) for the second-difference fallback
     tol_m = tol_ms * MS_M
+    lam_cache: dict = {}
     for ep in obs.epochs:
         sats = np.asarray(ep.sats)
         code = np.asarray(ep.code_m, float)[:, 0]
@@ -99,7 +105,7 @@ def detect_clock_jumps(obs: ObsData, glo_k: dict | None = None, tol_ms: float = 
             continue
         dt = cur[5] - prev[5]
         common, ia, ib = np.intersect1d(prev[0], sats, return_indices=True)
-        lam = _wavelengths(obs, common, 0, glo_k)
+        lam = _wavelengths(obs, common, 0, glo_k, lam_cache)
         d_p = cur[1][ib] - prev[1][ia]
         pred = -lam * 0.5 * (prev[3][ia] + cur[3][ib]) * dt
         if prev_rate is not None:
@@ -161,6 +167,7 @@ def repair_clock_jumps(obs: ObsData, glo_k: dict | None = None, **detect_kw) -> 
     phase_ms = np.cumsum([j.jump_ms if j.phase_jumped else 0 for j in jumps])
     epochs = []
     lam_cache: dict = {}
+    lam_sat: dict = {}
     for ep in obs.epochs:
         k = int(np.searchsorted(t_j, ep.t_gps_s, side="right")) - 1
         if k < 0:
@@ -172,7 +179,8 @@ def repair_clock_jumps(obs: ObsData, glo_k: dict | None = None, **detect_kw) -> 
             key = tuple(ep.sats)
             lam = lam_cache.get(key)
             if lam is None:
-                lam = np.column_stack([_wavelengths(obs, ep.sats, b, glo_all) for b in range(len(obs.bands))])
+                lam = np.column_stack([_wavelengths(obs, ep.sats, b, glo_all, lam_sat)
+                                       for b in range(len(obs.bands))])
                 lam_cache = {key: lam}
             phase = phase - phase_ms[k] * MS_M / lam
         epochs.append(dataclasses.replace(ep, t_gps_s=float(ep.t_gps_s) - code_ms[k] * 1e-3, code_m=code,

@@ -74,19 +74,21 @@ def test_half_cycle_state_on_base_is_not_a_slip():
             assert d.action == ARC_CONTINUE and d.slip_cycles == 0.0 and not d.lli
 
 
-def test_lli_only_links_channels_without_base_satellite_position():
+@pytest.mark.parametrize("method", ["lli-only", "csdr"])
+def test_channels_without_base_satellite_position_are_linked(method):
     n = 8
     sim = SlipSim(23, n_sats=n)
     z, zi = _zeros(n)
-    det = CycleSlipDetector(CycleSlipParams(method="lli-only"))
+    det = CycleSlipDetector(CycleSlipParams(method=method))
     for k in range(4):
         if k:
             sim.advance(1.0)
         ep = sim.observe(z, z, zi, zi)
         ep.base_sat_pos_ecef_m[3] = np.nan      # unhealthy: the pairing gives the base side no position
+        ep.base_sat_clk_s[3] = np.nan
         d = det.process(ep, None, sim.x)
         if k:
-            assert all(x.action == ARC_CONTINUE for x in d.values())
+            assert all(x.action == ARC_CONTINUE and x.slip_cycles == 0.0 for x in d.values())
 
 
 def test_bootstrap_leaves_a_non_integer_value_float_and_fixes_the_others():
@@ -246,3 +248,23 @@ def test_ucr_excerpt_lli_only_new_arcs_only_at_flags(ucr_excerpt):
                 unexplained += 1
         prev = now
     assert unexplained == 0
+
+
+def test_variance_factor_estimates_the_true_phase_noise():
+    # the generator's phase noise is 3 mm, the detector's a-priori model 5 mm: factor (3/5)^2 = 0.36,
+    # somewhat less because the confirmed S sets are the ones that passed the test
+    n = 12
+    sim = SlipSim(25, n_sats=n, phase_noise_m=0.003)
+    z, zi = _zeros(n)
+    det = CycleSlipDetector(CycleSlipParams())
+    assert det.variance_factor() == 1.0
+    det.process(sim.observe(z, z, zi, zi), None, sim.x)
+    for _ in range(80):
+        x0 = sim.x.copy()
+        sim.advance(1.0)
+        pred = MotionPrediction(sim.x - x0, np.eye(3) * 0.03**2)
+        det.process(sim.observe(z, z, zi, zi), pred, sim.x)
+    assert 0.25 <= det.variance_factor("rover") <= 0.45
+    assert 0.25 <= det.variance_factor("base") <= 0.45
+    off = CycleSlipDetector(CycleSlipParams(repair_variance_window=0))
+    assert off.variance_factor() == 1.0
