@@ -3,6 +3,10 @@
 Run: ``cd /work/main && python3 benchmarks/bench_cycle_slip.py``. Prints the median and 95th percentile
 of the wall time and of the thread CPU time (immune to other processes sharing the cores) of
 ``CycleSlipDetector.process`` per epoch [ms]; the target is < 2 ms (median).
+
+``--sim``: also simulates 600 s urban-canyon and suburban campaigns (seeds 0 and 1) and scores the
+detector against events.csv with and without aiding (:func:`fgo_nav.slip_report.run_on_simulation`).
+``--ucr``: decision counts of the three methods on the first 600 epochs of the real ucr drive.
 """
 
 from __future__ import annotations
@@ -59,5 +63,80 @@ def main() -> None:
               f"CPU median {np.median(cpu_ms):.3f} ms  p95 {np.percentile(cpu_ms, 95):.3f} ms")
 
 
+def _ratio(a, b) -> str:
+    return f"{a}/{b} = {a / b:.4f}" if b else f"{a}/0"
+
+
+def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0) -> None:
+    """Detection, false alarms (direct and reflected signals apart) and repair on simulated campaigns."""
+    from fgo_nav.sim.campaign import simulate_campaign
+    from fgo_nav.slip_report import run_on_simulation
+
+    for scenario in ("urban-canyon", "suburban"):
+        for seed in seeds:
+            d = out_root / f"{scenario}_{seed}"
+            if not (d / "events.csv").exists():
+                simulate_campaign(d, scenario=scenario, seed=seed, duration_s=duration_s)
+            for aided in (True, False):
+                r, _ = run_on_simulation(d, aided=aided, params=CycleSlipParams(inertial_aiding=aided))
+                clean = r["satellite_epochs"] - r["injected"]
+                nlos_clean = r["nlos_satellite_epochs"] - r["nlos_injected"]
+                print(f"{scenario} seed {seed} {'aided' if aided else 'unaided'}: "
+                      f"detected {_ratio(r['detected'], r['injected'])}; false alarms: direct signals "
+                      f"{_ratio(r['false_alarms'] - r['nlos_false_alarms'], clean - nlos_clean)}, reflected "
+                      f"(flagged phase faults) {_ratio(r['nlos_false_alarms'], nlos_clean)}, all "
+                      f"{_ratio(r['false_alarms'], clean)}; >=5 slip-free: exact "
+                      f"{_ratio(r['ge5_repaired_exact'], r['ge5_detected'])}, wrong "
+                      f"{_ratio(r['ge5_repaired_wrong'], r['ge5_detected'])}; direct-signal slips: exact "
+                      f"{_ratio(r['ge5_los_repaired_exact'], r['ge5_los_detected'])}, wrong "
+                      f"{_ratio(r['ge5_los_repaired_wrong'], r['ge5_los_detected'])}; integer ties of reflected "
+                      f"phases {r['nlos_repaired_wrong']}; re-acquisitions exact "
+                      f"{_ratio(r['relocks_repaired_exact'], r['relocks'])}, wrong {r['relocks_wrong']}", flush=True)
+
+
+def ucr_counts(n_epochs: int = 600) -> None:
+    """New arcs, float ties and repairs per method on the first epochs of the real ucr drive."""
+    import tempfile
+
+    from fgo_nav.config import load_config
+    from fgo_nav.pipeline import load_campaign
+
+    data = ROOT.parent / "shared" / "data" / "ucr_riverside_rtk"
+    toml = (f'[inputs]\nrover_obs = "{data / "COM3_200712.obs.gz"}"\nbase_obs = "{data / "rbst0711base.obs.gz"}"\n'
+            f'nav = ["{data / "COM3_200712.nav.gz"}"]\n'
+            "base_position_ecef_m = [-2430697.636, -4704189.056, 3544329.070]\n"
+            '[gnss]\nsystems = ["G", "E"]\n[solver]\nmode = "float-rtk"\n')
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / "ucr.toml"
+        p.write_text(toml)
+        epochs = load_campaign(load_config(p)).epochs[:n_epochs]
+    for method in ("csdr", "lli-only", "reset"):
+        det = CycleSlipDetector(CycleSlipParams(method=method))
+        c = dict(all_new=0, all_float=0, usable=0, new=0, float=0, repaired_nonzero=0, lli=0)
+        for ep in epochs:
+            d = det.process(ep)
+            usable = {(s, str(b)) for s, b, ok in zip(ep.sats, ep.bands, ep.sat_ok) if ok}
+            for key, x in d.items():
+                c["all_new"] += x.action == "new_arc"
+                c["all_float"] += x.action == "continue_float"
+                if key in usable:
+                    c["usable"] += 1
+                    c["new"] += x.action == "new_arc"
+                    c["float"] += x.action == "continue_float"
+                    c["repaired_nonzero"] += x.repaired_integer and x.slip_cycles != 0.0
+                    c["lli"] += x.lli
+        print(f"ucr first {len(epochs)} epochs, {method}: all channels: {c['all_new']} new arcs, {c['all_float']} "
+              f"float ties; healthy channels ({c['usable']} channel-epochs): {c['new']} new arcs, {c['float']} float, "
+              f"{c['repaired_nonzero']} integer-repaired slips, {c['lli']} LLI-flagged; case b epochs "
+              f"{det.stats.get('case_b', 0)}", flush=True)
+
+
 if __name__ == "__main__":
     main()
+    if "--ucr" in sys.argv:
+        ucr_counts()
+    if "--sim" in sys.argv:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            sim_campaigns(Path(tmp))

@@ -8,7 +8,11 @@ Usage::
 Without an existing campaign directory (holding config.toml) one is simulated there first (about a minute
 for an hour). Prints, per mode: wall time, real-time factor (campaign duration / wall time, target >= 100),
 per-epoch latency percentiles, and the cost of the mechanisation alone (IMU samples per second). The CPU
-time of the process is printed too: on a shared machine the wall time includes waiting for a core.
+time of the process is printed too (and the real-time factor on it): on a shared machine the wall time
+includes waiting for a core.
+
+Filter defaults (``EkfParams()``): the vehicle constraints on, with the IMU-rate NHC of
+``factors.vehicle.VehicleConstraintParams.nhc_rate_hz``; measurements through one linearised system per epoch.
 """
 
 from __future__ import annotations
@@ -71,7 +75,8 @@ def main() -> None:
         sol = ekf.solve_ekf(camp.epochs, camp.imu, params, mode, init=init)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         lat = np.asarray(sol.epoch_latency_s) * 1e3
-        print(f"{mode:14s} wall {wall:7.1f} s (cpu {cpu:6.1f} s)  real-time x{dur / wall:6.1f}  latency p50 {np.percentile(lat, 50):.1f} "
+        print(f"{mode:14s} wall {wall:7.1f} s (cpu {cpu:6.1f} s)  real-time x{dur / wall:6.1f} wall, "
+              f"x{dur / cpu:6.1f} cpu  latency p50 {np.percentile(lat, 50):.1f} "
               f"p95 {np.percentile(lat, 95):.1f} p99 {np.percentile(lat, 99):.1f} ms  rejected "
               f"{sol.stats['outliers_rejected']}")
 

@@ -55,7 +55,7 @@ def _matrtklib_config(tmp: Path) -> Path:
 rover_obs = "{d / 'rover.obs.gz'}"
 base_obs = "{d / 'base.obs.gz'}"
 nav = ["{d / 'base.nav.gz'}"]
-base_position_ecef_m = [{base[0]!r}, {base[1]!r}, {base[2]!r}]
+base_position_ecef_m = [{float(base[0])!r}, {float(base[1])!r}, {float(base[2])!r}]
 reference = "{ref}"
 
 [gnss]

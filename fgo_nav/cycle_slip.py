@@ -149,6 +149,14 @@ class CycleSlipParams:
             covariance of the float slips is scaled by it for the integer repair only (detection keeps the
             a-priori model). 0: a-priori covariance (factor 1).
         repair_variance_bounds: the factor is clipped to this range and used once 10 epochs are pooled.
+        detection_variance_factor: also scale the phase variances of the step-2 tests by the factor.
+            Off: on the simulated campaigns it raised the aided detection to 99.3-100 % (1-cycle slips at
+            26-29 dB-Hz), but on the real ucr drive, whose time-differenced phase has heavy multipath tails,
+            it sent 258 instead of 28 slip-free channel-epochs (of 8205) to float ties.
+        repair_value_pfa: false-alarm rate of the per-value residual test of the repair (a value failing
+            it stays float). 0.05 cut the integer ties of reflected phases by 30 % on the simulated
+            campaigns but rejected 6 % of the genuine integers on the synthetic base-slip test; 0.001 keeps
+            those (1 %).
         nonint_hold_s: a rover channel whose slip estimate failed the integer test (a non-integer phase
             jump: reflection, multipath) is not integer-fixed for this long afterwards (its slips stay
             float) [s]; 0: off (default: on the simulated urban canyon, seed 0, 10 s removed 34 of 179
@@ -184,6 +192,7 @@ class CycleSlipParams:
     repair_variance_bounds: tuple[float, float] = (0.1, 4.0)
     nonint_hold_s: float = 0.0
     detection_variance_factor: bool = False
+    repair_value_pfa: float = 0.001
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -208,6 +217,15 @@ class CycleSlipParams:
                               section="cycle_slip", key="weighting")
         if self.min_s_size < 1:
             raise ConfigError(f"must be >= 1, got {self.min_s_size}", section="cycle_slip", key="min_s_size")
+        if not 0.0 < self.repair_value_pfa < 1.0:
+            raise ConfigError(f"must be in (0, 1), got {self.repair_value_pfa}", section="cycle_slip",
+                              key="repair_value_pfa")
+        lo, hi = self.repair_variance_bounds
+        if not 0.0 < lo <= hi:
+            raise ConfigError(f"expected 0 < low <= high, got {self.repair_variance_bounds}", section="cycle_slip",
+                              key="repair_variance_bounds")
+        if self.repair_variance_window < 0 or self.nonint_hold_s < 0:
+            raise ConfigError("repair_variance_window and nonint_hold_s must be >= 0", section="cycle_slip")
 
 
 @lru_cache(maxsize=256)
@@ -226,7 +244,8 @@ def _phi(x: np.ndarray) -> np.ndarray:
 
 def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: float, min_success: float,
                   pfa: float, allowed: np.ndarray | None = None,
-                  rejected: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+                  rejected: np.ndarray | None = None,
+                  value_pfa: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Integer bootstrapping of float values with a success-rate bound and a residual test.
 
     Sequential conditional rounding, always fixing next the value with the smallest CONDITIONAL
@@ -247,6 +266,7 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
         allowed: values that may be fixed (default all).
         rejected: optional boolean output array (m,), set where a value failed its own residual test
             (precise enough to be tested, yet not near a grid point: a non-integer jump).
+        value_pfa: false-alarm rate of that per-value test (default ``pfa``).
 
     Returns:
         ``(fixed, z, success_rate)``: boolean mask of the fixed values, the fixed values (meaningful
@@ -275,7 +295,7 @@ def bootstrap_fix(a: np.ndarray, q: np.ndarray, grid: np.ndarray, max_sigma: flo
         if p_next < min_success:
             break
         zj = np.round(cu[j])
-        if (cu[j] - zj) ** 2 / var_j > _chi2_thr(1, pfa):
+        if (cu[j] - zj) ** 2 / var_j > _chi2_thr(1, value_pfa if value_pfa is not None else pfa):
             rem[j] = False
             if rejected is not None:
                 rejected[j] = True
@@ -902,7 +922,7 @@ class CycleSlipDetector:
             self.stats["nonint_held"] = self.stats.get("nonint_held", 0) + int(hold.sum())
             allowed = ~hold if allowed is None else (np.asarray(allowed, bool) & ~hold)
         fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa,
-                                    allowed, rej)
+                                    allowed, rej, p.repair_value_pfa)
         if keys is not None:
             for j in np.flatnonzero(rej):
                 self._nonint[keys[j]] = t

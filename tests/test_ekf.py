@@ -329,7 +329,8 @@ def test_one_graph_linearisation_equals_the_per_factor_path_on_every_epoch(zero_
 
     monkeypatch.setattr(ekf._Filter, "linear_system", both)
     ekf.solve_ekf(camp.epochs[:25], camp.imu, _params(camp), "float-rtk-ins", init=init)
-    assert len(checked) >= 24 and min(checked) > 10
+    # every epoch's GNSS system (tens of rows) and the vehicle-constraint updates (one factor each)
+    assert sum(n > 10 for n in checked) >= 24 and any(n == 1 for n in checked)
 
 
 def test_innovation_test_makes_the_same_decisions_as_the_fde_module():
@@ -378,3 +379,23 @@ def test_ekf_path_reports_cycle_slips_like_the_graph_path(zero_noise):
     assert sol.stats["cs_free_rate"]
     assert len(seen) == len(camp.epochs) and all(b for a, b in seen[1:]) and all(a for a, b in seen[1:])
     assert "cycle_slips" not in pipeline.solve(camp, "gnss-ins", "ekf").stats
+
+
+def test_nhc_rate_rows_in_chunks_equal_the_per_interval_rows(zero_noise):
+    """The filter's chunked :func:`factors.vehicle.nhc_rate_samples` (one call for the coming intervals) gives the
+    rows of the one-interval call, keeps an outage-length interval out of a chunk, and recomputes when the gyro
+    bias estimate moves."""
+    camp, _ = zero_noise
+    t = np.array([e.t_gps_s for e in camp.epochs], float)
+    t = np.r_[t[:20], t[20] + 12.0, t[21:30] + 12.0]           # a 13 s interval (an outage) at index 20
+    cache = ekf._NhcRateCache(camp.imu, 10.0, chunk=16)
+    cache.t_epochs = t
+    bias = np.r_[0.01, -0.02, 0.005, 1e-3, -2e-3, 5e-4]
+    for k in list(range(1, 25)):
+        got = cache.get(t[k - 1], t[k], bias)
+        ref = fv.nhc_rate_samples(camp.imu, [t[k - 1]], [t[k]], 10.0, bias)[0]
+        for name in ("tau_s", "Q", "P", "U", "G", "omega_radps"):
+            assert np.allclose(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-12), (k, name)
+    assert cache.n_computed == 4          # [1, 17), [17, 20), the outage alone, then [21, ...)
+    cache.get(t[24], t[25], bias + np.r_[0, 0, 0, 2e-3, 0, 0])
+    assert cache.n_computed == 5

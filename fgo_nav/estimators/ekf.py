@@ -16,7 +16,8 @@ One filter, every mode:
 Measurements are NOT re-derived here. The graph's :class:`~fgo_nav.estimators.graph.GraphBuilder` builds
 each epoch's GNSS factors (same selection, masks, weighting, reference satellites, ambiguity arcs from the
 slip decisions and GLONASS ties as the factor graph) and :mod:`factors.vehicle` the ZUPT/NHC/ZARU factors;
-every factor is linearised at the predicted state with ``factor.linearize(values)``, whose whitened
+the factors are linearised at the predicted state (all of an epoch's GNSS factors in one
+``NonlinearFactorGraph.linearize`` read back as one dense system, :meth:`_Filter.linear_system`), whose whitened
 Jacobian ``A`` and right-hand side ``b`` are the EKF's ``H`` and innovation (``A dx = b`` with
 ``b = -whitened error``, i.e. measured minus predicted; ``R = I``). The GTSAM tangent of the ``Pose3``
 nav_T_body key is ``[dtheta_body, dt_body]`` with ``R' = R Exp(dtheta)`` and ``t' = t + R dt``; with the

@@ -161,9 +161,10 @@ class GraphParams:
         lag_s: fixed-lag smoother lag [s]; batch_forward_lag_s: lag of the forward (FDE/initialisation) pass
             of the batch solver.
         fde: innovation tests on (pfa_global, pfa_local paper 0.2/0.03); fde_min_keep: minimum rows kept.
-        fde_max_reject: when the test at the prediction would reject more rows than this, the prediction
-            (not the measurements) is taken to be at fault and the epoch is re-tested with its state
-            covariance inflated, at most this many rows then rejected ([fde] max_rejections; None: off).
+        fde_max_reject: without an IMU (constant-acceleration model), when the test at the prediction would
+            reject more rows than this, the prediction (not the measurements) is taken to be at fault and the
+            epoch is re-tested with its state covariance inflated, at most this many rows then rejected
+            ([fde] max_rejections; None: off).
         robust: None, "huber" or "cauchy" on the GNSS factors; robust_k: kernel parameter (whitened units).
         batch_max_iterations: LM iterations.
         isam2_rekey_s: with the ``isam2`` solver, ambiguity arcs, the base-drift offset O and the inter-system
@@ -1165,11 +1166,14 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     rej = fde_mod.innovation_test(a_rows, r, pm, params.fde_pfa_global, params.fde_pfa_local,
                                   min_keep=params.fde_min_keep)
     limit = params.fde_max_reject
-    if limit is not None and len(rej) > limit:
+    if limit is not None and len(rej) > limit and "ca" in inc.process_cov:
         # A cascade (ucr: 12-30 of 35-43 rows at once, all kinds) means the PREDICTION is off, not the
         # measurements: hard braking beyond the constant-acceleration model put the predicted position 0.3-0.6 m
         # and velocity 0.5-0.9 m/s away (3 sigma), every phase row failed and good rows were thrown away one
         # by one. Re-test with the epoch's state made diffuse: what remains is the rows' mutual consistency.
+        # Only for the constant-acceleration model: an IMU prediction over one epoch is good to centimetres,
+        # and there a cascade means many bad rows (simulated urban canyon, NLOS: the diffuse re-test let them
+        # in and fixed-lag p95 went from 11 m to 37 m).
         pm2 = _diffuse_epoch_state(pm, idx, keys)
         rej = fde_mod.innovation_test(a_rows, r, pm2, params.fde_pfa_global, params.fde_pfa_local,
                                       min_keep=params.fde_min_keep, max_reject=limit)
@@ -1247,7 +1251,10 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         # the output is causal (the newest state, always in the re-eliminated top of the Bayes tree): do not
         # back-substitute into the untouched past (wildfire), it cost O(campaign) an epoch (4-7 ms after
         # 10 min) and doubled the memory growth, for the same outputs (bench_graph.py)
-        online = Isam2Solver(isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None))
+        # and check relinearisation from the top down only (the full check scans every variable of the
+        # campaign each update: 5.9 ms against 3.2 ms median after 30 min, same outputs)
+        online = Isam2Solver(isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None,
+                                          partial_check=fix_hook is None))
     else:
         lag = params.lag_s if solver == "fixed-lag" else params.batch_forward_lag_s
         # reuse the factor slots the marginalisation frees: with an ever-growing factor array the update cost

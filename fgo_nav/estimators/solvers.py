@@ -169,6 +169,10 @@ class FixedLagSolver(Isam2Solver):
 
     def __init__(self, lag_s: float, params: gtsam.ISAM2Params | None = None):
         self._params = params or isam2_params()
+        # reuse the slots of marginalised factors (GTSAM's own default for this smoother): without it the
+        # factor vectors grow by every factor ever added (~48 null slots per epoch, measured), i.e. memory and
+        # per-update cost grow with the campaign length (benchmarks/bench_long.py)
+        self._params.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(float(lag_s), self._params)
         self.lag_s = float(lag_s)
         # keys older than this may already be marginalised: the builder must not reuse them

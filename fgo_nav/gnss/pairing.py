@@ -32,8 +32,8 @@ class PairingParams:
         systems: constellations kept.
         max_base_age_s: largest |rover time - base time| accepted for a pair.
         approx_rover_pos_ecef_m: starting point of the rough position (else the header's, else Earth's centre).
-        repair_clock_jumps: detect millisecond receiver-clock jumps of rover and base and align the phase with
-            the code where only the code jumped (:mod:`fgo_nav.gnss.clock_jump`).
+        repair_clock_jumps: detect millisecond receiver-clock jumps of rover and base and remove them from tags,
+            code and phase (:mod:`fgo_nav.gnss.clock_jump`).
         blunder_m: a satellite whose code residual from the rough position exceeds this (and 10 times the
             median residual) is marked unusable at that epoch (a broken orbit or clock in the broadcast
             ephemeris, which no weighting handles) [m]; None disables the check.
@@ -213,10 +213,10 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
         n_ok += int(np.sum(ok))
         clk = _band_clock(states, sys_arr, band_arr, lam)
         code_corr = np.where(ok, code + C_MPS * clk, np.nan)
-        x, _ = rough_position(np.where(ok[:, None], states.pos_ecef_m, np.nan), code_corr, sys_arr,
-                              x_prev if x_prev is not None else None)
+        x, clk_sys = rough_position(np.where(ok[:, None], states.pos_ecef_m, np.nan), code_corr, sys_arr,
+                                    x_prev if x_prev is not None else None)
         if x is not None and params.blunder_m is not None:
-            bad = _screen_blunders(states.pos_ecef_m, code_corr, sys_arr, ok, x, params.blunder_m)
+            bad = _screen_blunders(states.pos_ecef_m, code_corr, sys_arr, ok, x, clk_sys, params.blunder_m)
             if bad.any():
                 log.info("t=%.1f: %s excluded (code residual beyond %.0f m: broken broadcast orbit or clock?)",
                          ep.t_gps_s, ", ".join(sats[j] for j in np.flatnonzero(bad)), params.blunder_m)
@@ -267,16 +267,21 @@ def build_epochs(rover: ObsData, nav: NavData, base: ObsData | None = None, base
     return out
 
 
-def _screen_blunders(sat_pos, code_corr, systems, ok, x, thr_m: float, max_out: int = 3) -> np.ndarray:
+def _screen_blunders(sat_pos, code_corr, systems, ok, x, clk_sys: dict, thr_m: float, max_out: int = 3) -> np.ndarray:
     """Satellites whose code disagrees with all the others by more than ``thr_m`` (and 10 times the median
-    deviation): one at a time, worst first, re-solving the rough position without it."""
+    deviation): one at a time, worst first, re-solving the rough position without it. The first test uses the
+    rough position already solved with all satellites (``x``, ``clk_sys``), so a clean epoch costs one residual
+    evaluation."""
     bad = np.zeros(len(ok), bool)
-    for _ in range(max_out):
+    for it in range(max_out):
         use = ok & ~bad & np.isfinite(code_corr)
         if use.sum() < 6:
             break
-        x1, clk = rough_position(np.where(use[:, None], sat_pos, np.nan), np.where(use, code_corr, np.nan),
-                                 systems, x)
+        if it == 0:
+            x1, clk = x, clk_sys
+        else:
+            x1, clk = rough_position(np.where(use[:, None], sat_pos, np.nan), np.where(use, code_corr, np.nan),
+                                     systems, x)
         if x1 is None:
             break
         tau = np.linalg.norm(sat_pos - x1, axis=1) / C_MPS

@@ -49,6 +49,9 @@ Files (all times ``t_gps_s``; one row per line, comma separated, a header line):
   types ``slip`` (at one epoch, size in cycles), ``loss_of_lock`` (from the first epoch without the signal to
   its re-acquisition epoch, where the LLI is set; size = new minus old ambiguity), ``outage`` (a tunnel: no
   satellite at all; these epochs are absent from rover.obs) and ``nlos`` (a run of reflected-only reception).
+* ``faults.csv`` (only with ``faults=``): the fault switches applied (:mod:`fgo_nav.sim.faults`: receiver clock
+  jumps, epoch flags, duplicated/out-of-order epochs, gaps, broken ephemerides, base dropouts, degenerate
+  geometry), with their parameters as resolved.
 * ``config.toml``: every section in full (``config_to_toml``), inputs relative to the folder, the simulated
   IMU noise, lever arm, gravity and clock h-parameters, ``[simulation]`` with the scenario, seed, the
   nav-frame origin, ``earth_rotation`` and the realised turn-on biases.
