@@ -95,7 +95,7 @@ def _solve(a, solver: str) -> None:
     ref_path = cfg.inputs.reference
     cfg = dataclasses.replace(cfg, inputs=dataclasses.replace(cfg.inputs, reference=None))
     m_start = rss_mb()
-    c0, t0 = time.process_time(), time.perf_counter()
+    c0 = time.process_time()
     camp = pipeline.load_campaign(cfg, need_base=a.mode in MODES_WITH_BASE,
                                   need_imu=a.mode in MODES_WITH_IMU)
     n = len(camp.epochs)

@@ -322,9 +322,8 @@ def test_narrow_street(sim_dir):
 
 # --------------------------------------------------------------------------------------------------
 # The full matrix (every fault in every solver)
-MATRIX = ["clock-jump:t=30", "clock-jump:t=30,phase=yes,receiver=base", "power-failure", "cycle-slip-records",
-          "event", "duplicate-epochs", "out-of-order", "gap:t=30,duration=30", "unhealthy", "orbit-blunder",
-          "single-sat-constellation", "narrow-street"]
+MATRIX = ["clock-jump:t=30", "clock-jump:t=30,phase=yes,receiver=base", "cycle-slip-records",
+          "event", "duplicate-epochs", "out-of-order", "unhealthy", "orbit-blunder", "single-sat-constellation"]
 
 
 @pytest.mark.slow
@@ -354,7 +353,23 @@ def test_base_dropout_batch_bound(sim_dir):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("solver", ["batch", "isam2", "fixed-lag", "ekf"])
-@pytest.mark.parametrize("n", [0, 1, 2, 3])
-def test_degenerate_matrix(sim_dir, n, solver):
-    sol, _ = _run(sim_dir, f"few-sats:n={n}", solver)
+@pytest.mark.parametrize("spec", ["gap:t=30,duration=30", "power-failure", "narrow-street", "few-sats:n=0",
+                                  "few-sats:n=1", "few-sats:n=2", "few-sats:n=3"])
+def test_arc_breaking_faults_matrix(sim_dir, spec, solver):
+    """A gap, a power failure (RINEX: every phase may have slipped) or a window with too few satellites for the
+    phase: the solution rides on the IMU (drift bounded by the MEMS IMU) and the ambiguities start afresh. The bound that holds (not 20 % of the clean
+    campaign, whose p95 is set by one continuous convergence): online solvers, from 5 s after the window, the
+    p95 of a fresh float convergence (within 20 % of the clean run's campaign p95, which includes its own);
+    batch, which smooths the clean run's ambiguities over all 90 s, within 20 % of the fixed-lag clean run."""
+    logging.getLogger("fgo_nav").setLevel(logging.ERROR)
+    sol, p95 = _run(sim_dir, spec, solver)
     assert np.all(np.isfinite(sol.pos_ecef_m))
+    t = sol.t_gps_s - sol.t_gps_s[0]
+    h = _h_errors(sol, _camp(sim_dir, spec).reference)
+    f = parse_fault(spec)
+    t_end = f.get("t") + (f.get("duration") or 0.0)
+    assert np.max(h[(t >= f.get("t")) & (t <= t_end + 1.0)]) < 5.0
+    if solver == "batch":
+        assert p95 <= 1.2 * _baseline_p95(sim_dir, "fixed-lag")
+    else:
+        assert np.percentile(h[t >= t_end + 5.0], 95) <= 1.2 * _baseline_p95(sim_dir, solver)

@@ -242,6 +242,9 @@ class GraphFixHook:
         if self.fixer.holds and phase:
             try:
                 vals = _values_for(phase, online)
+                # a failed test makes the epoch float even when the worst row is on a float arc (nothing to
+                # release): its fixed solution is not validated
+                rec.residual_failed = not _residuals_consistent(phase, vals, self.residual_alpha)
                 released = self.fixer.check_residuals(phase, vals, t, self.residual_alpha)
             except RuntimeError:
                 released = []
@@ -253,7 +256,8 @@ class GraphFixHook:
         new_graph = gtsam.NonlinearFactorGraph()
         res = None
         arcs_ok = [a for a in arcs if online.has(a.key)]
-        if self._needs_search(arcs_ok):
+        # no search on an epoch whose residual test just failed (an outlier or slip would bias the float)
+        if not rec.residual_failed and self._needs_search(arcs_ok):
             self.stats["attempts"] += 1
             try:
                 res = self.fixer.try_fix(online, online, arcs_ok, t)
