@@ -21,11 +21,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fgo_nav import evaluate  # noqa: E402
-from fgo_nav.config import load_config  # noqa: E402
-from fgo_nav.pipeline import load_campaign, solve  # noqa: E402
-from fgo_nav.sim.campaign import simulate_campaign  # noqa: E402
-from fgo_nav.sim.faults import FAULT_KINDS  # noqa: E402
+from fgo_nav import evaluate
+from fgo_nav.config import load_config
+from fgo_nav.pipeline import load_campaign, solve
+from fgo_nav.sim.campaign import simulate_campaign
+from fgo_nav.sim.faults import FAULT_KINDS
 
 
 def run_one(out: Path, scenario: str, seed: int, duration: float, fault, mode: str, solvers, max_base_age_s=None):

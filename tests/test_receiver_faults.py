@@ -279,7 +279,7 @@ def test_base_dropout_falls_back_and_resumes(sim_dir, solver):
 @pytest.mark.parametrize("n, solver", [(0, "ekf"), (1, "fixed-lag"), (3, "ekf")])
 def test_few_satellites_keep_going_and_recover(sim_dir, n, solver):
     spec = f"few-sats:n={n}"
-    sol, p95 = _run(sim_dir, spec, solver)
+    sol, _ = _run(sim_dir, spec, solver)
     assert np.all(np.isfinite(sol.pos_ecef_m))
     camp = _camp(sim_dir, spec)
     t = sol.t_gps_s - sol.t_gps_s[0]

@@ -110,7 +110,7 @@ def detect_clock_jumps(obs: ObsData, glo_k: dict | None = None, tol_ms: float = 
         pred = -lam * 0.5 * (prev[3][ia] + cur[3][ib]) * dt
         if prev_rate is not None:
             # fallback without Doppler: the previous code rate (second difference of the code)
-            cr, ja, jb = np.intersect1d(prev_rate[0], common, return_indices=True)
+            _, ja, jb = np.intersect1d(prev_rate[0], common, return_indices=True)
             alt = np.full(common.size, np.nan)
             alt[jb] = prev_rate[1][ja] * dt
             pred = np.where(np.isfinite(pred), pred, alt)
@@ -119,7 +119,7 @@ def detect_clock_jumps(obs: ObsData, glo_k: dict | None = None, tol_ms: float = 
         jumped = None
         if ok.sum() >= 2:
             med = float(np.median(r[ok]))
-            j_ms = int(round(med / MS_M))
+            j_ms = round(med / MS_M)
             if j_ms != 0 and abs(med - j_ms * MS_M) < tol_m:
                 agree = np.abs(r[ok] - j_ms * MS_M) < tol_m
                 if agree.mean() >= min_agree:

@@ -18,7 +18,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import DataMismatchError
-from ..records import EPOCH_POWER_FAILURE, LLI_SLIP, GnssEpoch, NavData, ObsData, ObsEpoch
+from ..records import (
+    EPOCH_POWER_FAILURE,
+    LLI_SLIP,
+    GnssEpoch,
+    NavData,
+    ObsData,
+    ObsEpoch,
+)
 from . import atmosphere, ephemeris
 from .constants import C_MPS, FREQ_L1, carrier_frequency_hz
 from .geodesy import ecef_to_geodetic, elevation_azimuth, sagnac_rotate
@@ -346,10 +353,11 @@ def _attach_base(g: GnssEpoch, bep: ObsEpoch, base: ObsData, nav: NavData, base_
         if blunder_m is not None and have.sum() >= 5:
             # the base position is known: a code far from the common clock is a broken broadcast orbit/clock
             r = code + C_MPS * clk - np.linalg.norm(pos - base_pos, axis=1) - iono - tropo
-            dev = np.abs(r - np.nanmedian(r))
-            bad = np.isfinite(dev) & (dev > max(blunder_m, 10.0 * float(np.nanmedian(dev))))
-            pos[bad] = np.nan
-            clk[bad] = np.nan
+            if np.isfinite(r).sum() >= 5:
+                dev = np.abs(r - np.nanmedian(r))
+                bad = np.isfinite(dev) & (dev > max(blunder_m, 10.0 * float(np.nanmedian(dev))))
+                pos[bad] = np.nan
+                clk[bad] = np.nan
     g.base_t_gps_s = bep.t_gps_s
     g.base_age_s = g.t_gps_s - bep.t_gps_s
     g.base_code_m = code

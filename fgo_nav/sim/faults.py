@@ -360,5 +360,13 @@ def write_faults_csv(path: Path, faults: list[Fault], files=None) -> None:
             fh.write(f"{f.kind},\"{' '.join(f'{k}={v}' for k, v in params.items())}\"\n")
 
 
-__all__ = ["Fault", "FAULT_KINDS", "FAULT_DEFAULTS", "parse_fault", "parse_faults", "apply_clock_faults",
-           "apply_receiver_faults", "apply_file_faults"]
+__all__ = [
+    "FAULT_DEFAULTS",
+    "FAULT_KINDS",
+    "Fault",
+    "apply_clock_faults",
+    "apply_file_faults",
+    "apply_receiver_faults",
+    "parse_fault",
+    "parse_faults",
+]
