@@ -117,11 +117,18 @@ def cmd_simulate_imu(args) -> int:
     if base is not None:
         import dataclasses
 
+        import numpy as np
+
         from .config import ImuFormat, config_to_toml
 
         inputs = dataclasses.replace(base.inputs, imu=Path(path).resolve())
         # the synthesised log is in fgo_nav's own IMU format, whatever the base config's IMU format was
-        cfg = dataclasses.replace(base, inputs=inputs, imu_format=ImuFormat())
+        # the synthesised specific force uses constant gravity in a flat ENU frame at the first reference point:
+        # tell the estimators, or the EKF mechanises on the ellipsoid (about 1e-2 m/s^2 apart after 5 km)
+        sim = dict(base.simulation) if isinstance(base.simulation, dict) else {}
+        sim.update(gravity_frame="fixed ENU at nav_origin_ecef_m",
+                   nav_origin_ecef_m=[float(v) for v in np.asarray(ref.pos_ecef_m)[0]])
+        cfg = dataclasses.replace(base, inputs=inputs, imu_format=ImuFormat(), simulation=sim)
         out_cfg = Path(args.out) / "config.toml"
         out_cfg.write_text(config_to_toml(cfg, relative_to=Path(args.out)))
         print(f"config written to {out_cfg}")

@@ -176,3 +176,26 @@ def test_readme_test_command_is_what_ci_runs():
     test_cmd = blocks[1].strip()
     assert "pytest" in test_cmd
     assert test_cmd in (repo / ".ci" / "run").read_text()
+
+
+def test_simulate_imu_config_declares_the_flat_gravity_frame(tmp_path):
+    """The synthesised IMU uses constant gravity in a flat ENU frame at the first reference point: the written
+    config must say so, or the EKF mechanises on the ellipsoid against a flat-frame IMU."""
+    from fgo_nav.config import load_config
+    from fgo_nav.io.reference import read_reference
+
+    camp = tmp_path / "camp"
+    assert main(["simulate", "--scenario", "open-sky", "--duration", "20", "--out", str(camp)]) == 0
+    # a real campaign's config has no [simulation] table
+    text = (camp / "config.toml").read_text()
+    (camp / "real.toml").write_text(text.split("[simulation]")[0])
+    base = load_config(camp / "real.toml")
+    assert "gravity_frame" not in base.simulation
+    out = tmp_path / "imu"
+    assert main(["simulate-imu", "--reference", str(camp / "truth.csv"), "--config", str(camp / "real.toml"),
+                 "--out", str(out)]) == 0
+    cfg = load_config(out / "config.toml")
+    assert cfg.simulation["gravity_frame"].startswith("fixed ENU")
+    ref = read_reference(camp / "truth.csv", base.reference_format, t_ref_gps_s=None)
+    np.testing.assert_allclose(cfg.simulation["nav_origin_ecef_m"], ref.pos_ecef_m[0], atol=1e-6)
+    assert cfg.inputs.imu == (out / "imu.csv").resolve()
