@@ -91,7 +91,7 @@ def main() -> None:
                     mem.append(m)
 
         # fresh providers per run: they keep per-campaign state (NHC specs, stationarity history)
-        providers = None if a.no_constraints else constraint_providers(Config(), _ImuOnly(imu), a.mode)
+        providers = None if a.no_constraints else constraint_providers(Config(), _ImuOnly(imu, epochs), a.mode)
         prof = cProfile.Profile() if a.profile else None
         t = time.perf_counter()
         c0 = time.process_time()
@@ -131,8 +131,9 @@ def main() -> None:
 class _ImuOnly:
     """The part of a pipeline ``Campaign`` that ``constraint_providers`` reads."""
 
-    def __init__(self, imu):
+    def __init__(self, imu, epochs=None):
         self.imu = imu
+        self.epochs = epochs
 
 
 if __name__ == "__main__":

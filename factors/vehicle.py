@@ -909,6 +909,51 @@ def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose
     return out
 
 
+class NhcRateCache:
+    """:func:`factors.vehicle.nhc_rate_samples` of the coming epoch intervals, computed in chunks.
+
+    That function is vectorised over intervals and loops over the IMU samples of an interval; called for one
+    interval per epoch it cost about 10 ms (more than the rest of the filter). The EKF and the graph's constraint provider therefore ask it for
+    the next ``chunk`` intervals at once (the epoch times are the schedule, the samples of interval k use only the
+    IMU data inside it, so every output stays causal), at the bias estimate of the first epoch of the chunk. The
+    rows are exactly linear in the accelerometer bias and carry first-order gyro-bias sensitivities, so a
+    reference bias a little older than the current estimate changes them only in second order
+    (|db_g|^2 tau^2 |v|: 2.5e-5 m/s for 1e-3 rad/s at 25 m/s, against NHC sigmas >= 0.05 m/s); the chunk is
+    recomputed when the gyro-bias estimate has moved by more than ``gyro_tol_radps`` since.
+    """
+
+    def __init__(self, imu, rate_hz: float, chunk: int = 64, gyro_tol_radps: float = 1e-3):
+        self.imu, self.rate_hz, self.chunk = imu, rate_hz, chunk
+        self.tol = np.r_[np.full(3, np.inf), np.full(3, gyro_tol_radps)]
+        self.n_computed = 0
+        self.t_epochs: np.ndarray | None = None
+        self.samples: dict = {}
+        self.bias_ref = None
+
+    def get(self, t_prev: float, t: float, bias6: np.ndarray):
+        hit = self.samples.get(t)
+        if hit is not None and hit[0] == t_prev and np.all(np.abs(bias6 - self.bias_ref) <= self.tol):
+            return hit[1]
+        t1 = [t]
+        if self.t_epochs is not None:
+            k = int(np.searchsorted(self.t_epochs, t))
+            if k < len(self.t_epochs) and self.t_epochs[k] == t:
+                t1 = list(self.t_epochs[k:k + self.chunk])
+        t0 = [t_prev] + t1[:-1]
+        # the loop inside runs over the longest interval of the call: keep long ones (outages) out of a chunk
+        d = np.diff(np.r_[t0[0], t1])
+        long_ = np.flatnonzero(d > max(2.0 * d[0], 2.0))
+        cut = int(long_[long_ > 0][0]) if np.any(long_ > 0) else len(t1)
+        if d[0] > 2.0:
+            cut = 1
+        t0, t1 = t0[:cut], t1[:cut]
+        out = nhc_rate_samples(self.imu, t0, t1, self.rate_hz, bias6)
+        self.n_computed += 1
+        self.samples = {b: (a, smp) for a, b, smp in zip(t0, t1, out)}
+        self.bias_ref = np.array(bias6, float)
+        return out[0]
+
+
 class VehicleConstraintProvider:
     """Extra-factor provider for :mod:`fgo_nav.estimators.graph` (its ``providers`` hook).
 
@@ -958,6 +1003,10 @@ class VehicleConstraintProvider:
         self.stop_tie = bool(stop_tie)
         self._prev_keys: tuple[int, int] | None = None
         self._tied: set[int] = set()
+        # epoch times of the campaign when known (the pipeline sets them): IMU-rate NHC rows are then built for
+        # many coming intervals at once (NhcRateCache; one interval per call cost ~11 ms an epoch)
+        self.epoch_times_s: np.ndarray | None = None
+        self._nhc_cache: NhcRateCache | None = None
 
     def replaces_motion(self, i: int) -> bool:
         """True when epoch ``i`` was tied to the previous one (the builder then drops its IMU factor)."""
@@ -1050,7 +1099,11 @@ class VehicleConstraintProvider:
             bias = predicted.atConstantBias(keys.b)
         if self.nhc and self.params.nhc_rate_hz and t_prev is not None:
             bref = None if bias is None else np.concatenate([bias.accelerometer(), bias.gyroscope()])
-            samples = nhc_rate_samples(imu, [t_prev], [t], self.params.nhc_rate_hz, bref)[0]
+            if self._nhc_cache is None or self._nhc_cache.imu is not imu:
+                self._nhc_cache = NhcRateCache(imu, self.params.nhc_rate_hz)
+                if self.epoch_times_s is not None:
+                    self._nhc_cache.t_epochs = np.asarray(self.epoch_times_s, float)
+            samples = self._nhc_cache.get(t_prev, t, np.zeros(6) if bref is None else bref)
         con = epoch_constraints(keys.x, keys.v, keys.b, pose, vel, still, gyro_mean_radps=gyro_mean,
                                 interval_s=interval, gyro_noise_density=self.gyro_noise_density,
                                 params=self.params, nhc=self.nhc, zupt=self.zupt,

@@ -256,8 +256,11 @@ def constraint_providers(cfg: Config, camp: Campaign, mode: str):
     imm = ImmobilityParams(window_s=c.immobility_window_s, speed_threshold_mps=c.immobility_speed_mps,
                            acc_std_factor=c.immobility_acc_std_factor,
                            sigma_acc0_mps2=getattr(c, "sigma_acc0_mps2", None))
-    return [VehicleConstraintProvider(vp, imm, nhc=c.nhc, zupt=c.zupt, zaru=c.zaru,
-                                      gyro_noise_density=float(np.mean(cfg.imu.gyro_noise_density)))]
+    provider = VehicleConstraintProvider(vp, imm, nhc=c.nhc, zupt=c.zupt, zaru=c.zaru,
+                                         gyro_noise_density=float(np.mean(cfg.imu.gyro_noise_density)))
+    if getattr(camp, "epochs", None):
+        provider.epoch_times_s = np.array([e.t_gps_s for e in camp.epochs], float)
+    return [provider]
 
 
 def available_modes() -> dict[str, bool]:
