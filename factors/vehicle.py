@@ -1031,32 +1031,17 @@ class VehicleConstraintProvider:
     def _acc_std(self, imu, t: float):
         """``immobility.window_acc_std`` at one epoch, from cumulative sums computed once per IMU log.
 
-        Same arithmetic as ``window_acc_std`` (identical results); calling that per epoch re-centred and
-        re-summed the whole log every epoch, quadratic in the campaign length (20 ms an epoch after 1 h).
+        Calling ``window_acc_std`` per epoch re-centred and re-summed the whole log every epoch, quadratic in the
+        campaign length (20 ms an epoch after 1 h).
         """
-        from fgo_nav.immobility import _signal
+        from fgo_nav.immobility import WindowAccStd
 
         p = self.immobility
-        cache = getattr(self, "_std_cache", None)
-        if cache is None or cache[0] is not imu:
-            tt = np.asarray(imu.t_gps_s, float)
-            x = _signal(imu, p.acc_std_mode)
-            c1 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-            c2 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x * x, axis=0)])
-            cache = self._std_cache = (imu, tt, c1, c2)
-            self._imu_dt = float(np.median(np.diff(tt[:1000]))) if len(tt) > 1 else np.inf
-        _, tt, c1, c2 = cache
-        te = np.array([float(t)])
-        i1 = np.searchsorted(tt, te, side="left")
-        i0 = np.searchsorted(tt, te - p.window_s, side="left")
-        n = (i1 - i0).astype(float)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            s1 = c1[i1] - c1[i0]
-            s2 = c2[i1] - c2[i0]
-            var = (s2 - s1 * s1 / n[:, None]) / (n[:, None] - 1.0)
-            std = np.sqrt(np.maximum(var, 0.0))
-        std[n < 2] = np.nan
-        return std, i1 - i0
+        w = getattr(self, "_std_cache", None)
+        if w is None or w.imu is not imu:
+            w = self._std_cache = WindowAccStd(imu, p.window_s, p.acc_std_mode)
+            self._imu_dt = float(np.median(np.diff(w.t[:1000]))) if len(w.t) > 1 else np.inf
+        return w(float(t))
 
     def __call__(self, i, t_gps_s, keys, predicted, builder) -> list:
         imu = getattr(builder, "imu", None)

@@ -99,28 +99,42 @@ def learn_sigma_acc0(imu: ImuData, t0: float, t1: float, mode: str = "norm") -> 
     return float(np.max(np.std(x, axis=0, ddof=1)))
 
 
+class WindowAccStd:
+    """Std of the specific force over [t - window, t) at any epoch time, from cumulative sums computed once per log.
+
+    Sample i holds over [t_i, t_i+1): the window takes the samples measured before the epoch. Built once and
+    queried epoch by epoch (the graph's constraint provider) or for all epochs at once (:func:`window_acc_std`).
+    """
+
+    def __init__(self, imu: ImuData, window_s: float, mode: str = "norm"):
+        self.imu, self.window_s = imu, float(window_s)
+        self.t = np.asarray(imu.t_gps_s, float)
+        x = _signal(imu, mode)
+        self.c1 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+        self.c2 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x * x, axis=0)])
+
+    def __call__(self, epoch_times_gps_s):
+        """(std (n_epochs, m) [m/s^2], number of samples (n_epochs,)); std NaN with fewer than 2 samples."""
+        te = np.atleast_1d(np.asarray(epoch_times_gps_s, float))
+        i1 = np.searchsorted(self.t, te, side="left")
+        i0 = np.searchsorted(self.t, te - self.window_s, side="left")
+        n = (i1 - i0).astype(float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s1 = self.c1[i1] - self.c1[i0]
+            s2 = self.c2[i1] - self.c2[i0]
+            var = (s2 - s1 * s1 / n[:, None]) / (n[:, None] - 1.0)
+            std = np.sqrt(np.maximum(var, 0.0))
+        std[n < 2] = np.nan
+        return std, i1 - i0
+
+
 def window_acc_std(imu: ImuData, epoch_times_gps_s, window_s: float, mode: str = "norm"):
     """Std of the specific force of the samples in [t - window, t) for each epoch time, vectorised with cumulative sums.
 
     Returns:
         (std (n_epochs, m) [m/s^2], number of samples (n_epochs,)); std NaN with fewer than 2 samples.
     """
-    t = np.asarray(imu.t_gps_s, float)
-    te = np.asarray(epoch_times_gps_s, float)
-    x = _signal(imu, mode)
-    c1 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-    c2 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x * x, axis=0)])
-    # sample i holds over [t_i, t_i+1): the window [t - T, t) takes the samples measured before the epoch
-    i1 = np.searchsorted(t, te, side="left")
-    i0 = np.searchsorted(t, te - window_s, side="left")
-    n = (i1 - i0).astype(float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s1 = c1[i1] - c1[i0]
-        s2 = c2[i1] - c2[i0]
-        var = (s2 - s1 * s1 / n[:, None]) / (n[:, None] - 1.0)
-        std = np.sqrt(np.maximum(var, 0.0))
-    std[n < 2] = np.nan
-    return std, i1 - i0
+    return WindowAccStd(imu, window_s, mode)(epoch_times_gps_s)
 
 
 def _window_all_below(times: np.ndarray, values: np.ndarray, threshold: float, window_s: float) -> np.ndarray:
