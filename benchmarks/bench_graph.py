@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import cProfile
 import pstats
-import resource
 import sys
 import time
 from pathlib import Path
@@ -36,14 +35,7 @@ from fgo_nav.config import Config  # noqa: E402
 from fgo_nav.estimators import graph as G  # noqa: E402
 from fgo_nav.estimators import solvers as S  # noqa: E402
 from fgo_nav.pipeline import constraint_providers  # noqa: E402
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return float(line.split()[1]) / 1024.0
-    return float("nan")
+from _memory import peak_mb, rss_mb  # noqa: E402
 
 
 def main() -> None:
@@ -125,7 +117,7 @@ def main() -> None:
         print(line, flush=True)
         if mem:
             print("   rss every 300 epochs [MB]:", " ".join(f"{x:.0f}" for x in mem))
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    print(f"peak RSS {peak_mb():.0f} MB")
 
 
 class _ImuOnly:

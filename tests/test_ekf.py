@@ -388,7 +388,7 @@ def test_nhc_rate_rows_in_chunks_equal_the_per_interval_rows(zero_noise):
     camp, _ = zero_noise
     t = np.array([e.t_gps_s for e in camp.epochs], float)
     t = np.r_[t[:20], t[20] + 12.0, t[21:30] + 12.0]           # a 13 s interval (an outage) at index 20
-    cache = ekf._NhcRateCache(camp.imu, 10.0, chunk=16)
+    cache = fv.NhcRateCache(camp.imu, 10.0, chunk=16)
     cache.t_epochs = t
     bias = np.r_[0.01, -0.02, 0.005, 1e-3, -2e-3, 5e-4]
     for k in list(range(1, 25)):

@@ -262,7 +262,7 @@ class _Filter:
                                    params.imu_noise.gyro_b, params.imu_noise.tau_s, ep.scale_q_per_s,
                                    ep.scale_tau_s)
         self.amb_last_t: dict[int, float] = {}
-        self.nhc_cache: _NhcRateCache | None = None     # IMU-rate NHC rows (factors.vehicle), built in chunks
+        self.nhc_cache: fv.NhcRateCache | None = None     # IMU-rate NHC rows (factors.vehicle), built in chunks
         self.omega_b = np.zeros(3)
         self._zero_tpl = gtsam.Values()
         self._tpl_keys: set = set()
@@ -653,7 +653,7 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
     imu_vel = np.full((n, 3), np.nan) if ep.keep_covariance else None
     t_epochs = np.array([e.t_gps_s for e in epochs], float)
     if use_imu and ep.nhc and ep.vehicle.nhc_rate_hz:
-        flt.nhc_cache = _NhcRateCache(imu, ep.vehicle.nhc_rate_hz)
+        flt.nhc_cache = fv.NhcRateCache(imu, ep.vehicle.nhc_rate_hz)
         flt.nhc_cache.t_epochs = t_epochs
     stationary = np.zeros(n, bool)
     if use_imu and (ep.zupt or ep.zaru) and n:
@@ -1016,9 +1016,6 @@ def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> 
             run.pop(ch)
 
 
-# the chunked IMU-rate NHC rows live beside the provider that uses them too
-_NhcRateCache = fv.NhcRateCache
-
 def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, counts, prev_t=None) -> None:
     ep = flt.ep
     speed = float(np.linalg.norm(flt.ins.vel_nav_mps))
@@ -1045,7 +1042,7 @@ def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, c
             # pose, velocity and bias, so one update holds them
             bias = np.concatenate([flt.ins.accel_bias_mps2, flt.ins.gyro_bias_radps])
             if flt.nhc_cache is None:
-                flt.nhc_cache = _NhcRateCache(imu, ep.vehicle.nhc_rate_hz)
+                flt.nhc_cache = fv.NhcRateCache(imu, ep.vehicle.nhc_rate_hz)
             smp = flt.nhc_cache.get(prev_t, t, bias)
             g = float(-flt.earth.rates(flt.ins.pos_ecef_m, np.zeros(3))[2][2])
             pose = flt.pose_flat()
