@@ -5,7 +5,9 @@ of the wall time and of the thread CPU time (immune to other processes sharing t
 ``CycleSlipDetector.process`` per epoch [ms]; the target is < 2 ms (median).
 
 ``--sim``: also simulates 600 s urban-canyon and suburban campaigns (seeds 0 and 1) and scores the
-detector against events.csv with and without aiding (:func:`fgo_nav.slip_report.run_on_simulation`).
+detector against events.csv with and without aiding (:func:`fgo_nav.slip_report.run_on_simulation`);
+``--sim-dir DIR`` keeps the simulated campaigns in DIR (reused when present). ``--no-screen``: the same with
+the C/N0 reflection screen off (the detector of the previous session).
 ``--ucr``: decision counts of the three methods on the first 600 epochs of the real ucr drive.
 """
 
@@ -67,7 +69,7 @@ def _ratio(a, b) -> str:
     return f"{a}/{b} = {a / b:.4f}" if b else f"{a}/0"
 
 
-def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0) -> None:
+def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0, screen: bool = True) -> None:
     """Detection, false alarms (direct and reflected signals apart) and repair on simulated campaigns."""
     from fgo_nav.sim.campaign import simulate_campaign
     from fgo_nav.slip_report import run_on_simulation
@@ -78,7 +80,9 @@ def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0) -> No
             if not (d / "events.csv").exists():
                 simulate_campaign(d, scenario=scenario, seed=seed, duration_s=duration_s)
             for aided in (True, False):
-                r, _ = run_on_simulation(d, aided=aided, params=CycleSlipParams(inertial_aiding=aided))
+                off = {} if screen else dict(nlos_cn0_drop_db=None, nlos_envelope_drop_db=None,
+                                             nlos_base_drop_db=None, suspect_in_s=True)
+                r, _ = run_on_simulation(d, aided=aided, params=CycleSlipParams(inertial_aiding=aided, **off))
                 clean = r["satellite_epochs"] - r["injected"]
                 nlos_clean = r["nlos_satellite_epochs"] - r["nlos_injected"]
                 print(f"{scenario} seed {seed} {'aided' if aided else 'unaided'}: "
@@ -91,7 +95,10 @@ def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0) -> No
                       f"{_ratio(r['ge5_los_repaired_exact'], r['ge5_los_detected'])}, wrong "
                       f"{_ratio(r['ge5_los_repaired_wrong'], r['ge5_los_detected'])}; integer ties of reflected "
                       f"phases {r['nlos_repaired_wrong']}; re-acquisitions exact "
-                      f"{_ratio(r['relocks_repaired_exact'], r['relocks'])}, wrong {r['relocks_wrong']}", flush=True)
+                      f"{_ratio(r['relocks_repaired_exact'], r['relocks'])}, wrong {r['relocks_wrong']}; "
+                      f"direct-signal epochs on a tight chain with a wrong integer "
+                      f"{_ratio(r['chain_los_wrong'], r['chain_los_epochs'])}; "
+                      f"{r['ms_per_epoch_median']:.2f} ms/epoch", flush=True)
 
 
 def ucr_counts(n_epochs: int = 600) -> None:
@@ -135,8 +142,12 @@ if __name__ == "__main__":
     main()
     if "--ucr" in sys.argv:
         ucr_counts()
-    if "--sim" in sys.argv:
+    if "--sim" in sys.argv or "--sim-dir" in sys.argv:
         import tempfile
 
-        with tempfile.TemporaryDirectory() as tmp:
-            sim_campaigns(Path(tmp))
+        screen = "--no-screen" not in sys.argv
+        if "--sim-dir" in sys.argv:
+            sim_campaigns(Path(sys.argv[sys.argv.index("--sim-dir") + 1]), screen=screen)
+        else:
+            with tempfile.TemporaryDirectory() as tmp:
+                sim_campaigns(Path(tmp), screen=screen)

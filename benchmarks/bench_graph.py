@@ -12,13 +12,16 @@ providers (``fgo_nav.pipeline.constraint_providers`` with the default ``[constra
 solvers (wall from the solver, CPU from the epoch callback), the RSS growth and the peak RSS sampled during
 each solver's run. CPU time is printed next to wall time because the shared development machine was heavily
 loaded (wall times there are several times the CPU times). For a clean per-solver peak RSS run one solver
-per process (``--solvers isam2``).
+per process (``--solvers isam2``). The CPU time includes that of child processes (the batch computes its METIS
+ordering in a forked child, ``fgo_nav.estimators.ordering``); the stage split (``timing_s``) lists it as
+``ordering_child``.
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import os
 import pstats
 import sys
 import time
@@ -87,6 +90,7 @@ def main() -> None:
         prof = cProfile.Profile() if a.profile else None
         t = time.perf_counter()
         c0 = time.process_time()
+        ch0 = _children_cpu()
         if prof is not None:
             prof.enable()
         sol = G.solve_graph(epochs, imu, p, a.mode, solver, init=init, on_epoch=on_epoch, providers=providers)
@@ -95,7 +99,8 @@ def main() -> None:
             prof.dump_stats(a.profile)
             pstats.Stats(prof).sort_stats("tottime").print_stats(25)
         wall = time.perf_counter() - t
-        cpu = time.process_time() - c0
+        # the batch's METIS ordering runs in a forked child (fgo_nav.estimators.ordering): its CPU counts too
+        cpu = time.process_time() - c0 + (_children_cpu() - ch0)
         peak[0] = max(peak[0], rss_mb())
         err = syn.enu_errors(sol, truth)
         h = np.hypot(err[:, 0], err[:, 1])
@@ -118,6 +123,11 @@ def main() -> None:
         if mem:
             print("   rss every 300 epochs [MB]:", " ".join(f"{x:.0f}" for x in mem))
     print(f"peak RSS {peak_mb():.0f} MB")
+
+
+def _children_cpu() -> float:
+    t = os.times()
+    return t.children_user + t.children_system
 
 
 class _ImuOnly:

@@ -90,7 +90,7 @@ def _solve(a, solver: str) -> None:
     t_first = camp.epochs[0].t_gps_s
     print(f"[{solver}] loaded {n} epochs ({np.mean([e.n for e in camp.epochs]):.1f} rover channels/epoch), "
           f"IMU {0 if camp.imu is None else len(camp.imu.t_gps_s)} samples: cpu {time.process_time() - c0:.1f} s, "
-          f"RSS {m_start:.0f} -> {rss_mb():.0f} MB", flush=True)
+          f"RSS {m_start:.0f} -> {rss_mb():.0f} MB, peak while loading {peak_mb():.0f} MB", flush=True)
     samples = []          # (epoch index, hours since start, RSS MB, cpu s)
     cpu_epoch = np.full(n, np.nan)
     wall_epoch = np.full(n, np.nan)

@@ -4,7 +4,7 @@ Usage::
 
     PYTHONPATH=. python3 benchmarks/bench_side_by_side.py [--work /tmp/fgo_side_by_side] [--span 600]
         [--datasets urban,ucr,ucr-imu,ucr-imu-gaps] [--solvers ekf,isam2,batch] [--modes ...]
-        [--urban-seed 5] [--results results.json] [--rerun]
+        [--urban-seed 5] [--gaps 90,120,30] [--results results.json] [--rerun]
 
 Datasets (every run goes through :func:`fgo_nav.pipeline.solve`, i.e. the configuration, slip detector, FDE
 and vehicle constraints the CLI uses):
@@ -20,8 +20,10 @@ and vehicle constraints the CLI uses):
   gravity (the simulator's model), so the configuration says so (``[simulation] gravity_frame``) and the EKF
   mechanises in that plane; the span therefore starts at the beginning of the reference.
 * ``ucr-imu-gaps``: ``ucr-imu`` with 30 s GNSS outages cut out of the data (every observation of the rover
-  epochs inside ``[90 + 120 k, 120 + 120 k)`` s removed; the epochs stay, so the estimators output their
-  IMU-only prediction there), float-rtk-ins; reports the maximum and p95 horizontal error inside the gaps.
+  epochs inside ``[90 + 120 k, 120 + 120 k)`` s removed, ``--gaps FIRST,PERIOD,LEN`` to change; only outages
+  followed by at least 30 s of data, so a span of 600 s has four; the epochs stay, so the estimators output
+  their IMU-only prediction there), float-rtk-ins; reports the maximum and p95 horizontal error inside the
+  gaps and the maximum of each gap.
 
 The full hour-long ucr campaign is too slow for iSAM2 on the shared 2-core machine (446 s for float-rtk alone
 under load), hence the span. Results are kept in ``--results`` (JSON, one entry per run); a run found there is
@@ -50,6 +52,10 @@ from fgo_nav.pipeline import load_campaign, solve  # noqa: E402
 UCR_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "ucr_riverside_rtk"
 UCR_OFFSET_ENU_M = (-0.011, 0.061, -0.143)
 GAP_FIRST_S, GAP_PERIOD_S, GAP_LEN_S = 90.0, 120.0, 30.0
+# an outage is cut out of the data only where GNSS resumes for at least this long before the span ends: an
+# "outage" running into the end of the data is a 30-s free-inertial prediction, not a gap (a smoother has
+# nothing to bridge it to)
+GAP_MIN_AFTER_S = 30.0
 MODES = {"urban": ("float-rtk", "gnss-ins", "float-rtk-ins"), "ucr": ("float-rtk",),
          "ucr-imu": ("float-rtk", "gnss-ins", "float-rtk-ins"), "ucr-imu-gaps": ("float-rtk-ins",)}
 
@@ -122,10 +128,16 @@ def prepare(dataset: str, work: Path, span_s: float, urban_seed: int) -> Path:
     return p
 
 
-def gap_mask(t_rel_s: np.ndarray) -> np.ndarray:
+def gap_mask(t_rel_s: np.ndarray, t_end_rel_s: float | None = None) -> np.ndarray:
+    """Epochs inside the outages [first + k period, first + k period + len) (times from the first epoch [s]);
+    with ``t_end_rel_s``, only outages followed by GAP_MIN_AFTER_S of data before it."""
+    t_rel_s = np.asarray(t_rel_s, float)
     k = np.floor((t_rel_s - GAP_FIRST_S) / GAP_PERIOD_S)
     start = GAP_FIRST_S + k * GAP_PERIOD_S
-    return (t_rel_s >= GAP_FIRST_S) & (t_rel_s >= start) & (t_rel_s < start + GAP_LEN_S)
+    m = (t_rel_s >= GAP_FIRST_S) & (t_rel_s >= start) & (t_rel_s < start + GAP_LEN_S)
+    if t_end_rel_s is not None:
+        m &= start + GAP_LEN_S + GAP_MIN_AFTER_S <= t_end_rel_s
+    return m
 
 
 def _blank(e):
@@ -142,7 +154,7 @@ def load_span(cfg_path: Path, dataset: str, span_s: float):
     eps = [e for e in camp.epochs if e.t_gps_s - t0 < span_s]
     if dataset == "ucr-imu-gaps":
         rel = np.array([e.t_gps_s - t0 for e in eps])
-        gm = gap_mask(rel)
+        gm = gap_mask(rel, float(rel[-1]))
         eps = [_blank(e) if g else e for e, g in zip(eps, gm)]
     camp.epochs = eps
     return camp
@@ -167,11 +179,14 @@ def run_one(camp, dataset: str, mode: str, solver: str) -> dict:
     res["max"] = round(float(np.max(h)), 3) if len(h) else None
     if dataset == "ucr-imu-gaps":
         rel = me.t_gps_s - camp.epochs[0].t_gps_s
-        g = gap_mask(rel)
+        g = gap_mask(rel, float(camp.epochs[-1].t_gps_s - camp.epochs[0].t_gps_s))
         res["gap_max"] = round(float(np.max(h[g])), 3) if g.any() else None
         res["gap_p95"] = round(float(np.percentile(h[g], 95)), 3) if g.any() else None
         res["n_gap_epochs"] = int(g.sum())
         res["outside_gap_p95"] = round(float(np.percentile(h[~g], 95)), 3) if (~g).any() else None
+        # the largest error of each outage (gap index k = floor((t - first) / period))
+        k = np.floor((rel[g] - GAP_FIRST_S) / GAP_PERIOD_S).astype(int)
+        res["gap_max_each"] = [round(float(np.max(h[g][k == j])), 3) for j in np.unique(k)]
     st = sol.stats or {}
     rej = st.get("outliers_rejected")
     if rej is not None:
@@ -205,6 +220,7 @@ def table(results: dict, span_s: float) -> str:
 
 
 def main() -> None:
+    global GAP_FIRST_S, GAP_PERIOD_S, GAP_LEN_S
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/fgo_side_by_side"))
     ap.add_argument("--span", type=float, default=600.0)
@@ -212,10 +228,15 @@ def main() -> None:
     ap.add_argument("--solvers", default="ekf,isam2,batch")
     ap.add_argument("--modes", default=None, help="restrict to these modes (comma separated)")
     ap.add_argument("--urban-seed", type=int, default=5)
+    ap.add_argument("--gaps", default=None, metavar="FIRST,PERIOD,LEN",
+                    help=f"outage schedule of ucr-imu-gaps [s] (default {GAP_FIRST_S:.0f},{GAP_PERIOD_S:.0f},"
+                         f"{GAP_LEN_S:.0f}); results are cached per schedule only through --results")
     ap.add_argument("--results", type=Path, default=None, help="JSON cache (default WORK/results.json)")
     ap.add_argument("--rerun", action="store_true", help="repeat runs found in the results file")
     ap.add_argument("--table-only", action="store_true")
     args = ap.parse_args()
+    if args.gaps:
+        GAP_FIRST_S, GAP_PERIOD_S, GAP_LEN_S = (float(v) for v in args.gaps.split(","))
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     res_path = args.results or (args.work / "results.json")
     results = json.loads(res_path.read_text()) if res_path.exists() else {}
@@ -238,8 +259,8 @@ def main() -> None:
                 print(f"{ds:13s} {mode:14s} {solver:6s} " + (r["error"] if "error" in r else
                       f"p68 {r['p68']:.3f} p95 {r['p95']:.3f} p99 {r['p99']:.3f} max {r['max']:.3f} "
                       f"cpu {r['cpu_s']:.0f} s wall {r['wall_s']:.0f} s"
-                      + (f"  gaps: max {r['gap_max']:.3f} p95 {r['gap_p95']:.3f}" if r.get("gap_max") is not None
-                         else "")), flush=True)
+                      + (f"  gaps: max {r['gap_max']:.3f} p95 {r['gap_p95']:.3f} each {r.get('gap_max_each')}"
+                         if r.get("gap_max") is not None else "")), flush=True)
     print()
     print(table(results, args.span))
 

@@ -254,7 +254,9 @@ def project_sim_acceptance(seed: int = 0, duration_s: float = 1800.0, scenario: 
     configs = {"IMU only": p.without_constraints(), "NHC": _replace(p, zupt=False, zaru=False),
                "NHC 1/epoch": _replace(p, zupt=False, zaru=False, vehicle=_replace(p.vehicle, nhc_rate_hz=None)),
                "NHC+ZUPT+ZARU": p, "NHC/2+ZUPT+ZARU": _replace(p, vehicle=_replace(
-                   p.vehicle, nhc_speed_factors=(0.02, 0.04)))}
+                   p.vehicle, nhc_speed_factors=(0.02, 0.04))),
+               # the detector without the Doppler veto (the measured speed still enters the speed test)
+               "NHC+ZUPT+ZARU no Doppler": _replace(p, immobility=_replace(p.immobility, use_doppler=False))}
     for name, pp in configs.items():
         if names is not None and name not in names:
             continue
@@ -279,15 +281,16 @@ def project_sim_acceptance(seed: int = 0, duration_s: float = 1800.0, scenario: 
     return res
 
 
-ALL_CONFIGS = ("IMU only", "NHC", "NHC 1/epoch", "NHC+ZUPT+ZARU", "NHC/2+ZUPT+ZARU")
+ALL_CONFIGS = ("IMU only", "NHC", "NHC 1/epoch", "NHC+ZUPT+ZARU", "NHC/2+ZUPT+ZARU", "NHC+ZUPT+ZARU no Doppler")
 
 
-def print_acceptance(n_seeds: int) -> None:
+def print_acceptance(n_seeds: int, names=None) -> None:
     pooled: dict = {}
+    names = tuple(names) if names else ALL_CONFIGS
     for seed in range(n_seeds):
-        r = project_sim_acceptance(seed)
+        r = project_sim_acceptance(seed, names=names)
         print(f"seed {seed}: {r['epochs']} epochs, longest stop {r['stop_s']} s")
-        for name in ALL_CONFIGS:
+        for name in names:
             row = r[name]
             pooled.setdefault(name, []).extend(row["end_m"])
             extra = ""
@@ -301,9 +304,9 @@ def print_acceptance(n_seeds: int) -> None:
                 pooled.setdefault(name + " wrong", []).append(row["wrong_stationary"])
                 pooled.setdefault(name + " wrong slow", []).append(row["wrong_vs_slow"])
             print(f"  {name:>16}: end-of-outage horizontal error {np.round(row['end_m'], 2).tolist()}{extra}")
-    base = np.median(pooled["IMU only"])
+    base = np.median(pooled["IMU only"]) if "IMU only" in pooled else np.nan
     print("\npooled over seeds: median end-of-outage horizontal error [m] (ratio to IMU only)")
-    for name in ALL_CONFIGS:
+    for name in names:
         m = np.median(pooled[name])
         extra = ""
         if name + " drift" in pooled:
@@ -322,9 +325,11 @@ def main(argv=None) -> None:
     ap.add_argument("--fixed-lag-epochs", type=int, default=600)
     ap.add_argument("--acceptance", type=int, default=0, metavar="SEEDS",
                     help="instead: constraint acceptance on fgo_nav.sim (suburban, 1800 s) for this many seeds")
+    ap.add_argument("--configs", default=None,
+                    help=f"with --acceptance: comma-separated subset of {', '.join(ALL_CONFIGS)}")
     args = ap.parse_args(argv)
     if args.acceptance:
-        print_acceptance(args.acceptance)
+        print_acceptance(args.acceptance, args.configs.split(",") if args.configs else None)
         return
     exact_runs = args.runs if args.exact_runs is None else args.exact_runs
 

@@ -266,12 +266,27 @@ def imu_params(noise: ImuNoise, origin_ecef_m, earth_rotation: bool = True) -> g
 
 
 def preintegrate(pim: gtsam.PreintegratedCombinedMeasurements, t_s: np.ndarray, accel: np.ndarray,
-                 gyro: np.ndarray, t0_s: float, t1_s: float) -> int:
-    """Integrate IMU samples covering [t0, t1] (zero-order hold of each sample until the next one).
+                 gyro: np.ndarray, t0_s: float, t1_s: float, interp: str = "hold") -> int:
+    """Integrate IMU samples covering [t0, t1] (the interval is cut exactly at t0 and t1).
 
-    Samples are piecewise constant: sample j holds on [t_j, t_{j+1}); the interval is cut exactly at t0 and
-    t1. Returns the number of integration steps.
+    Args:
+        pim: preintegration to extend.
+        t_s, accel, gyro: IMU samples (body frame) [s], [m/s^2], [rad/s].
+        t0_s, t1_s: interval [s].
+        interp: ``"hold"``: sample j holds on [t_j, t_{j+1}) (zero-order hold; for instantaneous samples this
+            is half a sample of delay). ``"linear"``: samples are instantaneous values of the signal,
+            interpolated linearly; each segment gets the mean of the interpolant (as the EKF,
+            :func:`fgo_nav.estimators.ins.propagate`), and the specific force is turned by half the segment's
+            rotation (at the preintegration's bias estimate), because GTSAM rotates each segment's specific
+            force with the attitude at the segment START. Without the two corrections an error-free IMU along
+            a car drive drifts 0.1 m (median) to 0.7 m in 30 s; with them 3 mm to 2 cm
+            (benchmarks/bench_side_by_side.py notes, tests/test_ucr_ins.py).
+
+    Returns:
+        the number of integration steps.
     """
+    if interp not in ("hold", "linear"):
+        raise ValueError(f"interp must be 'hold' or 'linear', not {interp!r}")
     j0 = max(int(np.searchsorted(t_s, t0_s, side="right")) - 1, 0)
     j1 = min(int(np.searchsorted(t_s, t1_s, side="left")), len(t_s))
     if j1 <= j0:
@@ -282,9 +297,23 @@ def preintegrate(pim: gtsam.PreintegratedCombinedMeasurements, t_s: np.ndarray, 
     nxt = np.append(t_s[j0 + 1:j1 + 1], t1_s) if j1 >= len(t_s) else t_s[j0 + 1:j1 + 1]
     tb = np.minimum(nxt, t1_s)
     dts = tb - ta
-    n = 0
-    for jj in np.flatnonzero(dts > 1e-9):
-        j = j0 + int(jj)
-        pim.integrateMeasurement(accel[j], gyro[j], float(dts[jj]))
-        n += 1
-    return n
+    keep = np.flatnonzero(dts > 1e-9)
+    if interp == "hold":
+        for jj in keep:
+            j = j0 + int(jj)
+            pim.integrateMeasurement(accel[j], gyro[j], float(dts[jj]))
+        return int(keep.size)
+    idx = j0 + keep
+    has_next = idx + 1 < len(t_s)
+    nx = np.minimum(idx + 1, len(t_s) - 1)
+    span = np.where(has_next, t_s[nx] - t_s[idx], 1.0)
+    frac = np.where(has_next, (0.5 * (ta[keep] + tb[keep]) - t_s[idx]) / span, 0.0)[:, None]
+    acc = np.asarray(accel, float)
+    gyr = np.asarray(gyro, float)
+    a_seg = acc[idx] + frac * (acc[nx] - acc[idx])
+    w_seg = gyr[idx] + frac * (gyr[nx] - gyr[idx])
+    b = pim.biasHat()
+    a_seg = a_seg + 0.5 * dts[keep, None] * np.cross(w_seg - b.gyroscope(), a_seg - b.accelerometer())
+    for a_j, w_j, dt_j in zip(a_seg, w_seg, dts[keep]):
+        pim.integrateMeasurement(a_j, w_j, float(dt_j))
+    return int(keep.size)

@@ -30,9 +30,12 @@ epoch's pose, velocity and bias only; :func:`nhc_rate_linear_factor` folds all o
 container per epoch, re-linearised like the others (:func:`relinearize_nhc`), and :func:`nhc_rate_factor`
 is the exact Python reference.
 
-Stops: every epoch keeps its own keys; between two stationary epochs :func:`stationary_tie` replaces the
-IMU factor by native zero-motion factors (identity ``BetweenFactorPose3``, ZUPT, bias tie, ZARU), so a stop
-costs no preintegration and no IMU noise accumulates over it. :func:`epoch_constraints` is the per-epoch
+Stops (``[constraints] stop_states``; benchmarks/bench_stops.py): ``per-epoch`` (default) keeps one
+pose/velocity/bias state per epoch, tied by the IMU factor plus ZUPT/ZARU; ``tied`` keeps the states but
+:func:`stationary_tie` replaces the IMU factor between two stop epochs by native zero-motion factors
+(identity ``BetweenFactorPose3``, ZUPT, bias tie, ZARU); ``shared`` gives the whole stop one pose/velocity/
+bias state (:meth:`VehicleConstraintProvider.shares_stop_state`, the builder reuses the keys; each stop
+epoch adds only its clock states, GNSS rows and ZUPT/ZARU). :func:`epoch_constraints` is the per-epoch
 hook a graph builder calls (returns the native factors, the NHC factor and what to register in
 :class:`NhcSlots`).
 """
@@ -486,14 +489,17 @@ def nhc_rate_samples(imu, t_prev_s, t_s, rate_hz: float, bias_ref=None) -> list[
     U = np.zeros((n, 3))
     G = np.zeros((n, 3, 3))
     rows_at = [(0, np.zeros(n), Q.copy(), P.copy(), U.copy(), G.copy(), np.where(cnt[:, None] > 0, w[:, 0], 0.0))]
+    # the per-sample rotations and skew matrices at once: inside the loop each numpy call is overhead-bound
+    # (64 intervals: 95 -> ~20 us per sample step; the 3-operand einsum alone was 38 us)
+    A_all = _rodrigues(-w * dt[..., None])
+    F_all = _skew_nd(f)
     for jj in range(L):
         d = dt[:, jj]
-        A = _rodrigues(-w[:, jj] * d[:, None])
-        Q = Q @ A
+        Q = Q @ A_all[:, jj]
         P = P + Q * d[:, None, None]
         U = U + np.einsum("nij,nj->ni", Q, f[:, jj]) * d[:, None]
-        K = np.einsum("nji,njk->nik", Q, P)  # Q^T P
-        G = G + np.einsum("nij,njk,nkl->nil", Q, _skew_nd(f[:, jj]), K) * d[:, None, None]
+        K = np.swapaxes(Q, -1, -2) @ P  # Q^T P
+        G = G + (Q @ F_all[:, jj] @ K) * d[:, None, None]
         if (jj + 1) % stride == 0:
             tau = t1 - start[:, jj]
             rows_at.append((jj + 1, tau, Q.copy(), P.copy(), U.copy(), G.copy(), w[:, jj]))
@@ -685,7 +691,8 @@ class NhcSolveInfo:
 
 def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, slots: NhcSlots,
                       lm_params: gtsam.LevenbergMarquardtParams | None = None, max_rounds: int = 6,
-                      tol: float = 1.0e-4) -> tuple[gtsam.Values, NhcSolveInfo]:
+                      tol: float = 1.0e-4, ordering: gtsam.Ordering | None = None
+                      ) -> tuple[gtsam.Values, NhcSolveInfo]:
     """Outer loop: solve, re-linearise the NHC containers at the solution, until the states settle.
 
     Round 1 is a full Levenberg-Marquardt solve; later rounds start at a converged point of a nearly identical
@@ -701,11 +708,18 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
         max_rounds: upper bound on rounds.
         tol: stop when no pose/velocity tangent component changed by more than this in a round
             (metres, metres/second and radians alike).
+        ordering: elimination ordering of every solve (LM and Gauss-Newton; e.g.
+            :func:`fgo_nav.estimators.ordering.guarded_metis_ordering`); default: that of ``lm_params`` for LM
+            and COLAMD for the Gauss-Newton steps.
 
     Returns:
         (solution, info); ``info.lm_iterations`` holds LM iterations (round 1, fall-backs) or 1 per GN step.
     """
     params = lm_params or gtsam.LevenbergMarquardtParams()
+    gn_params = gtsam.GaussNewtonParams()
+    if ordering is not None:
+        params.setOrdering(ordering)
+        gn_params.setOrdering(ordering)
     info = NhcSolveInfo()
     keys = list(slots.x_keys) + list(slots.v_keys)
     current = initial
@@ -714,14 +728,24 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
         new = None
         if r > 0:
             try:
-                gn = gtsam.GaussNewtonOptimizer(graph, current, gtsam.GaussNewtonParams())
+                gn = gtsam.GaussNewtonOptimizer(graph, current, gn_params)
+                # the optimiser evaluates the error before and after its step anyway (a full-graph error costs
+                # ~0.1 s at 1 h)
+                e_current = gn.error()
                 gn.iterate()
                 cand = gn.values()
+                e_cand = gn.error()
             except RuntimeError:  # undamped step on a weakly determined graph: fall back to LM
                 cand = None
-            if cand is not None and graph.error(cand) <= graph.error(current) * (1.0 + 1e-9):
+            if cand is not None and e_cand <= e_current * (1.0 + 1e-9):
                 new = cand
                 info.lm_iterations.append(1)
+            elif cand is not None and _values_change(current, cand, keys) < tol:
+                # already converged: the step moves no state by ``tol`` and its error differs only by rounding
+                # at the optimum; LM from here made 0 iterations after several failed eliminations (3 s at 1 h,
+                # bench_graph.py) and returned ``current`` unchanged
+                new = current
+                info.lm_iterations.append(0)
         if new is None:
             opt = gtsam.LevenbergMarquardtOptimizer(graph, current, params)
             new = opt.optimize()
@@ -969,7 +993,9 @@ class VehicleConstraintProvider:
     epoch). Stops: the creep tests of :class:`fgo_nav.immobility.StopEdgeTracker` trim both ends (the first
     epochs of a stop get their ZUPT/ZARU a few epochs late, returned with a later epoch's factors);
     the states of a stop stay one per epoch, each tied to the previous one by its IMU factor plus ZUPT/ZARU,
-    or (``stop_tie``) by the zero-motion factors of :func:`stationary_tie` that replace the IMU factor.
+    or (``stop_tie``) by the zero-motion factors of :func:`stationary_tie` that replace the IMU factor, or
+    (``share_stop_states``) the stop is one pose/velocity/bias state that every stop epoch reuses
+    (:meth:`shares_stop_state`).
 
     Args:
         params: constraint sigmas and mounting.
@@ -981,11 +1007,15 @@ class VehicleConstraintProvider:
             paper's confirmation.
         stop_tie: between two stationary epochs, :func:`stationary_tie` replaces the IMU factor (the builder
             drops it through :meth:`replaces_motion`).
+        share_stop_states: one pose/velocity/bias state per stop: the builder asks
+            :meth:`shares_stop_state` before it assigns an epoch's keys and, when it says yes, gives the epoch
+            the previous epoch's pose, velocity and bias keys (no new variables, no IMU factor); the epoch adds
+            its clock states, its GNSS rows and the ZUPT/ZARU of its interval on the shared velocity/bias.
     """
 
     def __init__(self, params: VehicleConstraintParams | None = None, immobility=None, nhc: bool = True,
                  zupt: bool = True, zaru: bool = True, exact_nhc: bool = False, gyro_noise_density: float = 0.0,
-                 doppler_speed_mps=None, stop_tie: bool = False):
+                 doppler_speed_mps=None, stop_tie: bool = False, share_stop_states: bool = False):
         from fgo_nav.immobility import ImmobilityParams
 
         self.params = params or VehicleConstraintParams()
@@ -1001,6 +1031,9 @@ class VehicleConstraintProvider:
         self._edge = None   # fgo_nav.immobility.StopEdgeTracker, created with the first IMU seen
         self._info: dict[int, tuple] = {}   # recent epochs: keys, gyro mean, interval (late ZUPT/ZARU)
         self.stop_tie = bool(stop_tie)
+        self.share_stop_states = bool(share_stop_states)
+        self._pre: dict[int, tuple] = {}    # epoch -> detection made by shares_stop_state before its keys existed
+        self.n_shared = 0
         self._prev_keys: tuple[int, int] | None = None
         self._tied: set[int] = set()
         # epoch times of the campaign when known (the pipeline sets them): IMU-rate NHC rows are then built for
@@ -1043,14 +1076,8 @@ class VehicleConstraintProvider:
             self._imu_dt = float(np.median(np.diff(w.t[:1000]))) if len(w.t) > 1 else np.inf
         return w(float(t))
 
-    def __call__(self, i, t_gps_s, keys, predicted, builder) -> list:
-        imu = getattr(builder, "imu", None)
-        if imu is None or getattr(keys, "b", None) is None or not getattr(keys, "pose", True):
-            return []
-        t = float(t_gps_s)
-        pose = predicted.atPose3(keys.x)
-        vel = predicted.atVector(keys.v)
-        speed = float(np.linalg.norm(vel))
+    def _detect(self, i: int, t: float, speed: float, imu) -> tuple[bool, list[int]]:
+        """Immobility verdict of epoch ``i`` (window tests, Doppler confirmation, creep tests at the ends)."""
         p = self.immobility
         self._recent = [(tt, s) for tt, s in self._recent if tt > t - p.window_s] + [(t, speed)]
         still = self._imu_still(imu, t) and all(s < p.speed_threshold_mps for _, s in self._recent)
@@ -1065,6 +1092,42 @@ class VehicleConstraintProvider:
 
                 self._edge = StopEdgeTracker(EdgeTester(imu, self.immobility))
             still, late = self._edge.update(int(i), t, still)
+        return still, late
+
+    def shares_stop_state(self, i: int, t_gps_s: float, builder, prev_state) -> bool:
+        """Asked by the graph builder before it assigns the keys of epoch ``i``: True when the epoch and the
+        previous one are both stationary, so that the epoch reuses the previous pose/velocity/bias keys.
+
+        The detection is made here with the previous epoch's speed estimate (no prediction exists yet) and
+        reused by :meth:`__call__`; without ``share_stop_states`` it is always False and detects nothing.
+        """
+        imu = getattr(builder, "imu", None)
+        if not self.share_stop_states or imu is None or prev_state is None or prev_state.pose is None:
+            return False
+        t = float(t_gps_s)
+        still, late = self._detect(int(i), t, float(np.linalg.norm(prev_state.vel)), imu)
+        prev_still = bool(self._t_prev is not None and (self.stationary.get(self._t_prev, False) or (
+            self._edge is not None and any(self._edge.t.get(d) == self._t_prev for d in late))))
+        share = bool(still and prev_still and self._prev_keys is not None)
+        self._pre[int(i)] = (still, late, share)
+        return share
+
+    def __call__(self, i, t_gps_s, keys, predicted, builder) -> list:
+        imu = getattr(builder, "imu", None)
+        if imu is None or getattr(keys, "b", None) is None or not getattr(keys, "pose", True):
+            return []
+        t = float(t_gps_s)
+        pre = self._pre.pop(int(i), None)
+        shared = bool(pre is not None and pre[2])
+        if shared:
+            pose, vel = None, np.zeros(3)
+        else:
+            pose = predicted.atPose3(keys.x)
+            vel = predicted.atVector(keys.v)
+        if pre is not None:
+            still, late = pre[0], pre[1]
+        else:
+            still, late = self._detect(int(i), t, float(np.linalg.norm(vel)), imu)
         prev_still = bool(self._t_prev is not None and self.stationary.get(self._t_prev, False))
         self.stationary[t] = still
         t_prev = self._t_prev
@@ -1079,6 +1142,22 @@ class VehicleConstraintProvider:
         omega = None
         if gyro_mean is not None and predicted.exists(keys.b):
             omega = gyro_mean - predicted.atConstantBias(keys.b).gyroscope()
+        if shared:
+            # one state for the whole stop: this interval's ZUPT and ZARU on the shared keys (the same information
+            # as one ZUPT/ZARU per epoch on per-epoch states tied by IMU factors; without the repeated ZUPT the
+            # velocity leaving a long stop was known to 0.1 m/s only); the NHC is void at rest
+            self.n_shared += 1
+            self.stationary[t] = True
+            out = []
+            for d in late:
+                out += self._late_factors(d)
+            out += epoch_constraints(keys.x, keys.v, keys.b, None, None, True, gyro_mean_radps=gyro_mean,
+                                     interval_s=interval, gyro_noise_density=self.gyro_noise_density,
+                                     params=self.params, nhc=False, zupt=self.zupt,
+                                     zaru=self.zaru and gyro_mean is not None).factors
+            self._info[int(i)] = (keys.x, keys.v, keys.b, gyro_mean, interval)
+            self._prev_keys = (keys.x, keys.b)
+            return out
         samples, bias = None, None
         if predicted.exists(keys.b):
             bias = predicted.atConstantBias(keys.b)
@@ -1105,18 +1184,21 @@ class VehicleConstraintProvider:
         for old in [j for j in self._info if j < int(i) - 30]:
             del self._info[old]
         for d in late:   # stop epochs confirmed now: their ZUPT/ZARU on the (existing) keys of epoch d
-            if d not in self._info:
-                continue
-            xk, vk, bk, gm, iv = self._info[d]
-            self.stationary[self._edge.t[d]] = True
-            lc = epoch_constraints(xk, vk, bk, None, None, True, gyro_mean_radps=gm, interval_s=iv,
-                                   gyro_noise_density=self.gyro_noise_density, params=self.params, nhc=False,
-                                   zupt=self.zupt, zaru=self.zaru and gm is not None)
-            out += lc.factors
+            out += self._late_factors(d)
         if con.nhc is not None:
             out.append(con.nhc)
             self.nhc_specs.append(con.nhc_spec)
         return out
+
+    def _late_factors(self, d: int) -> list:
+        """ZUPT/ZARU of stop epoch ``d`` confirmed late (creep test at the arrival end), on its existing keys."""
+        if d not in self._info:
+            return []
+        xk, vk, bk, gm, iv = self._info[d]
+        self.stationary[self._edge.t[d]] = True
+        return epoch_constraints(xk, vk, bk, None, None, True, gyro_mean_radps=gm, interval_s=iv,
+                                 gyro_noise_density=self.gyro_noise_density, params=self.params, nhc=False,
+                                 zupt=self.zupt, zaru=self.zaru and gm is not None).factors
 
     def nhc_slots(self, graph: gtsam.NonlinearFactorGraph) -> NhcSlots:
         """The NHC containers of ``graph`` (a batch graph holding this provider's factors) as :class:`NhcSlots`."""

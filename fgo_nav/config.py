@@ -368,6 +368,20 @@ class ConstraintsConfig:
         immobility_speed_mps: all velocities in the window below this [m/s]; paper: 0.5 m/s.
         immobility_acc_std_factor: accelerometer std in the window below this times sigma_acc0; paper: 3.
         sigma_acc0_mps2: accelerometer std at rest [m/s^2]; None = learned from the data.
+        nhc_rate_hz: rate of the NHC rows inside each epoch interval [Hz], all folded into one native factor
+            per epoch (a MEMS pitch random walk needs more than one NHC row per second); 0 = one NHC per epoch.
+        stop_states: how the states of a detected stop are represented in the factor graph: ``per-epoch``
+            (every epoch its own pose/velocity/bias, tied by the IMU factor plus ZUPT/ZARU), ``tied`` (own
+            states, the IMU factor between two stop epochs replaced by zero-motion factors) or ``shared``
+            (one pose/velocity/bias state for the whole stop: the stop epochs add only their clock states,
+            GNSS rows and ZUPT/ZARU). The EKF has one state whatever this says.
+        immobility_doppler: confirm a stop by the Doppler speed of the initialiser's (DGNSS/standalone)
+            velocity fix: an epoch whose Doppler speed is at or above ``immobility_doppler_speed_mps`` is not
+            stationary (paper: "optionally confirmed by Doppler"); epochs without a Doppler fix are not vetoed.
+            On: on simulated suburban drives with many stops it cut the EKF's wrong stationary epochs from
+            3.3-7.3 % to 0.7-1.7 % and left the graph's (whose window test sees the predicted speeds) unchanged
+            (benchmarks/bench_stops.py --doppler).
+        immobility_doppler_speed_mps: that threshold [m/s].
     """
 
     zupt: bool = _fld(True)
@@ -382,6 +396,10 @@ class ConstraintsConfig:
     immobility_speed_mps: float = _fld(0.5, positive=True, unit="m/s")
     immobility_acc_std_factor: float = _fld(3.0, positive=True)
     sigma_acc0_mps2: float | None = _fld(None, positive=True, unit="m/s^2")
+    nhc_rate_hz: float = _fld(10.0, minimum=0.0, unit="Hz")
+    stop_states: str = _fld("per-epoch", choices=("per-epoch", "tied", "shared"))
+    immobility_doppler: bool = _fld(True)
+    immobility_doppler_speed_mps: float = _fld(0.2, positive=True, unit="m/s")
 
 
 @dataclass(frozen=True)
@@ -399,6 +417,28 @@ class CycleSlipConfig:
         float_sigma2_cyc2: inflation after a float slip estimate [cycle^2]; paper 30^2.
         inertial_aiding: use the INS position/clock prediction as supplementary constraints.
         integer_repair: round well-determined slip estimates and repair the phase.
+
+    Detector tuning (each is the :class:`fgo_nav.cycle_slip.CycleSlipParams` field of the same name, which
+    documents the measurements behind the defaults; ``0`` switches off the keys marked "0: off"):
+        phase_sigma_m, doppler_sigma_mps: noise of one phase [m] / Doppler [m/s] at 45 dB-Hz.
+        los_jerk_sigma_mps3: unmodelled line-of-sight jerk of the Doppler integration [m/s^3].
+        weighting: ``cn0``, ``elevation`` or ``none``.
+        elevation_mask_deg: channels below do not estimate the displacement [deg].
+        max_gap_s: a channel unseen for longer starts a new arc [s].
+        repair_max_sigma_cyc, repair_min_success_rate, repair_pfa, repair_value_pfa: integer repair
+            (largest standard deviation fixed [cycles], bootstrapping success rate, residual tests).
+        allow_half_cycle: half-cycle grid for channels with the half-cycle LLI bit.
+        max_exclusions, max_wtest_correlation, pfa_step2_recover (0: off), max_mdb_cycles: step-2 data
+            snooping, recovery and control.
+        clock_drift_rw_mps: receiver clock drift random walk of case b [m/s/sqrt(s)].
+        max_cn0_jump_db: C/N0 change sending a channel to F [dB] (0: off, the default).
+        repair_variance_window (0: a-priori), repair_variance_bounds, detection_variance_factor: the
+            a-posteriori variance factor of the repair.
+        nonint_hold_s: no integer repair after a non-integer jump for this long [s] (0: off).
+        nlos_cn0_drop_db, nlos_envelope_drop_db, nlos_base_drop_db (0: off), cn0_ref_decay_dbps,
+            suspect_in_s: the C/N0 reflection screen: a rover channel this far below its own C/N0 reference,
+            below the elevation envelope of all channels, or below the base's C/N0 for the satellite is
+            suspected of NLOS reception; its jumps are never integer-fixed [dB, dB/s].
     """
 
     method: str = _fld("csdr", choices=("csdr", "lli-only", "reset"))
@@ -410,6 +450,52 @@ class CycleSlipConfig:
     float_sigma2_cyc2: float = _fld(900.0, positive=True, unit="cycle^2")
     inertial_aiding: bool = _fld(True)
     integer_repair: bool = _fld(True)
+    phase_sigma_m: float = _fld(0.005, positive=True, unit="m")
+    doppler_sigma_mps: float = _fld(0.1, positive=True, unit="m/s")
+    los_jerk_sigma_mps3: float = _fld(1.0, minimum=0.0, unit="m/s^3")
+    weighting: str = _fld("cn0", choices=("cn0", "elevation", "none"))
+    elevation_mask_deg: float = _fld(0.0, minimum=0.0, unit="deg")
+    max_gap_s: float = _fld(5.0, positive=True, unit="s")
+    repair_max_sigma_cyc: float = _fld(0.15, positive=True, unit="cycles")
+    repair_min_success_rate: float = _fld(0.999, positive=True)
+    repair_pfa: float = _fld(0.001, positive=True)
+    repair_value_pfa: float = _fld(0.001, positive=True)
+    allow_half_cycle: bool = _fld(True)
+    max_exclusions: int = _fld(12, minimum=0)
+    max_wtest_correlation: float = _fld(0.9, positive=True)
+    pfa_step2_recover: float = _fld(0.001, minimum=0.0)
+    max_mdb_cycles: float = _fld(2.0, positive=True, unit="cycles")
+    clock_drift_rw_mps: float = _fld(0.2, minimum=0.0, unit="m/s/sqrt(s)")
+    max_cn0_jump_db: float = _fld(0.0, minimum=0.0, unit="dB")
+    repair_variance_window: int = _fld(60, minimum=0)
+    repair_variance_bounds: tuple[float, ...] = _fld((0.1, 4.0), length=2, positive=True)
+    detection_variance_factor: bool = _fld(False)
+    nonint_hold_s: float = _fld(0.0, minimum=0.0, unit="s")
+    nlos_cn0_drop_db: float = _fld(6.0, minimum=0.0, unit="dB")
+    nlos_envelope_drop_db: float = _fld(10.0, minimum=0.0, unit="dB")
+    nlos_base_drop_db: float = _fld(8.0, minimum=0.0, unit="dB")
+    cn0_ref_decay_dbps: float = _fld(0.02, minimum=0.0, unit="dB/s")
+    suspect_in_s: bool = _fld(False)
+
+    def to_params(self, path=None):
+        """The detector's :class:`fgo_nav.cycle_slip.CycleSlipParams` (``0`` -> off where allowed).
+
+        Raises:
+            ConfigError: a value the detector rejects (e.g. a probability >= 1), naming file and key.
+        """
+        from .cycle_slip import CycleSlipParams
+
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for key in ("pfa_step2_recover", "max_cn0_jump_db", "nlos_cn0_drop_db", "nlos_envelope_drop_db",
+                    "nlos_base_drop_db"):
+            if kw[key] == 0.0:
+                kw[key] = None
+        kw["repair_variance_bounds"] = tuple(kw["repair_variance_bounds"])
+        try:
+            return CycleSlipParams(**kw)
+        except ConfigError as err:
+            raise ConfigError(str(err).split(": ", 1)[-1], path=path,
+                              section="cycle_slip", key=err.key) from None
 
 
 @dataclass(frozen=True)
@@ -760,7 +846,10 @@ def _build_section(cls, table: dict, name: str, path, base_dir: Path, check_file
             kwargs[key] = None
             continue
         kwargs[key] = _convert(value, hints[key], f.metadata, _Where(path, name, key), base_dir, check_files)
-    return cls(**kwargs)
+    out = cls(**kwargs)
+    if cls is CycleSlipConfig:
+        out.to_params(path)      # the detector's own range checks, reported with the file
+    return out
 
 
 def config_from_dict(d: dict, path=None, base_dir=None, check_files: bool = True,

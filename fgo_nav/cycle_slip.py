@@ -67,10 +67,26 @@ no Doppler in :class:`GnssEpoch`: its only common unknown is its clock change, e
 then WLS with chi-square and data snooping), so its slips are found from the phases alone. The
 single-difference decision combines both: ``slip = rover - base``, the worse action, summed variances.
 
+Reflection screen (beyond the paper): a reflected (NLOS) signal carries an excess path on code and phase
+alike, with a C/N0 8-18 dB below the direct one; its phase jumps by a non-integer amount at the onset, at
+the end and whenever the street geometry changes, and with a float precision of ~0.1 cycle the integer
+validation accepts most of those jumps (last session: 179 integer ties of reflected phases in 600 s of the
+simulated urban canyon; a 4-s loss-of-lock repair 13 cycles wrong after a chain of them made the suburban
+seed-1 fixed-lag run diverge). A rover channel is *suspect* when its C/N0 is ``nlos_cn0_drop_db`` below its
+own leaky maximum, ``nlos_envelope_drop_db`` below the elevation envelope of all channels, or
+``nlos_base_drop_db`` below the base's C/N0 for the satellite (beyond the usual rover-base difference). A
+jump on an interval with a suspect end, or with a C/N0 step of ``nlos_cn0_drop_db``, is never integer-fixed
+(float tie); suspects are kept out of S (a reflected S member biases theta for everyone) and continue
+slip-free only when their estimated jump is zero within its precision. When the unsuspected channels cannot
+confirm S, S is searched among all and nothing of that epoch is integer-fixed. The decisions are the
+detector's, so the graph (every solver) and the EKF treat them the same way.
+
 Noise model: sigma of a phase = ``phase_sigma_m`` x 10^(-(C/N0 - 45)/20) (``weighting="cn0"``), of a
-Doppler likewise; half-cycle flagged channels are allowed half-integer slips. Known limits: a
-non-integer phase jump (NLOS path change) whose fraction happens to lie near an integer passes the
-integer validation; 1-cycle slips on channels below ~28 dB-Hz are near the model's detection limit.
+Doppler likewise; half-cycle flagged channels are allowed half-integer slips. Known limits: a reflection
+that the C/N0 does not reveal (a loss of < 6 dB at a satellite seen only by reflection) can still get an
+integer tie inside the reflected stretch (its end, a C/N0 step, then gets a float tie); genuine slips on
+suspected channels (diffraction near a building edge) stay float; 1-cycle slips on channels below
+~28 dB-Hz are near the model's detection limit.
 
 A channel whose previous observation is not at the previous epoch (a short outage, up to ``max_gap_s``)
 is still linked: the phase-derived displacements and clock changes of the intermediate epochs are
@@ -97,6 +113,9 @@ from fgo_nav.records import (ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW, LLI_HALF
 log = logging.getLogger(__name__)
 
 METHODS = ("csdr", "lli-only", "reset")
+# envelope bins i <- j >= i: 2 dB less per bin above (the envelope of a higher elevation bounds a lower one)
+_ENV_J = np.arange(19)
+_ENV_SLOPE = np.where(_ENV_J[None, :] >= _ENV_J[:, None], -2.0 * (_ENV_J[None, :] - _ENV_J[:, None]), -np.inf)
 _CONT, _FLOAT, _NEW = 0, 1, 2
 _ACTION = (ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW)
 
@@ -161,6 +180,28 @@ class CycleSlipParams:
             jump: reflection, multipath) is not integer-fixed for this long afterwards (its slips stay
             float) [s]; 0: off (default: on the simulated urban canyon, seed 0, 10 s removed 34 of 179
             integer ties of reflected phases but cost 2 of 21 exact repairs of direct-signal slips).
+        nlos_cn0_drop_db: reflection suspicion [dB]: a rover channel whose C/N0 is this far below its
+            reference (a leaky maximum of the same satellite and band, kept across arcs), or changed by this
+            much since its previous observation, is suspected of being received by reflection (NLOS: 8-18 dB
+            weaker than direct). A jump estimated on an interval with a suspected end is never integer-fixed
+            (it stays float): a reflection's excess path enters the phase as a non-integer jump that a
+            precision of 0.1 cycle cannot tell from an integer. None: off.
+        nlos_envelope_drop_db: also suspect a channel this far below the C/N0 envelope of all channels at
+            its elevation (leaky maximum per 5-degree bin; a bin's envelope is at least that of lower bins and that of higher
+            bins less 2 dB per bin) [dB]: catches
+            satellites first seen by reflection, which have no direct reference of their own (on the
+            simulated urban canyon, seed 1: 84 % of the reflected channel-epochs, 1.2 % of the direct ones).
+            None: off.
+        nlos_base_drop_db: also suspect a rover channel whose C/N0 is this much lower than the base's for the
+            same satellite, beyond the usual rover-base difference (the median over the channels not
+            suspected by the two other rules; its leaky minimum over time) [dB]: the base sees the direct signal. On the simulated urban
+            canyon (seed 1) 8 dB flags 90 % of the reflected and 2 % of the direct channel-epochs. None: off.
+        cn0_ref_decay_dbps: how fast the C/N0 references forget a maximum [dB/s] (a satellite whose direct
+            C/N0 really fell, e.g. setting, is trusted again after ``nlos_cn0_drop_db / decay`` seconds).
+        suspect_in_s: suspected channels may be members of S. False (default): they are kept out of the
+            displacement/clock estimate (on the simulated urban canyon a reflected S member shifted theta by
+            0.7 cycle and direct-signal slips were fixed one cycle off) and continue slip-free only when
+            their estimated jump is zero within its precision (case a), else float.
     """
 
     method: str = "csdr"
@@ -193,6 +234,11 @@ class CycleSlipParams:
     nonint_hold_s: float = 0.0
     detection_variance_factor: bool = False
     repair_value_pfa: float = 0.001
+    nlos_cn0_drop_db: float | None = 6.0
+    nlos_envelope_drop_db: float | None = 10.0
+    nlos_base_drop_db: float | None = 8.0
+    cn0_ref_decay_dbps: float = 0.02
+    suspect_in_s: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -217,6 +263,9 @@ class CycleSlipParams:
                               section="cycle_slip", key="weighting")
         if self.min_s_size < 1:
             raise ConfigError(f"must be >= 1, got {self.min_s_size}", section="cycle_slip", key="min_s_size")
+        if self.pfa_step2_recover is not None and not 0.0 < self.pfa_step2_recover < 1.0:
+            raise ConfigError(f"must be in (0, 1), got {self.pfa_step2_recover}", section="cycle_slip",
+                              key="pfa_step2_recover")
         if not 0.0 < self.repair_value_pfa < 1.0:
             raise ConfigError(f"must be in (0, 1), got {self.repair_value_pfa}", section="cycle_slip",
                               key="repair_value_pfa")
@@ -224,6 +273,18 @@ class CycleSlipParams:
         if not 0.0 < lo <= hi:
             raise ConfigError(f"expected 0 < low <= high, got {self.repair_variance_bounds}", section="cycle_slip",
                               key="repair_variance_bounds")
+        if self.nlos_cn0_drop_db is not None and not self.nlos_cn0_drop_db > 0.0:
+            raise ConfigError(f"must be > 0 (or absent), got {self.nlos_cn0_drop_db}", section="cycle_slip",
+                              key="nlos_cn0_drop_db")
+        if self.nlos_envelope_drop_db is not None and not self.nlos_envelope_drop_db > 0.0:
+            raise ConfigError(f"must be > 0 (or absent), got {self.nlos_envelope_drop_db}", section="cycle_slip",
+                              key="nlos_envelope_drop_db")
+        if self.nlos_base_drop_db is not None and not self.nlos_base_drop_db > 0.0:
+            raise ConfigError(f"must be > 0 (or absent), got {self.nlos_base_drop_db}", section="cycle_slip",
+                              key="nlos_base_drop_db")
+        if self.cn0_ref_decay_dbps < 0:
+            raise ConfigError(f"must be >= 0, got {self.cn0_ref_decay_dbps}", section="cycle_slip",
+                              key="cn0_ref_decay_dbps")
         if self.repair_variance_window < 0 or self.nonint_hold_s < 0:
             raise ConfigError("repair_variance_window and nonint_hold_s must be >= 0", section="cycle_slip")
 
@@ -344,6 +405,7 @@ class _Chan:
     lam: float
     cn0: float = math.nan
     lli: int = 0
+    suspect: bool = False
 
 
 @dataclass
@@ -413,6 +475,14 @@ class CycleSlipDetector:
         w = max(int(self.params.repair_variance_window), 1)
         self._vf_hist = {"rover": deque(maxlen=w), "base": deque(maxlen=w)}
         self._nonint: dict[tuple[str, str], float] = {}
+        self._cn0_ref: dict[tuple[str, str], tuple[float, float]] = {}    # key -> (reference [dB-Hz], t [s])
+        self._suspect = np.zeros(0, bool)
+        self._env = np.full(19, -np.inf)        # C/N0 envelope per 5-degree elevation bin [dB-Hz]
+        self._env_t: float | None = None
+        self._base_offset: tuple[float, float] | None = None    # (usual base - rover C/N0 [dB], t [s])
+        pp = self.params
+        self._screen = any(v is not None for v in (pp.nlos_cn0_drop_db, pp.nlos_envelope_drop_db,
+                                                   pp.nlos_base_drop_db))
 
     # ------------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -485,6 +555,7 @@ class CycleSlipDetector:
             out_mask &= np.isfinite(np.asarray(epoch.base_phase_cyc, float))
 
         x_now = self._rover_position(epoch, rover_pos_ecef_m)
+        self._suspect = self._reflection_suspects(epoch, keys, t)
         rover = self._process_rover(epoch, k, t, phase, lli, lam, prediction, x_now)
         if has_base:
             base = self._process_base(epoch, k, lam)
@@ -497,6 +568,66 @@ class CycleSlipDetector:
         return decisions
 
     # ------------------------------------------------------------------------------------------------
+    def _reflection_suspects(self, epoch: GnssEpoch, keys, t: float) -> np.ndarray:
+        """Rover channels suspected of reflected reception from their C/N0; updates the references.
+
+        A channel is suspect when its C/N0 lies ``nlos_cn0_drop_db`` below the decayed leaky maximum of the
+        same (satellite, band). The reference outlives the arc (a loss of lock in a canyon is often followed
+        by re-acquisition of the reflection) and is forgotten 600 s after the channel was last seen.
+        """
+        p = self.params
+        n = epoch.n
+        sus = np.zeros(n, bool)
+        if not self._screen or epoch.cn0_dbhz is None:
+            return sus
+        cn0 = np.asarray(epoch.cn0_dbhz, float).tolist()
+        ref = self._cn0_ref
+        drop = p.nlos_cn0_drop_db if p.nlos_cn0_drop_db is not None else math.inf
+        decay = p.cn0_ref_decay_dbps
+        for i in range(n):
+            c = cn0[i]
+            if not math.isfinite(c):
+                continue
+            got = ref.get(keys[i])
+            r = c if got is None else max(c, got[0] - decay * max(t - got[1], 0.0))
+            sus[i] = c < r - drop
+            ref[keys[i]] = (r, t)
+        if len(ref) > 4 * max(n, 1):
+            for k in [k for k, (_, tr) in ref.items() if t - tr > 600.0]:
+                del ref[k]
+        if p.nlos_envelope_drop_db is not None:
+            c = np.asarray(epoch.cn0_dbhz, float)
+            el = np.asarray(epoch.el_rad, float)
+            ok = np.isfinite(c) & np.isfinite(el)
+            if self._env_t is not None:
+                self._env -= decay * max(t - self._env_t, 0.0)
+            self._env_t = t
+            env = self._env
+            b = np.clip((np.degrees(np.where(ok, el, 0.0)) / 5.0).astype(int), 0, env.size - 1)
+            # direct C/N0 grows with elevation (antenna gain): a lower bin bounds a bin from below, a higher one
+            # from above less 2 dB per bin
+            up = np.max(env[None, :] + _ENV_SLOPE, axis=1)
+            near = np.maximum(np.maximum.accumulate(env), up)
+            sus |= ok & (c < near[b] - p.nlos_envelope_drop_db)
+            if ok.any():
+                np.maximum.at(env, b[ok], c[ok])
+        if p.nlos_base_drop_db is not None and epoch.base_cn0_dbhz is not None:
+            d = np.asarray(epoch.base_cn0_dbhz, float) - np.asarray(epoch.cn0_dbhz, float)
+            ok = np.isfinite(d)
+            # the usual difference of direct signals: the median over the channels not already suspected
+            # (reflections only make the difference larger; in a canyon they may be most channels)
+            ref_ok = ok & ~sus
+            if ref_ok.sum() >= 4:
+                q = float(np.median(d[ref_ok]))
+                # a leaky minimum: unrecognised reflections only raise the median, so the lowest recent value
+                # is the direct-signal difference (rising at the C/N0 references' decay rate)
+                off = q if self._base_offset is None else min(
+                    q, self._base_offset[0] + decay * max(t - self._base_offset[1], 0.0))
+                self._base_offset = (off, t)
+            if self._base_offset is not None:
+                sus |= ok & (d > self._base_offset[0] + p.nlos_base_drop_db)
+        return sus
+
     def _rover_position(self, epoch: GnssEpoch, given) -> np.ndarray | None:
         if given is not None:
             x = np.asarray(given, float).reshape(3)
@@ -621,6 +752,15 @@ class CycleSlipDetector:
                     if p.max_cn0_jump_db is not None else np.zeros(L.size, bool))
         forced |= cn0_jump
         self.stats["cn0_jumps"] = self.stats.get("cn0_jumps", 0) + int(cn0_jump.sum())
+        # a possible reflection at either end of the interval: a jump there may be the excess path's, so it
+        # is never integer-fixed (a wrong tight tie is what broke the suburban seed-1 fixed-lag run)
+        no_fix = cn0_jump.copy()
+        if self._screen:
+            sus_now = self._suspect[L] if self._suspect.size == n else np.zeros(L.size, bool)
+            no_fix |= sus_now | np.array([c.suspect for c in pr], bool)
+            if p.nlos_cn0_drop_db is not None:
+                no_fix |= np.abs(cn0_now - np.array([c.cn0 for c in pr])) > p.nlos_cn0_drop_db
+
         diff = y_phi - y_dop
         var_t = 2.0 * sig_phi**2 + var_dop - chain_var
         use = has_dop & ~forced
@@ -644,8 +784,13 @@ class CycleSlipDetector:
         n_pri = 0 if pri_a is None else pri_a.shape[0]
 
         masked = el < math.radians(p.elevation_mask_deg)
-        eligible = ~forced & ~masked
-        in_s0 = pass1 & eligible
+        eligible_all = ~forced & ~masked
+        passes = [eligible_all]
+        if not p.suspect_in_s and (eligible_all & no_fix).any():
+            # S from unsuspected channels first; when they cannot confirm it (in a canyon nearly every channel
+            # may be suspect), from all, and then nothing of this epoch is integer-fixed (theta may carry a
+            # reflection's excess path) - slip-free continuation only, instead of a float tie everywhere
+            passes = [eligible_all & ~no_fix, eligible_all]
         # ---- step 2: WLS on S and chi-square confirmation with data snooping. With a prediction that
         # conflicts with the phases (a poor filter prediction: on the real ucr drive one epoch in 600 left
         # the graph's constant-acceleration prediction off by more than 3 sigma and sent all 13 channels to a float
@@ -654,23 +799,31 @@ class CycleSlipDetector:
         attempts = (True, False) if pri_a is not None else (False,)
         got = None
         snooped: list[int] = []
-        for use_prior in attempts:
-            n_pri_a = n_pri if use_prior else 0
-            in_s = in_s0.copy()
-            # the paper's 5 = 4 unknowns + 1 redundancy; prediction rows supply part of it, and augmenting
-            # with step-1 failures (likely slipped) only makes the confirmation harder
-            s_target = max(1, p.min_s_size - n_pri_a)
-            if in_s.sum() < s_target:
-                extra = np.flatnonzero(eligible & ~in_s)
-                extra = extra[np.argsort(stat1[extra], kind="stable")][: s_target - int(in_s.sum())]
-                in_s[extra] = True
-            got, snooped = self._step2(in_s, use_prior, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L, stat1)
-            if got is None and use_prior:
-                got = self._prediction_anchored_s(prediction, y_phi, var_phi, e, eligible, lam_l,
-                                                  self._solver(h, y_phi, w_phi, pri_a, pri_y, True))
+        for n_pass, eligible in enumerate(passes):
+            in_s0 = pass1 & eligible
+            for use_prior in attempts:
+                n_pri_a = n_pri if use_prior else 0
+                in_s = in_s0.copy()
+                # the paper's 5 = 4 unknowns + 1 redundancy; prediction rows supply part of it, and augmenting
+                # with step-1 failures (likely slipped) only makes the confirmation harder
+                s_target = max(1, p.min_s_size - n_pri_a)
+                if in_s.sum() < s_target:
+                    extra = np.flatnonzero(eligible & ~in_s)
+                    extra = extra[np.argsort(stat1[extra], kind="stable")][: s_target - int(in_s.sum())]
+                    in_s[extra] = True
+                got, snooped = self._step2(in_s, use_prior, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L,
+                                           stat1)
+                if got is None and use_prior:
+                    got = self._prediction_anchored_s(prediction, y_phi, var_phi, e, eligible, lam_l,
+                                                      self._solver(h, y_phi, w_phi, pri_a, pri_y, True))
+                if got is not None:
+                    if not use_prior and pri_a is not None:
+                        self.stats["s_without_prediction"] = self.stats.get("s_without_prediction", 0) + 1
+                    break
             if got is not None:
-                if not use_prior and pri_a is not None:
-                    self.stats["s_without_prediction"] = self.stats.get("s_without_prediction", 0) + 1
+                if n_pass == 1:
+                    self.stats["s_with_suspects"] = self.stats.get("s_with_suspects", 0) + 1
+                    no_fix[:] = True
                 break
         if got is None:
             use_prior = pri_a is not None
@@ -688,7 +841,7 @@ class CycleSlipDetector:
             # redundancy of the phase rows only (the prediction rows' residuals are not phase noise)
             n_s = int(in_s.sum())
             self._record_variance("rover", sol[2][:n_s] * math.sqrt(vf_det), float(np.sum(1.0 - sol[3][:n_s])))
-            fixed, z = self._fix(a_e, q_e * (self.variance_factor("rover") / vf_det), lli_half[L][est], ~cn0_jump[est],
+            fixed, z = self._fix(a_e, q_e * (self.variance_factor("rover") / vf_det), lli_half[L][est], ~no_fix[est],
                                  [keys[i] for i in L[est]], t)
             self.stats["snooped"] = self.stats.get("snooped", 0) + len(snooped)
         if confirmed:
@@ -696,6 +849,16 @@ class CycleSlipDetector:
             side.action[L[in_s]] = _CONT
             side.var[L[in_s]] = p.tight_sigma2_cyc2
             self._apply(side, L[est], a_e, q_e, fixed, z)
+            if not p.suspect_in_s:
+                # suspected reflections kept out of S: no jump within their precision -> slip-free
+                sd_e = np.sqrt(np.diag(q_e))
+                zero = no_fix[est] & ~fixed & ~forced[est] & (np.abs(a_e) <= self._t1 * sd_e) & (np.abs(a_e) < 0.5)
+                ch = L[est[zero]]
+                side.action[ch] = _CONT
+                side.slip[ch] = 0.0
+                side.var[ch] = p.tight_sigma2_cyc2
+                side.detected[ch] = False
+                side.repaired[ch] = False
         else:
             self.stats["case_b"] += 1
             in_s[:] = False
@@ -722,7 +885,7 @@ class CycleSlipDetector:
             c_theta[3, 3] += (p.clock_drift_rw_mps * dt_e**1.5) ** 2 / 12.0
             est = np.arange(L.size)
             a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
-            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~cn0_jump[est], [keys[i] for i in L[est]], t)
+            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~no_fix[est], [keys[i] for i in L[est]], t)
             self._apply(side, L[est], a_e, q_e, fixed, z)
         self._chain.add(k, theta, c_theta)
         return side
@@ -1095,10 +1258,11 @@ class CycleSlipDetector:
         # plain Python scalars: indexing numpy arrays element by element dominates this loop otherwise
         ph_l, dop_l, clk_l, atmo_l, lam_l, cn0_l = (np.asarray(a, float).tolist() for a in (phase, dop, clk, atmo, lam, cn0))
         lli_l = np.asarray(lli, int).tolist()
+        sus_l = (self._suspect.tolist() if self._suspect.size == epoch.n else [False] * epoch.n)
         bands = [str(b) for b in epoch.bands]
         for i in np.flatnonzero(np.isfinite(phase) & np.isfinite(lam)).tolist():
             self._rover[(epoch.sats[i], bands[i])] = _Chan(k, t, ph_l[i], dop_l[i], sat_pos[i].copy(), clk_l[i],
-                                                          atmo_l[i], lam_l[i], cn0_l[i], lli_l[i])
+                                                          atmo_l[i], lam_l[i], cn0_l[i], lli_l[i], sus_l[i])
         if has_base:
             bp = np.asarray(epoch.base_phase_cyc, float)
             blli = (np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(epoch.n, int))

@@ -362,6 +362,27 @@ def stops_from_flags(times_gps_s, flags, min_duration_s: float = 0.0) -> list[tu
     return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends) if t[b] - t[a] >= min_duration_s]
 
 
+def stops_report(times_gps_s, flags) -> dict:
+    """The detected stops of a run, for ``Solution.stats["detected_stops"]`` (and metrics.json).
+
+    Returns:
+        {"n_stationary_epochs": int, "stops_t_gps_s": [[first, last flagged epoch time], ...]} (runs of
+        consecutive flagged epochs).
+    """
+    f = np.asarray(flags, bool)
+    return {"n_stationary_epochs": int(f.sum()),
+            "stops_t_gps_s": [[a, b] for a, b in stops_from_flags(times_gps_s, f)]}
+
+
+def flags_from_stops(times_gps_s, stops_t_gps_s) -> np.ndarray:
+    """Per-epoch stationary flags back from :func:`stops_report` runs (epochs inside any [first, last])."""
+    t = np.asarray(times_gps_s, float)
+    out = np.zeros(t.shape, bool)
+    for a, b in stops_t_gps_s:
+        out |= (t >= a - 1e-6) & (t <= b + 1e-6)
+    return out
+
+
 def mean_gyro_radps(imu: ImuData, t0: float, t1: float) -> np.ndarray:
     """Mean gyro output over [t0, t1] (3,) [rad/s] (the ZARU measurement of a stop); NaN if no samples."""
     t = np.asarray(imu.t_gps_s, float)

@@ -130,7 +130,7 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
 
         hook = GraphFixHook(fixer_params_from_config(cfg.ambiguity), keep_phase_factors=solver == "batch")
     sol = graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init, slip_source=recorder,
-                            on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode), fix_hook=hook)
+                            on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode, init), fix_hook=hook)
     if recorder is not None:
         sol.stats.update(recorder.report(cfg))
     if hook is not None:
@@ -162,14 +162,19 @@ class _SlipRecorder:
     ``cs_free_rate``; scored against ``events.csv`` when the campaign has one)."""
 
     def __init__(self, source):
+        from .decision_log import DecisionLog
+
         self.source = source
-        self.log: list = []
-        self.base_times: list = []
+        # numpy columns, not the decision objects: ~30 B per channel-epoch instead of ~7 KB an epoch
+        self.log = DecisionLog()
+
+    @property
+    def base_times(self) -> list:
+        return self.log.base_times()
 
     def __call__(self, epoch, prediction=None, *args):
         d = self.source(epoch, prediction, *args)
-        self.log.append((epoch.t_gps_s, d))
-        self.base_times.append(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else epoch.t_gps_s)
+        self.log.append(epoch.t_gps_s, d, epoch.base_t_gps_s)
         return d
 
     def report(self, cfg: Config) -> dict:
@@ -213,6 +218,7 @@ def graph_params(cfg: Config):
         amb_prior_sigma_cyc=cfg.ambiguity.initial_sigma_cyc,
         glo_icb_table_m=dict(g.glonass_icb_table or {}) if g.glonass_icb == "table" else {},
         lever_arm_body_m=tuple(im.lever_arm_body_m), imu_noise=imu_noise, imu_earth_rotation=earth_rot,
+        imu_interp="linear",   # logged IMU samples are instantaneous values (the EKF's assumption too)
         gyro_bias_prior_radps=im.gyro_turn_on_bias_sigma_radps, accel_bias_prior_mps2=im.accel_turn_on_bias_sigma_mps2,
         lag_s=sv.lag_s, fde=fde.enabled, fde_pfa_global=fde.pfa_global, fde_pfa_local=fde.pfa_local,
         robust=None if fde.robust_kernel == "none" else fde.robust_kernel, robust_k=fde.robust_k,
@@ -227,37 +233,82 @@ def slip_source(cfg: Config, mode: str):
     except ImportError:
         return None
     cs = cfg.cycle_slip
-    params = CycleSlipParams(method=cs.method, pfa_step1=cs.pfa_step1, margin_cycles=cs.margin_cycles,
-                             pfa_step2=cs.pfa_step2, min_s_size=cs.min_s_size, tight_sigma2_cyc2=cs.tight_sigma2_cyc2,
-                             float_sigma2_cyc2=cs.float_sigma2_cyc2, inertial_aiding=cs.inertial_aiding,
-                             integer_repair=cs.integer_repair)
+    if hasattr(cs, "to_params"):
+        params = cs.to_params(cfg.path)
+    else:
+        params = CycleSlipParams(method=cs.method, pfa_step1=cs.pfa_step1, margin_cycles=cs.margin_cycles,
+                                 pfa_step2=cs.pfa_step2, min_s_size=cs.min_s_size,
+                                 tight_sigma2_cyc2=cs.tight_sigma2_cyc2, float_sigma2_cyc2=cs.float_sigma2_cyc2,
+                                 inertial_aiding=cs.inertial_aiding, integer_repair=cs.integer_repair)
     det = CycleSlipDetector(params)
     return det.process
 
 
-def constraint_providers(cfg: Config, camp: Campaign, mode: str):
-    """Vehicle-constraint factor providers for the graph (ZUPT/ZARU/NHC), when the mode has an IMU."""
-    c = cfg.constraints
-    if camp.imu is None or not (c.zupt or c.zaru or c.nhc):
-        return None
-    from factors.vehicle import VehicleConstraintParams, VehicleConstraintProvider
+def vehicle_constraint_params(cfg: Config):
+    """(:class:`factors.vehicle.VehicleConstraintParams`, :class:`fgo_nav.immobility.ImmobilityParams`) from
+    ``[constraints]`` and the ``[imu]`` mounting (shared by the graph's provider and the EKF)."""
+    from factors.vehicle import VehicleConstraintParams
 
     from .frames import ENU_R_NED, rpy_to_nav_R_body
     from .immobility import ImmobilityParams
 
+    c = cfg.constraints
     # [imu] body_to_vehicle_rpy_deg: roll/pitch/yaw of the vehicle frame w.r.t. the IMU body (both FRD), i.e.
     # the rotation body_R_vehicle; the NHC holds in the vehicle frame
     r, p_, y = np.radians(cfg.imu.body_to_vehicle_rpy_deg)
     vehicle_R_body = (ENU_R_NED.T @ rpy_to_nav_R_body(r, p_, y)).T
+    rate = float(getattr(c, "nhc_rate_hz", 10.0))
     vp = VehicleConstraintParams(nhc_speed_factors=tuple(c.nhc_sigma_factor),
                                  nhc_floor_mps=(c.nhc_sigma_floor_mps, c.nhc_sigma_floor_mps),
                                  zupt_sigma_mps=c.zupt_sigma_mps, zaru_sigma_radps=tuple(c.zaru_sigma_radps),
-                                 vehicle_R_body=vehicle_R_body)
+                                 vehicle_R_body=vehicle_R_body, nhc_rate_hz=rate if rate > 0 else None)
     imm = ImmobilityParams(window_s=c.immobility_window_s, speed_threshold_mps=c.immobility_speed_mps,
                            acc_std_factor=c.immobility_acc_std_factor,
-                           sigma_acc0_mps2=getattr(c, "sigma_acc0_mps2", None))
+                           sigma_acc0_mps2=getattr(c, "sigma_acc0_mps2", None),
+                           use_doppler=bool(getattr(c, "immobility_doppler", False)),
+                           doppler_speed_threshold_mps=float(getattr(c, "immobility_doppler_speed_mps", 0.2)))
+    return vp, imm
+
+
+def doppler_speeds(init: Solution | None, epoch_times_s) -> np.ndarray:
+    """Speed [m/s] of the initialiser's Doppler velocity at each epoch time (NaN where it has none)."""
+    t = np.asarray(epoch_times_s, float)
+    out = np.full(t.shape, np.nan)
+    if init is None or not len(init.t_gps_s):
+        return out
+    ti = np.asarray(init.t_gps_s, float)
+    sp = np.linalg.norm(np.asarray(init.vel_enu_mps, float), axis=1)
+    j = np.clip(np.searchsorted(ti, t), 0, len(ti) - 1)
+    for jj in (j, np.clip(j - 1, 0, len(ti) - 1)):
+        hit = np.abs(ti[jj] - t) < 0.05
+        out[hit] = sp[jj][hit]
+    return out
+
+
+def constraint_providers(cfg: Config, camp: Campaign, mode: str, init: Solution | None = None):
+    """Vehicle-constraint factor providers for the graph (ZUPT/ZARU/NHC), when the mode has an IMU.
+
+    ``init``: the initialiser's solution, whose Doppler velocities confirm the stops when
+    ``[constraints] immobility_doppler`` is on.
+    """
+    c = cfg.constraints
+    if camp.imu is None or not (c.zupt or c.zaru or c.nhc):
+        return None
+    from factors.vehicle import VehicleConstraintProvider
+
+    vp, imm = vehicle_constraint_params(cfg)
+    doppler = None
+    epochs = getattr(camp, "epochs", None)
+    if imm.use_doppler and init is not None and epochs:
+        te = np.array([e.t_gps_s for e in epochs], float)
+        sp = doppler_speeds(init, te)
+        lookup = dict(zip(te.tolist(), sp.tolist()))
+        doppler = lambda t: lookup.get(float(t), np.nan)  # noqa: E731
+    stop_states = getattr(c, "stop_states", "per-epoch")
     provider = VehicleConstraintProvider(vp, imm, nhc=c.nhc, zupt=c.zupt, zaru=c.zaru,
-                                         gyro_noise_density=float(np.mean(cfg.imu.gyro_noise_density)))
+                                         gyro_noise_density=float(np.mean(cfg.imu.gyro_noise_density)),
+                                         doppler_speed_mps=doppler, stop_tie=stop_states == "tied",
+                                         share_stop_states=stop_states == "shared")
     if getattr(camp, "epochs", None):
         provider.epoch_times_s = np.array([e.t_gps_s for e in camp.epochs], float)
     return [provider]

@@ -18,6 +18,10 @@ jumps minus base jumps since the channel's previous decision:
 * *repaired_exact* = injected, ``ARC_CONTINUE`` and slip equal to the truth; *repaired_wrong* = any
   linked channel-epoch decided ``ARC_CONTINUE`` with a slip different from the truth, other than zero
   (a zero on a slipped channel is a miss);
+* ``chain_los_wrong`` (of ``chain_los_epochs``): channel-epochs on a direct signal whose ambiguity is tied
+  tightly (``ARC_CONTINUE``) to a chain since the last float tie or new arc along which the tied slips do not
+  sum to the true jumps: the integer error the estimators would carry (a wrong tie inside a reflected stretch
+  that a float tie at its end cuts off does not count here);
 * ``nlos_*``: the same restricted to channel-epochs whose satellite was received by reflection at either
   end of the interval. The reflected path's excess delay (0.5 m to tens of metres, changing with the street
   geometry and heading) enters the phase as a non-integer, non-geometric jump: the ambiguity did not
@@ -35,7 +39,7 @@ import csv
 import math
 from collections import defaultdict
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable, Mapping, Sequence
 
 from fgo_nav.errors import InputFileError
 from fgo_nav.records import ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW, SlipDecision
@@ -94,7 +98,8 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
     if isinstance(decisions_log, Mapping):
         log = sorted(decisions_log.items())
     else:
-        log = list(decisions_log)
+        # a Sequence (list, pipeline's compact DecisionLog) is read as it is: no copy of a campaign's decisions
+        log = decisions_log if isinstance(decisions_log, Sequence) else list(decisions_log)
     events = read_events(events_csv_path)
     if base_times is not None and len(base_times) != len(log):
         raise ValueError(f"base_times has {len(base_times)} entries, the log {len(log)}")
@@ -143,10 +148,24 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
                ge5_los_repaired_wrong=0,
                repaired_wrong=0, ge5_detected=0, ge5_repaired_exact=0, ge5_repaired_wrong=0, relocks=0,
                relocks_repaired_exact=0, relocks_new_arc=0, relocks_wrong=0, relocks_wrong_nlos=0,
+               chain_los_epochs=0, chain_los_wrong=0,
                decisions={ARC_CONTINUE: 0, ARC_CONTINUE_FLOAT: 0, ARC_NEW: 0})
     sat_n: dict[str, int] = defaultdict(int)
     sat_free: dict[str, int] = defaultdict(int)
     last_seen: dict = {}
+    chain_err: dict = {}     # channel -> accumulated (tied slips - true jumps) since its last float tie / new arc
+
+    def _chain(key, d, true_jump, t):
+        # a tight tie carries the ambiguity on: its error accumulates until a float tie or a new arc cuts the
+        # chain; what matters for positioning is a nonzero sum while the signal is direct again
+        if d.action != ARC_CONTINUE:
+            chain_err.pop(key, None)
+            return
+        err = chain_err.get(key, 0.0) + d.slip_cycles - true_jump
+        chain_err[key] = err
+        if not _nlos(key[0], t, t):
+            out["chain_los_epochs"] += 1
+            out["chain_los_wrong"] += abs(err) > 1e-6
     prev_t = None
     prev_tb = None
     for j, (t, dec) in enumerate(log):
@@ -159,6 +178,7 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
             last = last_seen.get(key)
             last_seen[key] = (t, tb)
             if last is None or t - last[0] > max_gap_s + time_tol_s:
+                chain_err.pop(key, None)
                 continue
             t0, tb0 = last
             touched = (t0 != prev_t or _touched("rover", key, t0, t) or _touched("base", key, tb0, tb))
@@ -167,6 +187,7 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
                 dn = _sum(relock_at["rover"].get(key, ()), t0, t) - _sum(relock_at["base"].get(key, ()), tb0, tb)
                 dn += _sum(jumps["rover"].get(key, ()), t0, t) - _sum(jumps["base"].get(key, ()), tb0, tb)
                 out["relocks"] += 1
+                _chain(key, d, dn, t)
                 if d.action == ARC_CONTINUE and d.slip_cycles == dn:
                     out["relocks_repaired_exact"] += 1
                 elif d.action == ARC_NEW:
@@ -177,6 +198,7 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
                 continue
             sd = _sum(jumps["rover"].get(key, ()), prev_t, t) - _sum(jumps["base"].get(key, ()), prev_tb, tb)
             scored.append((key, d, sd, _nlos(key[0], prev_t, t)))
+            _chain(key, d, sd, t)
         n_clean = len({k[0] for k, _d, sd, _n in scored if sd == 0})
         for key, d, sd, is_nlos in scored:
             out["satellite_epochs"] += 1

@@ -67,7 +67,7 @@ from factors import vehicle as fv
 from fgo_nav.errors import ConfigError
 from fgo_nav.frames import nav_R_body_to_rpy
 from fgo_nav.gnss.constants import C_MPS
-from fgo_nav.immobility import ImmobilityParams, detect_stationary
+from fgo_nav.immobility import ImmobilityParams, detect_stationary, stops_report
 from fgo_nav.records import GnssEpoch, ImuData, MotionPrediction, Solution
 from fgo_nav.estimators import ins
 from fgo_nav.estimators.graph import (MODES, O_KEY, QUALITY, EpochState, GraphBuilder, GraphParams, LliSlipSource,
@@ -137,7 +137,8 @@ class EkfParams:
     zaru_sigma_radps: tuple = (1.0e-3, 1.0e-3, 3.0e-4)
     nhc_min_speed_mps: float = 1.0
     vehicle: fv.VehicleConstraintParams = field(default_factory=fv.VehicleConstraintParams)
-    immobility: ImmobilityParams = field(default_factory=ImmobilityParams)
+    # Doppler confirmation off unless configured ([constraints] immobility_doppler)
+    immobility: ImmobilityParams = field(default_factory=lambda: ImmobilityParams(use_doppler=False))
     gap_pos_sigma_mps: float = 1.0
     gap_vel_sigma_mps2: float = 1.0
     first_epoch_iterations: int = 3
@@ -571,13 +572,10 @@ def solve_campaign(camp, mode: str, on_epoch=None, ekf_params: EkfParams | None 
         sim = cfg.simulation if isinstance(getattr(cfg, "simulation", None), dict) else {}
         earth = "flat" if str(sim.get("gravity_frame", "")).startswith("fixed ENU") else "wgs84"
         c = cfg.constraints
-        ekf_params = EkfParams(
-            earth_model=earth, zupt=c.zupt, zaru=c.zaru, nhc=c.nhc,
-            vehicle=fv.VehicleConstraintParams(nhc_speed_factors=tuple(c.nhc_sigma_factor),
-                                               nhc_floor_mps=(c.nhc_sigma_floor_mps, c.nhc_sigma_floor_mps)),
-            immobility=ImmobilityParams(window_s=c.immobility_window_s, speed_threshold_mps=c.immobility_speed_mps,
-                                        acc_std_factor=c.immobility_acc_std_factor,
-                                        sigma_acc0_mps2=getattr(c, "sigma_acc0_mps2", None)))
+        # the smoother's ZUPT/ZARU sigmas stay out (EkfParams has its own); mounting, NHC rate and the
+        # immobility settings (incl. the Doppler confirmation) are the graph's
+        vp, imm = pipeline.vehicle_constraint_params(cfg)
+        ekf_params = EkfParams(earth_model=earth, zupt=c.zupt, zaru=c.zaru, nhc=c.nhc, vehicle=vp, immobility=imm)
     # the detector's decisions are recorded as on the graph path: metrics.json gets the same cycle_slips block
     source = pipeline.slip_source(cfg, mode) if mode in ("float-rtk", "float-rtk-ins") else None
     recorder = pipeline._SlipRecorder(source) if source is not None else None
@@ -657,7 +655,13 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
         flt.nhc_cache.t_epochs = t_epochs
     stationary = np.zeros(n, bool)
     if use_imu and (ep.zupt or ep.zaru) and n:
-        stationary = detect_stationary(imu, t_epochs, None, ep.immobility)
+        doppler = None
+        if ep.immobility.use_doppler and init is not None:
+            from fgo_nav.pipeline import doppler_speeds
+
+            doppler = doppler_speeds(init, t_epochs)
+        stationary = detect_stationary(imu, t_epochs, None, ep.immobility, doppler_speeds_mps=doppler)
+    still_used = np.zeros(n, bool)
     prev_state: EpochState | None = None
     prev_t = None
     for i, e in enumerate(epochs):
@@ -707,12 +711,15 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
                 flt.update(H[used_rows], r[used_rows])
             else:
                 _iterated_update(flt, keys, [rows[j] for j in used_rows], needed, n_iter)
-            _adapt_ambiguities(flt, rows, set(range(len(rows))) - set(used_rows), reject_run, counts)
+            _adapt_ambiguities(flt, rows, set(range(len(rows))) - set(used_rows), reject_run, counts, keys)
         used_sats = {rows[j].sat for j in used_rows if rows[j].kind != "doppler"}
         n_sats[i] = len(used_sats)
         has_gnss[i] = len(used_sats) > 0
         # ---------------- vehicle constraints
         if use_imu:
+            # the verdict _constraints acts on (IMU window test and the filter speed below the threshold)
+            still_used[i] = bool(stationary[i]) and float(np.linalg.norm(flt.ins.vel_nav_mps)) < \
+                ep.immobility.speed_threshold_mps
             _constraints(flt, keys, imu, t, bool(stationary[i]), counts, prev_t)
         prev_state = flt.epoch_state(keys)
         prev_t = t
@@ -721,9 +728,19 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
             _keep_cov(flt, i, cov_pv, imu_pos, imu_vel)
         latency[i] = time.perf_counter() - t0
         if on_epoch is not None:
-            on_epoch(i, {"t_gps_s": t, "pos_ecef_m": sol.pos_ecef_m[i].copy(), "vel_enu_mps": sol.vel_enu_mps[i].copy(),
-                         "rpy_rad": sol.rpy_rad[i].copy(), "clock_m": float(sol.clock_m[i]),
-                         "std_enu_m": sol.std_enu_m[i].copy()})
+            row = {"t_gps_s": t, "pos_ecef_m": sol.pos_ecef_m[i].copy(), "vel_enu_mps": sol.vel_enu_mps[i].copy(),
+                   "rpy_rad": sol.rpy_rad[i].copy(), "clock_m": float(sol.clock_m[i]),
+                   "std_enu_m": sol.std_enu_m[i].copy()}
+            if getattr(on_epoch, "wants_ambiguities", False):
+                from fgo_nav.estimators.graph import ambiguity_row
+
+                def _amb(k):
+                    if k not in flt.extra:
+                        raise RuntimeError("not in the filter state")
+                    return flt.val[flt.extra[k]]
+                row.update(ambiguity_row(builder, t, _amb))
+            row["stationary"] = bool(still_used[i])
+            on_epoch(i, row)
     sol.n_sats = n_sats
     q = QUALITY[mode]
     sol.quality = np.where(has_gnss, q, 6 if use_imu else q).astype(int)
@@ -736,7 +753,8 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
     sol.runtime_s = time.perf_counter() - t_start
     sol.stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "constraints": counts,
                  "base_fallback_epochs": len(builder.fallback_epochs),
-                 "earth_model": ep.earth_model if use_imu else None}
+                 "earth_model": ep.earth_model if use_imu else None,
+                 "detected_stops": stops_report(t_epochs, still_used) if use_imu else None}
     if cov_pv is not None:
         sol.stats.update(cov_pv_enu=cov_pv, imu_pos_ecef_m=imu_pos, imu_vel_enu_mps=imu_vel)
     return sol
@@ -993,9 +1011,20 @@ def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: flo
     return rejected
 
 
-def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> None:
-    """Re-open the ambiguity of a channel whose phase keeps failing the innovation test."""
+def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts, keys=None) -> None:
+    """Re-open the ambiguity of a channel whose phase keeps failing the innovation test.
+
+    The re-opened state is re-centred on the value that zeroes the channel's phase innovation at the updated
+    state (``keys``: the epoch's keys; None keeps the old mean). Only inflating the variance is not enough
+    for a gross error: an arc continued wrongly across a loss of lock (338,563 cycles off on simulated suburban
+    seed 5) stays thousands of sigmas off its phase, every row is rejected again and the filter re-opened it
+    127 times in 265 s without ever using the channel. For a small error (a reflection) the next update
+    would move the wide state there anyway."""
     bad = {(rows[j].sat, rows[j].band) for j in rejected if rows[j].kind == "phase"}
+    bad_rows = {}
+    for j in rejected:
+        if rows[j].kind == "phase":
+            bad_rows.setdefault((rows[j].sat, rows[j].band), rows[j])
     for ch in list(run):
         if ch not in bad:
             run.pop(ch)
@@ -1006,6 +1035,11 @@ def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts) -> 
             arc = flt.b.arcs.get(ch)
             if arc is not None and arc.key in flt.extra:
                 j = flt.extra[arc.key]
+                row = bad_rows.get(ch)
+                if keys is not None and row is not None and arc.key in row.factor.keys():
+                    H, r = flt.linear_system(keys, [row.factor])
+                    if H.shape[0] == 1 and abs(H[0, j]) > 0 and np.isfinite(r[0]):
+                        flt.val[j] += float(r[0] / H[0, j])
                 # GLONASS arcs are in metres: the prior in cycles times a nominal L1 wavelength
                 unit2 = 0.19 ** 2 if arc.metres else 1.0
                 flt.P[j, :] = 0.0

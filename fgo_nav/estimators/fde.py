@@ -19,6 +19,7 @@ import functools
 
 import gtsam
 import numpy as np
+import scipy.linalg
 from scipy import sparse
 from scipy.stats import chi2, norm
 
@@ -34,15 +35,57 @@ def _norm_quantile(q: float) -> float:
     return float(norm.ppf(q))
 
 
-def _sse(c: np.ndarray, r: np.ndarray) -> float:
-    """r^T C^-1 r through GTSAM's (Eigen, single-threaded) Cholesky.
+# Below this size OpenBLAS factors on one thread: LAPACK's Cholesky is then 3-7x cheaper than building a GTSAM
+# Gaussian noise model (57 rows: 27 against 94 us CPU; 100 rows: 48 against 387 us). From 128 rows on it went
+# multi-threaded and took 4-15 ms CPU on the loaded 2-core machine (measured), so GTSAM's Eigen path stays there.
+_LAPACK_MAX_ROWS = 120
 
-    numpy's LAPACK solve goes through multi-threaded OpenBLAS, which on a loaded 2-core machine took
-    50-250 ms for a 128x128 system instead of 0.3 ms (measured); Eigen has no such pathology.
+
+def _sse(c: np.ndarray, r: np.ndarray) -> float:
+    """r^T C^-1 r (Cholesky; raises RuntimeError when C is not positive definite).
+
+    numpy's LAPACK goes through multi-threaded OpenBLAS, which on a loaded 2-core machine took 50-250 ms for
+    a 128x128 system instead of 0.3 ms (measured); large systems use GTSAM's (Eigen, single-threaded)
+    Cholesky instead.
     """
+    if c.shape[0] <= _LAPACK_MAX_ROWS:
+        try:
+            low = scipy.linalg.cholesky(c, lower=True, check_finite=False)
+        except np.linalg.LinAlgError as err:
+            raise RuntimeError(str(err)) from None
+        w = scipy.linalg.solve_triangular(low, r, lower=True, check_finite=False)
+        sse = float(w @ w)
+        if not np.isfinite(sse):
+            raise RuntimeError("innovation covariance or innovations not finite")
+        return sse
     model = gtsam.noiseModel.Gaussian.Covariance(c)
     w = np.asarray(model.whiten(r), float)
     return float(w @ w)
+
+
+# multiply-adds of the larger of the two products below which OpenBLAS stayed on one thread (measured on the
+# loaded machine: 90 rows x 60 columns 35 us CPU; 128 x 80 went multi-threaded, 1.2 ms against 0.8 ms sparse)
+_DENSE_MAX_FLOPS = 500_000
+
+
+def _innovation_cov(a: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """A P A^T + I, symmetrised.
+
+    A is sparse (a row touches a pose and a few scalars): the product runs over the columns some row uses
+    only. Dense on those columns when small enough for single-threaded BLAS (57 rows x 35 columns: 11 us
+    against 134 us CPU through scipy.sparse, whose matrix construction dominated), sparse otherwise.
+    """
+    m = a.shape[0]
+    cols = np.flatnonzero(np.any(a != 0.0, axis=0))
+    k = cols.size
+    if m * k * max(k, m) <= _DENSE_MAX_FLOPS:
+        ac = a[:, cols]
+        c_full = ac @ p[np.ix_(cols, cols)] @ ac.T + np.eye(m)
+    else:
+        sa = sparse.csr_matrix(a)
+        ap = np.asarray(sa @ p)
+        c_full = np.asarray(sa @ ap.T).T + np.eye(m)
+    return 0.5 * (c_full + c_full.T)
 
 
 def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: float = 0.2, pfa_local: float = 0.03,
@@ -66,11 +109,7 @@ def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: flo
     m = r.shape[0]
     if m == 0:
         return []
-    # A is sparse (a row touches a pose and a few scalars): a sparse product avoids multi-threaded BLAS
-    sa = sparse.csr_matrix(a)
-    ap = np.asarray(sa @ np.asarray(p, float))
-    c_full = np.asarray(sa @ ap.T).T + np.eye(m)
-    c_full = 0.5 * (c_full + c_full.T)
+    c_full = _innovation_cov(a, np.asarray(p, float))
     keep = np.ones(m, bool)
     rejected: list[int] = []
     local_thr = _norm_quantile(1.0 - pfa_local / 2.0)

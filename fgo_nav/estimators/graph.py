@@ -44,8 +44,12 @@ Decisions worth knowing
   new rows touch (iSAM2 ``jointMarginalCovariance``), propagated to the predicted state to first order;
   the clock is tested at its prediction, not at the (possibly outlier-contaminated) code fix. The batch
   solver runs the same online machinery in a forward fixed-lag pass and optimises the accepted rows.
-* Online solvers factorise with Cholesky and rebuild themselves once with QR when GTSAM raises
-  IndeterminantLinearSystem (weak geometry; ``stats["solver_fallbacks"]``).
+* Indeterminant systems (solvers module docstring): ``isam2`` factorises with QR, the fixed-lag smoother
+  with Cholesky; on IndeterminantLinearSystem a solver rebuilds itself from its own factors with QR, then
+  with regularising priors, so the error never reaches the user (``stats["solver_fallbacks"]``).
+* Arcs are not continued across a gap longer than the solver's ``max_key_age_s`` (iSAM2 10 s, fixed-lag
+  0.8 lag), nor across an epoch where the detector broke the channel while the graph did not use its phase
+  (:meth:`GraphBuilder._forget_broken_arcs`).
 
 Extra factor providers (hook for ZUPT/NHC/ZARU): callables
 ``provider(i, t_gps_s, keys: EpochKeys, predicted: gtsam.Values, builder) -> list[gtsam.NonlinearFactor]``
@@ -53,7 +57,10 @@ called once per epoch after the motion factors are built; ``predicted`` holds th
 epoch's new keys (pose, velocity, bias), ``builder.imu`` the IMU data. Returned factors go into the same
 increment (and into the batch graph). A provider with a method ``replaces_motion(i) -> bool`` returning True
 for this epoch (it tied the epoch to the previous one with zero-motion factors, a stop) has the epoch's
-``CombinedImuFactor`` dropped.
+``CombinedImuFactor`` dropped. A provider with ``shares_stop_state(i, t_gps_s, builder, prev_state) -> bool``
+is asked before the epoch's keys are assigned: True (the epoch and the previous one are in the same stop) gives
+the epoch the previous epoch's pose, velocity and bias keys (no new values, no IMU factor; only its clock
+states are new), so that a stop is one pose/velocity/bias state (``[constraints] stop_states = "shared"``).
 """
 
 from __future__ import annotations
@@ -167,6 +174,9 @@ class GraphParams:
             ([fde] max_rejections; None: off).
         robust: None, "huber" or "cauchy" on the GNSS factors; robust_k: kernel parameter (whitened units).
         batch_max_iterations: LM iterations.
+        batch_ordering: elimination ordering of the batch solve with vehicle constraints: ``"metis"`` (computed in
+            a child process, COLAMD when that fails: ``fgo_nav.estimators.ordering``; 1.6x faster LM at 1 h) or
+            ``"colamd"``.
         isam2_rekey_s: with the ``isam2`` solver, ambiguity arcs, the base-drift offset O and the inter-system
             biases get a new variable every this many seconds, tied to the previous one by an exact equality
             (GraphBuilder._rekey_constants); None or 0: off. Same model, bounded per-variable factor lists.
@@ -198,6 +208,10 @@ class GraphParams:
     lever_arm_body_m: tuple = (0.0, 0.0, 0.0)
     imu_noise: fm.ImuNoise = field(default_factory=fm.ImuNoise)
     imu_earth_rotation: bool = True
+    # how IMU samples are integrated (factors.motion.preintegrate): "hold" (GTSAM's zero-order hold; exact for
+    # data generated that way, tests/synthetic.py) or "linear" (instantaneous samples: both simulators, real
+    # logs; what the EKF assumes). The pipeline sets "linear".
+    imu_interp: str = "hold"
     accel_bias_prior_mps2: float = 0.1
     gyro_bias_prior_radps: float = 5e-3
     roll_pitch_prior_deg: float = 3.0
@@ -217,6 +231,7 @@ class GraphParams:
     robust: str | None = None
     robust_k: float = 1.345
     batch_max_iterations: int = 100
+    batch_ordering: str = "metis"
     isam2_rekey_s: float | None = 30.0
 
 
@@ -383,7 +398,15 @@ class GraphBuilder:
     def _init_row(self, t: float):
         if self._init_t is None:
             return None
-        j = int(np.argmin(np.abs(self._init_t - t)))
+        it = self._init_t
+        if getattr(self, "_init_t_increasing", None) is None:
+            self._init_t_increasing = bool(np.all(np.diff(it) > 0))
+        if self._init_t_increasing:
+            # the nearest of the two neighbours (the earlier on a tie, as argmin): O(log n), not O(n) an epoch
+            k = int(np.searchsorted(it, t))
+            j = k if k == 0 or (k < len(it) and abs(it[k] - t) < abs(it[k - 1] - t)) else k - 1
+        else:
+            j = int(np.argmin(np.abs(it - t)))
         if abs(self._init_t[j] - t) > 0.05 or not np.all(np.isfinite(self.init.pos_ecef_m[j])):
             return None
         return j
@@ -484,6 +507,16 @@ class GraphBuilder:
         dt = None if first else t - self.prev_t
         if dt is not None and dt <= 0:
             raise ValueError(f"epochs must be strictly increasing in time (epoch {i} at {t} after {self.prev_t})")
+        # a stop with shared states (vehicle-constraint provider, ``shares_stop_state``): this epoch reuses the
+        # previous pose/velocity/bias keys (no new variables, no IMU factor); only its clock states are new
+        shared_stop = False
+        if pose_mode and not first and prev is not None:
+            for prov in self.providers:
+                share = getattr(prov, "shares_stop_state", None)
+                if share is not None and share(i, t, self, prev):
+                    shared_stop = True
+            if shared_stop:
+                keys = EpochKeys(i, t, self.prev_keys.x, self.prev_keys.v, C(i), D(i), self.prev_keys.b, None, True)
 
         pred_pose = None
         pred_vel = None
@@ -515,9 +548,12 @@ class GraphBuilder:
                     np.r_[np.full(3, p.accel_bias_prior_mps2), np.full(3, p.gyro_bias_prior_radps)])))
                 proc[keys.x] = cov
                 proc[keys.v] = np.eye(3) * p.init_vel_sigma_mps ** 2
+            elif shared_stop:
+                pred_pose, pred_vel, pred_bias = prev.pose, np.asarray(prev.vel, float), prev.bias
             else:
                 pim = gtsam.PreintegratedCombinedMeasurements(self._imu_params, prev.bias)
-                n = fm.preintegrate(pim, self.imu.t_gps_s, self.imu.accel_mps2, self.imu.gyro_radps, self.prev_t, t)
+                n = fm.preintegrate(pim, self.imu.t_gps_s, self.imu.accel_mps2, self.imu.gyro_radps, self.prev_t, t,
+                                    interp=self.p.imu_interp)
                 if n > 0:
                     nav = pim.predict(gtsam.NavState(prev.pose, prev.vel), prev.bias)
                     pred_pose, pred_vel = nav.pose(), np.asarray(nav.velocity(), float)
@@ -542,9 +578,10 @@ class GraphBuilder:
                     if np.linalg.norm(ant - init_pos) > p.init_reset_m:
                         pred_pose = gtsam.Pose3(pred_pose.rotation(), pred_pose.translation() +
                                                 self.R_en.T @ (init_pos - ant))
-            values.insert(keys.x, pred_pose)
-            values.insert(keys.v, np.asarray(pred_vel, float))
-            values.insert(keys.b, pred_bias)
+            if not shared_stop:
+                values.insert(keys.x, pred_pose)
+                values.insert(keys.v, np.asarray(pred_vel, float))
+                values.insert(keys.b, pred_bias)
             ts[keys.x] = ts[keys.v] = ts[keys.b] = t
             rx0 = self._antenna_ecef(pred_pose)
             omega_b = self._gyro_at(t) - pred_bias.gyroscope()
@@ -704,7 +741,8 @@ class GraphBuilder:
         return self.origin + self.R_en @ (pose.translation() + pose.rotation().matrix() @ self.lever)
 
     def _gyro_at(self, t: float) -> np.ndarray:
-        j = int(np.clip(np.searchsorted(self.imu.t_gps_s, t, side="right") - 1, 0, len(self.imu.t_gps_s) - 1))
+        # a Python clamp: np.clip on a scalar costs ~10 us, and this runs 2-3 times an epoch
+        j = min(max(int(np.searchsorted(self.imu.t_gps_s, t, side="right")) - 1, 0), len(self.imu.t_gps_s) - 1)
         return np.asarray(self.imu.gyro_radps[j], float)
 
     def _code_init_position(self, e: GnssEpoch, ok: np.ndarray, use_base: bool, x_guess=None) -> np.ndarray:
@@ -871,6 +909,7 @@ class GraphBuilder:
         ph_b = np.asarray(e.base_phase_cyc, float) * lam + C_MPS * bclk
         sel = ok & np.isfinite(ph_r) & np.isfinite(ph_b)
         if not sel.any():
+            self._forget_broken_arcs(decisions, set())
             return
         sat = np.asarray(e.sat_pos_ecef_m, float)
         bsat = np.asarray(e.base_sat_pos_ecef_m, float)
@@ -893,12 +932,14 @@ class GraphBuilder:
                 groups.setdefault(("R", str(bands[j]), j), []).append(j)   # SD: each its own "group"
             else:
                 groups.setdefault((s, str(bands[j])), []).append(j)
+        used = set()
         for g, members in groups.items():
             if g[0] != "R" and len(members) < 2:
                 continue          # a satellite alone in its constellation: no DD
             amb = {}
             for j in members:
                 ch = (e.sats[j], str(bands[j]))
+                used.add(ch)
                 metres = g[0] == "R"
                 unit = lam[j] if metres else 1.0
                 geo0 = (sd_m[j] - (rho_r[j] - rho_b[j]) - C_MPS * clk0) / (1.0 if metres else lam[j])
@@ -922,6 +963,19 @@ class GraphBuilder:
                                        base, rx0, float(lam[j]), math.sqrt(var_sd[ref] + var_sd[j]), p.robust,
                                        sagnac=(sag_r[ref], sag_b[ref], sag_r[j], sag_b[j]))
                 rows.append(GnssRow("phase", e.sats[j], str(bands[j]), f))
+        self._forget_broken_arcs(decisions, used)
+
+    def _forget_broken_arcs(self, decisions: dict, used: set) -> None:
+        """Channels the detector saw break (new arc, slip) in an epoch whose phase the graph did not use
+        (masked, no base phase, alone in its constellation): the detector's next "continue" is relative to
+        this epoch, not to the arc variable's last epoch, so that arc must not be continued. Seen on the
+        simulated urban canyon: a satellite masked at the first epoch after a 23 s outage came back slip-free
+        one epoch later and the pre-outage ambiguity was tied to it, wrong by the cycles lost in the outage."""
+        for ch, dec in decisions.items():
+            if ch in used or ch not in self.arcs:
+                continue
+            if dec.action != ARC_CONTINUE or dec.slip_cycles != 0:
+                del self.arcs[ch]
 
     def _ambiguity(self, ch, t, dec: SlipDecision | None, metres, unit, geo0, values, factors, new_amb_sigma) -> int:
         p = self.p
@@ -1047,7 +1101,8 @@ _KEY_DIMS = {"X": 6, "B": 6, "V": 3, "P": 3, "A": 3}
 
 
 def _key_dim(key: int) -> int:
-    return _KEY_DIMS.get(chr(gtsam.Symbol(key).chr()), 1)
+    # a gtsam.Symbol keeps its character in the top byte (constructing a Symbol costs more than the shift)
+    return _KEY_DIMS.get(chr(key >> 56), 1)
 
 
 def _block_transform(pm: np.ndarray, sl: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -1068,17 +1123,26 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     keys = inc.keys
     # values: predicted new keys + current estimates of the existing keys the rows touch
     vals = gtsam.Values(inc.values)
+    # shared stop states (keys equal to the previous epoch's): their current estimate is the prediction
+    for k, kind in ((keys.x, "pose"), (keys.v, "vector"), (keys.b, "bias")):
+        if k is not None and k in (prev.x, prev.v, prev.b) and not vals.exists(k):
+            if not solver.has(k):
+                return []
+            vals.insert(k, solver.estimate(k, kind))
     clock_reset = bool(inc.process_cov.get("clock_reset", False))
     if "clock_pred" in inc.process_cov and not clock_reset:
         # the initial clock comes from this epoch's code fix, which outliers contaminate: test against the
         # clock PREDICTION, consistent with the predicted covariance (not after a clock jump / base-fallback
         # switch: the chain is broken, the code fix is all there is)
         fm.set_double(vals, keys.c, float(inc.process_cov["clock_pred"]))
-    existing = []
+    # the rows as one graph: one native call gives their keys here and their whitened Jacobian below (per-row
+    # linearize/jacobian/keys calls and the Python loops over them cost ~0.5 ms an epoch)
+    rows_graph = gtsam.NonlinearFactorGraph()
     for row in inc.gnss:
-        for k in row.factor.keys():
-            if not vals.exists(k) and k not in existing:
-                existing.append(k)
+        rows_graph.add(row.factor)
+    row_keys = list(rows_graph.keyVector())
+    row_key_set = set(row_keys)
+    existing = [k for k in row_keys if not vals.exists(k)]
     for k in existing:
         if not solver.has(k):
             return []
@@ -1137,7 +1201,7 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
         a, _ = idx[k_new]
         pm[a, a] += sig ** 2
     # other new keys of this epoch (new arcs, new bias variables): their prior variance, uncorrelated
-    extra = [k for k in inc.values.keys() if k not in idx and any(k in r.factor.keys() for r in inc.gnss)]
+    extra = [k for k in inc.values.keys() if k not in idx and k in row_key_set]
     if extra:
         m0 = pm.shape[0]
         ext = np.zeros((m0 + len(extra), m0 + len(extra)))
@@ -1148,21 +1212,25 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
             idx[k] = (m0 + ii, m0 + ii + 1)
         pm = ext
         n = pm.shape[0]
-    # linearise the rows
+    # linearise the rows (each is one scalar measurement): whitened [A | b] of the whole epoch at once, columns
+    # in the order of row_keys, scattered into the layout of pm
+    if any(k not in idx for k in row_keys):
+        return []
+    ordering = gtsam.Ordering()
+    for k in row_keys:
+        ordering.push_back(k)
+    amat, bvec = rows_graph.linearize(vals).jacobian(ordering)
+    if amat.shape[0] != len(inc.gnss):
+        return []
     a_rows = np.zeros((len(inc.gnss), n))
-    r = np.zeros(len(inc.gnss))
-    for ir, row in enumerate(inc.gnss):
-        jf = row.factor.linearize(vals)
-        amat, b = jf.jacobian()
-        col = 0
-        for k in jf.keys():
-            lo, hi = idx.get(k, (None, None))
-            if lo is None:
-                return []
-            w = hi - lo
-            a_rows[ir, lo:hi] = amat[0, col:col + w]
-            col += w
-        r[ir] = b[0]
+    col = 0
+    for k in row_keys:
+        lo, hi = idx[k]
+        a_rows[:, lo:hi] = amat[:, col:col + hi - lo]
+        col += hi - lo
+    if col != amat.shape[1]:
+        return []
+    r = np.asarray(bvec, float).reshape(-1)
     rej = fde_mod.innovation_test(a_rows, r, pm, params.fde_pfa_global, params.fde_pfa_local,
                                   min_keep=params.fde_min_keep)
     limit = params.fde_max_reject
@@ -1233,7 +1301,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         filtered and conservative). ``stats``: ``outliers_rejected`` {code, phase, doppler},
         ``fde_rejections`` [{t_gps_s, sat, band, kind}], ``solver_fallbacks`` and, for batch,
         ``lm_iterations``/``lm_initial_error``/``lm_final_error``, ``timing_s`` (CPU seconds per stage:
-        ``build``, ``fde``, ``update``, ``read`` and, for batch, ``lm``). Quality 6 marks IMU-only epochs.
+        ``build``, ``fde``, ``update``, ``read`` and, for batch, ``lm`` and ``ordering_child``: CPU of the
+        METIS child process, not part of ``lm``), ``batch_ordering``. Quality 6 marks IMU-only epochs.
     """
     if solver not in SOLVERS:
         raise ConfigError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}", key="solver")
@@ -1312,12 +1381,18 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         _write_row(sol, i, inc, state, builder, online, std=True)
         latency[i] = time.perf_counter() - t0
         cpu["read"] += time.process_time() - c3
-        epoch_keys.append(inc.keys)
         if full_graph is not None:
+            epoch_keys.append(inc.keys)   # batch only (rows rewritten after LM): online runs keep no per-epoch keys
             full_graph.push_back(g)
             vals = gtsam.Values(inc.values)
             _overwrite_state(vals, inc.keys, state)
             full_values.insert(vals)
+        else:
+            # the NHC specs (with their IMU samples, ~3 KB an epoch) serve the batch's LM only: an online run
+            # that kept them grew through the campaign (benchmarks/bench_long.py)
+            for prov in builder.providers:
+                if getattr(prov, "nhc_specs", None):
+                    prov.nhc_specs.clear()
         if on_epoch is not None:
             row = _row_dict(sol, i)
             row["n_sats"] = int(n_sats[i])
@@ -1330,6 +1405,12 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             if full_graph is not None:
                 # batch: the forward pass's filtered estimate (what a failed/interrupted run can still keep)
                 row["forward_pass"] = True
+            if getattr(on_epoch, "wants_ambiguities", False):
+                row.update(ambiguity_row(builder, inc.t_gps_s, lambda k: online.estimate(k, "double")))
+                row["state_keys"] = (inc.keys.x, inc.keys.v, inc.keys.b)
+                row["n_new_values"] = int(inc.values.size())
+                row["n_factors"] = int(inc.factors.size())     # motion, clock, priors, ties, constraints
+                row["n_gnss_rows"] = int(g.size() - inc.factors.size())
             on_epoch(i, row)
     stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "solver_fallbacks": online.fallbacks,
              "timing_s": cpu}
@@ -1349,8 +1430,17 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             lm.setMaxIterations(int(params.batch_max_iterations))
             lm.iterationHook = lm_signal_hook   # Ctrl-C is raised between LM iterations, not after LM
             lm.setOrderingType("COLAMD")
+            ordering = None
+            if params.batch_ordering == "metis":
+                from fgo_nav.estimators.ordering import guarded_metis_ordering
+
+                ordering, child_cpu_s = guarded_metis_ordering(full_graph)
+                # the child's CPU time is not in this process's process_time
+                cpu["ordering_child"] = child_cpu_s
+            stats["batch_ordering"] = "metis" if ordering is not None else "colamd"
             e0 = float(full_graph.error(full_values))
-            result, ninfo = optimize_with_nhc(full_graph, full_values, nhc[0].nhc_slots(full_graph), lm)
+            result, ninfo = optimize_with_nhc(full_graph, full_values, nhc[0].nhc_slots(full_graph), lm,
+                                              ordering=ordering)
             stats["lm_iterations"] = int(sum(ninfo.lm_iterations))
             stats["nhc_rounds"] = len(ninfo.lm_iterations)
             stats["lm_initial_error"] = e0
@@ -1363,6 +1453,9 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         cpu["lm"] = time.process_time() - c_lm
         if fix_hook is not None:
             result, stats["batch_fixing"] = fix_hook.after_batch(full_graph, result, params.batch_max_iterations)
+        if on_epoch is not None and getattr(on_epoch, "wants_ambiguities", False):
+            stats["batch_ambiguities"] = {k: result.atDouble(k) for k in result.keys()
+                                          if chr(gtsam.Symbol(k).chr()) == "N"}
         for i, keys in enumerate(epoch_keys):
             st = _state_from_values(result, keys, builder)
             _write_row(sol, i, None, st, builder, None, std=False, keys=keys)
@@ -1380,12 +1473,48 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         fb[sorted(builder.fallback_epochs)] = True
         sol.quality[fb & has_gnss] = 5
         stats["base_fallback_epochs"] = int(fb.sum())
+    verdicts = [getattr(prov, "stationary") for prov in builder.providers if hasattr(prov, "stationary")]
+    if verdicts:
+        # the stop detector's final verdicts (incl. the epochs confirmed late at the arrival end of a stop)
+        from fgo_nav.immobility import stops_report
+
+        stats["detected_stops"] = stops_report(sol.t_gps_s, [any(v.get(float(tt), False) for v in verdicts)
+                                                             for tt in sol.t_gps_s])
     sol.runtime_s = time.perf_counter() - t_start
     sol.stats = stats
     return sol
 
 
+def ambiguity_row(builder: GraphBuilder, t_gps_s: float, estimate) -> dict:
+    """The float SD ambiguities of this epoch's arcs, for an ``on_epoch`` callback with ``wants_ambiguities``.
+
+    Args:
+        builder: the graph builder after this epoch.
+        t_gps_s: epoch time [s].
+        estimate: key -> current estimate [cycles].
+
+    Returns:
+        {"ambiguities": {(sat, band): SD estimate [cycles]}, "ambiguity_keys": {(sat, band): key},
+        "ambiguity_refs": {(system, band): reference satellite}} for the non-GLONASS arcs used at this epoch.
+    """
+    amb, akeys = {}, {}
+    for ch, arc in builder.arcs.items():
+        if arc.metres or arc.last_t != t_gps_s:
+            continue
+        try:
+            amb[ch] = float(estimate(arc.key))
+        except RuntimeError:
+            continue
+        akeys[ch] = arc.key
+    return {"ambiguities": amb, "ambiguity_keys": akeys, "ambiguity_refs": dict(builder.refs)}
+
+
 def _overwrite_state(vals: gtsam.Values, keys: EpochKeys, st: EpochState) -> None:
+    if keys.pose and not vals.exists(keys.x):
+        # a shared stop state (GraphBuilder: ``shares_stop_state``) has its value from the stop's first epoch
+        fm.set_double(vals, keys.c, st.clock_s)
+        fm.set_double(vals, keys.d, st.drift)
+        return
     if keys.pose:
         vals.update(keys.x, st.pose)
         vals.update(keys.b, st.bias)
@@ -1415,7 +1544,10 @@ def _write_row(sol: Solution, i: int, inc, st: EpochState, builder: GraphBuilder
     if keys.pose:
         r_nb = st.pose.rotation().matrix()
         omega = builder._gyro_at(keys.t_gps_s) - st.bias.gyroscope()
-        sol.vel_enu_mps[i] = st.vel + r_nb @ np.cross(omega, builder.lever)
+        lv = builder.lever   # omega x lever, written out (np.cross costs ~15 us a call)
+        sol.vel_enu_mps[i] = st.vel + r_nb @ np.array([omega[1] * lv[2] - omega[2] * lv[1],
+                                                      omega[2] * lv[0] - omega[0] * lv[2],
+                                                      omega[0] * lv[1] - omega[1] * lv[0]])
         sol.rpy_rad[i] = nav_R_body_to_rpy(r_nb)
     else:
         sol.vel_enu_mps[i] = r_en.T @ st.vel

@@ -6,6 +6,29 @@
   timestamps of long-lived keys, GTSAM_NOTES pitfall 5).
 * :func:`batch_optimize`: Levenberg-Marquardt over the whole graph (iteration count reported: pitfall 3).
 
+Indeterminant systems (GTSAM ``IndeterminantLinearSystemException``): with the vehicle constraints and the
+clock model the Cholesky factorisation of a clique fails already at the second epoch of every simulated
+campaign (urban canyon and suburban), and on every IMU-only stretch of the urban canyon, although the problem
+is well posed (QR solves it; the diagonally scaled condition number of the two-epoch urban graph is 4e9).
+The cause is GTSAM's check in ``choleskyPartial``: a frontal block fails when its last diagonal of R is
+2^12 times smaller than the one before (or, for a 1-dimensional block, below 2^-12 in absolute terms). The
+native GNSS factors take clocks in seconds and drifts in s/s, so their R is 1e7-1e10 next to an ambiguity in
+cycles or a position in metres (R 0.05-1e3): whenever the elimination puts such a pair in one clique, the
+check fires. The solvers therefore rebuild themselves with QR (no such check) on the first failure, from
+their own factors and linearisation point; a second failure (a genuinely unconstrained variable) is met by
+a rebuild with a very weak prior on every variable (:data:`REGULARISATION_SIGMA`) so that an
+indeterminant-system error never reaches the user, and the causal outputs written so far are untouched.
+The iSAM2 rebuild keeps the newest epoch's variables last in the elimination order (otherwise COLAMD over
+the whole history leaves them deep in the Bayes tree and every later update re-eliminated most of it:
+3.5x the update time on a 5-min suburban campaign, measured).
+
+Ambiguity arcs across gaps: :data:`ISAM2_MAX_ARC_GAP_S` (the fixed-lag smoother has 0.8 lag, the EKF
+``amb_max_gap_s`` = 10 s). On the simulated urban canyon (seed 0) a satellite absent through a 23 s outage
+came back one epoch after the others, when the cycle-slip detector (which had restarted its own history
+for it at the previous epoch) reported "slip-free": the full-history iSAM2 continued the pre-outage
+ambiguity variable with the tight tie, wrong by the cycles lost in the outage, and diverged to kilometres
+(float-rtk-ins and float-rtk).
+
 ISAM2 parameters use per-variable relinearisation thresholds (pitfall 6): clocks, drifts, ambiguities and
 the other linear nuisance variables get a huge threshold (they enter the factors linearly, relinearising
 them is pointless and was the cause of the latency spikes and memory growth), poses/velocities/biases the
@@ -30,6 +53,15 @@ log = logging.getLogger(__name__)
 
 # key characters of linear nuisance variables (see graph.py key table)
 LINEAR_KEY_CHARS = "CDONIGRK"
+
+# an ambiguity arc unused for longer than this starts a new variable in the full-history iSAM2 [s]
+ISAM2_MAX_ARC_GAP_S = 10.0
+
+# sigmas of the last-resort regularising priors (per key character, in the variable's tangent units): a
+# few orders of magnitude beyond any physical value, i.e. information far below that of any measurement
+REGULARISATION_SIGMA = {"X": np.r_[np.full(3, 3.0), np.full(3, 1e4)], "P": 1e4, "V": 1e3, "A": 1e3,
+                        "B": np.r_[np.full(3, 10.0), np.full(3, 1.0)], "C": 1e-2, "D": 1e-4, "O": 1e-4,
+                        "N": 1e6, "I": 1e4, "G": 1e4, "R": 1e4, "K": 1e4}
 
 
 def isam2_params(rot_threshold: float = 5e-3, pos_threshold: float = 0.05, vel_threshold: float = 0.05,
@@ -110,37 +142,103 @@ def _valid_factors(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGr
     return out
 
 
+def is_indeterminant(err: BaseException) -> bool:
+    """True for GTSAM's IndeterminantLinearSystemException (the wheel raises it as RuntimeError)."""
+    msg = str(err)
+    return isinstance(err, RuntimeError) and ("Indeterminant" in msg or "ndeterminate" in msg)
+
+
+def regularising_priors(values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+    """A very weak prior on every variable of ``values``, centred on its value (:data:`REGULARISATION_SIGMA`).
+
+    Makes any linear system determinate; each prior carries less information than the weakest measurement
+    or model factor by orders of magnitude, so the estimates of observed variables are unchanged.
+    """
+    out = gtsam.NonlinearFactorGraph()
+    for key in values.keys():
+        ch = chr(gtsam.Symbol(key).chr())
+        sig = REGULARISATION_SIGMA.get(ch, 1e4)
+        if ch == "X":
+            out.add(gtsam.PriorFactorPose3(key, values.atPose3(key), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        elif ch == "B":
+            out.add(gtsam.PriorFactorConstantBias(key, values.atConstantBias(key),
+                                                  gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        elif ch == "P":
+            out.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, sig)))
+        elif ch in "VA":
+            out.add(gtsam.PriorFactorVector(key, values.atVector(key), gtsam.noiseModel.Isotropic.Sigma(3, sig)))
+        else:
+            out.add(gtsam.PriorFactorDouble(key, values.atDouble(key), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
+    return out
+
+
+def _newest_last(keys) -> gtsam.KeyGroupMap:
+    """Elimination constraint of a rebuild: ``keys`` (the newest epoch's) last, i.e. at the Bayes tree root."""
+    groups = gtsam.KeyGroupMap()
+    for k in keys:
+        groups.insert2(int(k), 1)
+    return groups
+
+
 class Isam2Solver:
     """Full-history incremental smoothing with ISAM2.
 
-    Cholesky is the default factorisation (fast). When an update raises IndeterminantLinearSystem (seen with
-    weak geometry: the weak clock/ISB gauges and the tiny IMU noise make the normal equations very poorly
-    conditioned), the solver is rebuilt once from its own factors and linearisation point with QR, which
-    survives those cases, and continues with QR (``self.fallbacks`` counts the rebuilds).
+    QR is the default factorisation here (module docstring): GTSAM's Cholesky check fails on these graphs
+    (second epoch of the simulated urban canyon, epoch 211 of a suburban one) and the full-history rebuild
+    that follows costs seconds (4.1 s CPU after 211 epochs, measured), against a QR update that is 1.3x the
+    Cholesky one where Cholesky survives (benchmarks/bench_graph.py, 600 s: update 1.2 s against 0.9 s, RSS
+    308 against 246 MB). ``factorization="CHOLESKY"`` keeps the rebuild-on-failure path. When an update
+    raises IndeterminantLinearSystem the solver is rebuilt from its own factors and linearisation point with
+    QR, then with regularising priors if needed (``self.fallbacks`` counts the rebuilds, ``self.regularised``
+    those with priors).
     """
 
     name = "isam2"
+    DEFAULT_FACTORIZATION = "QR"
 
-    def __init__(self, params: gtsam.ISAM2Params | None = None):
+    def __init__(self, params: gtsam.ISAM2Params | None = None, factorization: str | None = DEFAULT_FACTORIZATION):
         self._params = params or isam2_params()
+        if factorization is not None:
+            self._params.setFactorization(str(factorization).upper())
         self.isam = gtsam.ISAM2(self._params)
-        self.max_key_age_s = np.inf
+        # arcs unused for longer start afresh (module docstring: a stale arc continued across an outage)
+        self.max_key_age_s = ISAM2_MAX_ARC_GAP_S
         self.fallbacks = 0
+        self.regularised = 0
 
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, timestamps: dict) -> None:
         try:
             self.isam.update(factors, values)
         except RuntimeError as err:
-            if "Indeterminant" not in str(err) and "ndeterminate" not in str(err):
+            if not is_indeterminant(err):
                 raise
-            log.warning("iSAM2 (%s) failed: %s; rebuilding with QR", self._params.getFactorization(),
-                        str(err).strip().splitlines()[0])
-            graph = _valid_factors(self.isam.getFactorsUnsafe())
-            lin = self.isam.getLinearizationPoint()
+            self._rebuild(err, list(values.keys()))
+
+    def _rebuild(self, err: RuntimeError, newest_keys: list) -> None:
+        """Refactorise from the solver's own factors (the failed update already holds the new ones, measured)
+        and linearisation point: with QR, and if that fails too, with regularising priors as well."""
+        graph = _valid_factors(self.isam.getFactorsUnsafe())
+        lin = gtsam.Values(self.isam.getLinearizationPoint())
+        newest = [k for k in newest_keys if lin.exists(k)]
+        # QR has no such check: a QR failure is a genuinely unconstrained variable, go straight to the priors
+        for regularise in ((False, True) if self._params.getFactorization() != "QR" else (True,)):
+            log.warning("iSAM2 (%s) failed: %s; rebuilding with QR%s", self._params.getFactorization(),
+                        str(err).strip().splitlines()[0], " and regularising priors" if regularise else "")
+            g = gtsam.NonlinearFactorGraph(graph)
+            if regularise:
+                g.push_back(regularising_priors(lin))
             self._params.setFactorization("QR")
             self.isam = gtsam.ISAM2(self._params)
-            self.isam.update(graph, lin)
+            try:
+                self.isam.update(g, lin, [], _newest_last(newest) if newest else None)
+            except RuntimeError as err2:
+                if regularise or not is_indeterminant(err2):
+                    raise
+                err = err2
+                continue
             self.fallbacks += 1
+            self.regularised += int(regularise)
+            return
 
     def estimate(self, key: int, kind: str):
         return _estimate_isam(self.isam, key, kind)
@@ -178,23 +276,37 @@ class FixedLagSolver(Isam2Solver):
         # keys older than this may already be marginalised: the builder must not reuse them
         self.max_key_age_s = 0.8 * float(lag_s)
         self.fallbacks = 0
+        self.regularised = 0
 
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, timestamps: dict) -> None:
         try:
             self.smoother.update(factors, values, timestamps)
         except RuntimeError as err:
-            if "Indeterminant" not in str(err) and "ndeterminate" not in str(err):
+            if not is_indeterminant(err):
                 raise
-            log.warning("fixed-lag smoother (%s) failed: %s; rebuilding with QR", self._params.getFactorization(),
-                        str(err).strip().splitlines()[0])
             # the failed update already holds the new factors and values (measured)
             graph = _valid_factors(self.smoother.getFactors())
-            lin = self.smoother.getLinearizationPoint()
+            lin = gtsam.Values(self.smoother.getLinearizationPoint())
             stamps = {k: float(v) for k, v in dict(self.smoother.timestamps()).items()}
-            self._params.setFactorization("QR")
-            self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
-            self.smoother.update(graph, lin, stamps)
-            self.fallbacks += 1
+            for regularise in ((False, True) if self._params.getFactorization() != "QR" else (True,)):
+                log.warning("fixed-lag smoother (%s) failed: %s; rebuilding with QR%s",
+                            self._params.getFactorization(), str(err).strip().splitlines()[0],
+                            " and regularising priors" if regularise else "")
+                g = gtsam.NonlinearFactorGraph(graph)
+                if regularise:
+                    g.push_back(regularising_priors(lin))
+                self._params.setFactorization("QR")
+                self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
+                try:
+                    self.smoother.update(g, lin, stamps)
+                except RuntimeError as err2:
+                    if regularise or not is_indeterminant(err2):
+                        raise
+                    err = err2
+                    continue
+                self.fallbacks += 1
+                self.regularised += int(regularise)
+                break
 
     def estimate(self, key: int, kind: str):
         return _estimate_isam(self.smoother.getISAM2(), key, kind)

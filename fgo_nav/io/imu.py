@@ -107,16 +107,41 @@ def _find_tag_file(path: Path) -> Path | None:
     return None
 
 
-def _parse_numeric_rows(path: Path, rows: list[str], line_nos: list[int], delimiter: str) -> np.ndarray:
-    """Rows of numbers to an (n, m) float array; errors name the first bad line."""
-    fields = [_split(r, delimiter) for r in rows]
+# Text is parsed in pieces of about this many characters: the Python strings of one piece (lines, fields)
+# cost ~10 times the text, so parsing a 2.9 M-sample log at once peaked at 3.1 GB (benchmarks/bench_long.py)
+_CHUNK_CHARS = 1 << 23
+
+
+def _text_pieces(text: str, chunk_chars: int):
+    """``(first line number, lines)`` of consecutive pieces of ``text``, each cut right after a ``\\n``, so the
+    pieces' ``splitlines()`` are, in order, exactly ``text.splitlines()`` (line numbers 1-based)."""
+    n = len(text)
+    pos = 0
+    line0 = 1
+    while pos < n:
+        end = n if pos + chunk_chars >= n else text.find("\n", pos + chunk_chars - 1) + 1
+        if end <= pos:   # no line feed after the cut: the rest is one piece
+            end = n
+        lines = text[pos:end].splitlines()
+        yield line0, lines
+        line0 += len(lines)
+        pos = end
+
+
+def _column_error(path: Path, fields: list[list[str]], rows: list[str], line_nos: list[int], n_cols: int,
+                  first_line: int) -> InputFileError | None:
+    """The error for the first row whose field count differs from ``n_cols`` (that of line ``first_line``)."""
     counts = np.fromiter((len(f) for f in fields), int, len(fields))
-    n_cols = counts[0]
     bad = np.flatnonzero(counts != n_cols)
-    if bad.size:
-        i = int(bad[0])
-        raise InputFileError(path, f"expected {n_cols} columns (as on line {line_nos[0]}), found {counts[i]}: "
-                                   f"{rows[i][:80]!r}", line_nos[i])
+    if not bad.size:
+        return None
+    i = int(bad[0])
+    return InputFileError(path, f"expected {n_cols} columns (as on line {first_line}), found {counts[i]}: "
+                                f"{rows[i][:80]!r}", line_nos[i])
+
+
+def _numbers(path: Path, fields: list[list[str]], rows: list[str], line_nos: list[int], n_cols: int) -> np.ndarray:
+    """Fields of equal count to an (n, n_cols) float array; the error names the first non-numeric field."""
     flat = [x for f in fields for x in f]
     try:
         data = np.array(flat, dtype=float)
@@ -132,9 +157,24 @@ def _parse_numeric_rows(path: Path, rows: list[str], line_nos: list[int], delimi
     return data.reshape(len(rows), n_cols)
 
 
+def _parse_numeric_rows(path: Path, rows: list[str], line_nos: list[int], delimiter: str) -> np.ndarray:
+    """Rows of numbers to an (n, m) float array; errors name the first bad line."""
+    fields = [_split(r, delimiter) for r in rows]
+    n_cols = len(fields[0])
+    err = _column_error(path, fields, rows, line_nos, n_cols, line_nos[0])
+    if err is not None:
+        raise err
+    return _numbers(path, fields, rows, line_nos, n_cols)
+
+
 def read_imu(path, fmt: ImuFormat | None = None, t_ref_gps_s: float | None = None,
              time_offset_s: float = 0.0) -> ImuData:
     """Read an IMU log.
+
+    The text is parsed in pieces (about 8 M characters each) into float arrays, so the memory peak is about
+    twice the file's size, not the ten times that the Python strings of the whole file would take. The
+    errors are those of a parse of the whole file: an empty file or too few samples first, then the first
+    row with a different number of columns, then the first non-numeric field.
 
     Args:
         path: delimited text file, gzip allowed (detected by its magic bytes).
@@ -155,28 +195,77 @@ def read_imu(path, fmt: ImuFormat | None = None, t_ref_gps_s: float | None = Non
     fmt = fmt or ImuFormat()
     path = Path(path)
     text = read_text(path)
-    rows: list[str] = []
-    line_nos: list[int] = []
-    for i, line in enumerate(text.splitlines(), 1):
-        s = line.strip()
-        if s and not s.startswith("#"):
-            rows.append(s)
-            line_nos.append(i)
-    if not rows:
-        raise InputFileError(path, "empty IMU file: no data lines")
     header_names: list[str] | None = None
-    if fmt.header:
-        header_names = _split(rows[0], fmt.delimiter)
-        header_line = line_nos[0]
-        rows, line_nos = rows[1:], line_nos[1:]
-    n_skip_end = fmt.skip_last_rows
-    rows = rows[fmt.skip_first_rows: len(rows) - n_skip_end if n_skip_end else None]
-    line_nos = line_nos[fmt.skip_first_rows: len(line_nos) - n_skip_end if n_skip_end else None]
-    if len(rows) < 2:
-        raise InputFileError(path, f"too few IMU samples: {len(rows)} data line(s) after the header and the "
+    header_line = 0
+    any_line = False
+    to_skip = fmt.skip_first_rows
+    keep_last = fmt.skip_last_rows
+    carry_rows: list[str] = []     # the newest rows, held back while they may be among the skip_last_rows
+    carry_nos: list[int] = []
+    n_rows = 0                     # data rows after the header and the skipped rows
+    n_cols = first_line = 0
+    blocks: list[np.ndarray] = []
+    block_nos: list[np.ndarray] = []
+    err: InputFileError | None = None
+    err_is_columns = False
+    for line0, lines in _text_pieces(text, _CHUNK_CHARS):
+        rows: list[str] = []
+        line_nos: list[int] = []
+        for i, line in enumerate(lines, line0):
+            s = line.strip()
+            if s and not s.startswith("#"):
+                rows.append(s)
+                line_nos.append(i)
+        del lines
+        if rows:
+            any_line = True
+        if rows and fmt.header and header_names is None:
+            header_names = _split(rows[0], fmt.delimiter)
+            header_line = line_nos[0]
+            rows, line_nos = rows[1:], line_nos[1:]
+        if to_skip and rows:
+            k = min(to_skip, len(rows))
+            rows, line_nos = rows[k:], line_nos[k:]
+            to_skip -= k
+        if keep_last:
+            rows, line_nos = carry_rows + rows, carry_nos + line_nos
+            cut = max(len(rows) - keep_last, 0)
+            rows, carry_rows = rows[:cut], rows[cut:]
+            line_nos, carry_nos = line_nos[:cut], line_nos[cut:]
+        if not rows:
+            continue
+        n_rows += len(rows)
+        if err_is_columns:
+            continue                 # only counting now: the column error is the one to report
+        fields = [_split(r, fmt.delimiter) for r in rows]
+        if not first_line:
+            n_cols, first_line = len(fields[0]), line_nos[0]
+        col_err = _column_error(path, fields, rows, line_nos, n_cols, first_line)
+        if col_err is not None:
+            err, err_is_columns = col_err, True
+            blocks, block_nos = [], []
+            continue
+        if err is not None:
+            continue                 # a non-numeric field earlier: later pieces are checked for columns only
+        try:
+            blocks.append(_numbers(path, fields, rows, line_nos, n_cols))
+            block_nos.append(np.asarray(line_nos, np.int64))
+        except InputFileError as e:
+            err = e
+            blocks, block_nos = [], []
+    del text
+    if not any_line:
+        raise InputFileError(path, "empty IMU file: no data lines")
+    if n_rows < 2:
+        raise InputFileError(path, f"too few IMU samples: {n_rows} data line(s) after the header and the "
                                    f"skipped rows (skip_first_rows={fmt.skip_first_rows}, "
                                    f"skip_last_rows={fmt.skip_last_rows})")
-    data = _parse_numeric_rows(path, rows, line_nos, fmt.delimiter)
+    if err is not None:
+        raise err
+    data = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+    del blocks
+    line_nos = block_nos[0] if len(block_nos) == 1 else np.concatenate(block_nos)
+    del block_nos
 
     missing_roles = [r for r in IMU_COLUMNS if r not in fmt.columns]
     if missing_roles:
@@ -196,12 +285,12 @@ def read_imu(path, fmt: ImuFormat | None = None, t_ref_gps_s: float | None = Non
             idx[role] = int(spec)
         if idx[role] >= data.shape[1]:
             raise InputFileError(path, f"column {idx[role]} (for {role}) does not exist: the rows have "
-                                       f"{data.shape[1]} columns", line_nos[0])
+                                       f"{data.shape[1]} columns", int(line_nos[0]))
 
     t_raw = data[:, idx["time"]]
     if not np.isfinite(t_raw).all():
         i = int(np.flatnonzero(~np.isfinite(t_raw))[0])
-        raise InputFileError(path, f"non-finite time stamp {t_raw[i]!r}", line_nos[i])
+        raise InputFileError(path, f"non-finite time stamp {t_raw[i]!r}", int(line_nos[i]))
     accel = data[:, [idx["ax"], idx["ay"], idx["az"]]]
     gyro = data[:, [idx["gx"], idx["gy"], idx["gz"]]]
     if fmt.accel_unit == "g":
@@ -221,16 +310,16 @@ def read_imu(path, fmt: ImuFormat | None = None, t_ref_gps_s: float | None = Non
     if bad.size:
         i = int(bad[0]) + 1
         raise InputFileError(path, f"time not strictly increasing: {t_raw[i]!r} after {t_raw[i - 1]!r}",
-                             line_nos[i])
+                             int(line_nos[i]))
     t_gps_s = _to_gps_time(path, t_raw, fmt, t_ref_gps_s) + time_offset_s
     # An absurd stamp (e.g. -1e300 as the origin of a counter) can make the converted times collapse.
     if not (np.all(np.diff(t_gps_s) > 0) and np.isfinite(t_gps_s).all()):
         i = int(np.argmax(np.abs(t_raw - np.median(t_raw))))      # the most outlying stamp is the culprit
         raise InputFileError(path, f"time stamps not increasing after conversion to GPS time: absurd time "
-                                   f"stamp {t_raw[i]!r}?", line_nos[i])
+                                   f"stamp {t_raw[i]!r}?", int(line_nos[i]))
     if not np.all(np.isfinite(accel)) or not np.all(np.isfinite(gyro)):
         i = int(np.flatnonzero(~(np.isfinite(accel).all(1) & np.isfinite(gyro).all(1)))[0])
-        raise InputFileError(path, "non-finite accelerometer or gyroscope value", line_nos[i])
+        raise InputFileError(path, "non-finite accelerometer or gyroscope value", int(line_nos[i]))
     log.debug("read %d IMU samples from %s (%.1f s)", len(t_gps_s), path, t_gps_s[-1] - t_gps_s[0])
     return ImuData(t_gps_s=t_gps_s, accel_mps2=np.ascontiguousarray(accel), gyro_radps=np.ascontiguousarray(gyro),
                    path=str(path))

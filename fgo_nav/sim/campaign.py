@@ -856,14 +856,40 @@ def file_digest(paths) -> dict:
 
 # --------------------------------------------------------------------------------------------------
 # IMU along a recorded reference trajectory
+def _pad_quadratic(t_s: np.ndarray, x: np.ndarray, n_pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """Extend samples (n,) / (n, m) by ``n_pad`` points at each end, on the least-squares quadratic in time
+    through the first / last 5 s of samples, at the end spacings (spline end support)."""
+    def ext(tt, xx, t_new):
+        c = np.polynomial.polynomial.polyfit(tt - tt[0], xx, 2)
+        return np.polynomial.polynomial.polyval(t_new - tt[0], c).T
+
+    head = t_s <= t_s[0] + 5.0
+    tail = t_s >= t_s[-1] - 5.0
+    if head.sum() < 3 or tail.sum() < 3 or n_pad <= 0:
+        return t_s, x
+    dt0, dt1 = t_s[1] - t_s[0], t_s[-1] - t_s[-2]
+    t_head = t_s[0] - dt0 * np.arange(n_pad, 0, -1)
+    t_tail = t_s[-1] + dt1 * np.arange(1, n_pad + 1)
+    x_head, x_tail = ext(t_s[head], x[head], t_head), ext(t_s[tail], x[tail], t_tail)
+    return np.concatenate([t_head, t_s, t_tail]), np.concatenate([x_head, x, x_tail])
+
+
 def imu_along_reference(reference: Trajectory, imu_rate_hz: float = 100.0, max_gap_s: float = 5.0,
-                        position_sigma_m: float = 0.02, earth_rotation: bool = True,
-                        roll_gain_rad_per_mps2: float = 0.008, min_speed_mps: float = 1.0) -> dict:
+                        position_sigma_m: float = 0.005, earth_rotation: bool = True,
+                        roll_gain_rad_per_mps2: float = 0.008, min_speed_mps: float = 1.0,
+                        attitude_sigma_m: float = 0.02) -> dict:
     """True IMU signals along a (1 Hz) reference trajectory of the IMU point.
 
     The ENU positions (about the first reference point) are fitted by quintic smoothing splines (residual
     sigma ``position_sigma_m``, which absorbs the reference noise), giving C4 position, C3 velocity and C2
-    acceleration. Heading and pitch follow the velocity direction where the speed exceeds ``min_speed_mps``
+    acceleration. The default 5 mm is the reference's own precision (ucr: RTKLIB fixed solutions scatter
+    3/4/11 mm E/N/U about it): the GNSS phase sees the true antenna path at that level, so an IMU synthesised
+    along a looser fit (0.02 m gave 2.8 cm rms horizontally off the reference, 8 cm at most) contradicts the
+    carrier phase and the IMU cannot improve a float solution. Heading and pitch are taken from a second, smoother fit (residual
+    sigma ``attitude_sigma_m``): the direction of the tight fit's velocity is noisy at low speed (5 mm at 1 Hz
+    swung the heading by up to 100 deg at 1-3 m/s, i.e. yaw rates of 7 rad/s no car has); the attitude only has
+    to be plausible, the specific force is the tight fit's acceleration resolved in it, so the IMU stays exact
+    (the body velocity then has a few cm/s of side slip, as a real car). Heading and pitch follow the velocity direction where the speed exceeds ``min_speed_mps``
     and are held while slower (stops); both are smoothed again by quintic splines so the angular rates are
     continuous. Roll is the outward lean ``-roll_gain * lateral acceleration``. Gaps in the reference are
     bridged by the splines; samples farther than ``max_gap_s / 2`` from any reference epoch (i.e. inside
@@ -890,16 +916,23 @@ def imu_along_reference(reference: Trajectory, imu_rate_hz: float = 100.0, max_g
     enu = (pos_ref - origin) @ r_enu.T
     n_grid = int(np.floor((t_ref[-1] - t_ref[0]) * imu_rate_hz + 1e-6)) + 1
     t = t_ref[0] + np.arange(n_grid) / imu_rate_hz
-    s_fac = len(t_ref) * position_sigma_m ** 2
-    splines = [UnivariateSpline(t_ref - t_ref[0], enu[:, i], k=5, s=s_fac) for i in range(3)]
+    # a quintic smoothing spline is unconstrained at its ends (the first second of ucr got 19 m/s^2 with a 5 mm
+    # fit): pad each end with points of the quadratic through its first/last 5 s (5 s each side); the
+    # IMU is only evaluated on the reference span
+    t_fit, enu_fit = _pad_quadratic(t_ref - t_ref[0], enu, 5)
+    s_fac = len(t_fit) * position_sigma_m ** 2
+    splines = [UnivariateSpline(t_fit, enu_fit[:, i], k=5, s=s_fac) for i in range(3)]
     tr = t - t_ref[0]
     p = np.column_stack([sp(tr) for sp in splines])
     v = np.column_stack([sp.derivative(1)(tr) for sp in splines])
     a = np.column_stack([sp.derivative(2)(tr) for sp in splines])
-    speed_h = np.hypot(v[:, 0], v[:, 1])
+    s_att = len(t_fit) * max(attitude_sigma_m, position_sigma_m) ** 2
+    v_att = np.column_stack([UnivariateSpline(t_fit, enu_fit[:, i], k=5, s=s_att).derivative(1)(tr)
+                             for i in range(3)])
+    speed_h = np.hypot(v_att[:, 0], v_att[:, 1])
     fast = speed_h > min_speed_mps
-    yaw_raw = np.arctan2(v[:, 0], v[:, 1])
-    pitch_raw = np.arctan2(v[:, 2], np.maximum(speed_h, 1e-9))
+    yaw_raw = np.arctan2(v_att[:, 0], v_att[:, 1])
+    pitch_raw = np.arctan2(v_att[:, 2], np.maximum(speed_h, 1e-9))
     def held(valid):
         if not valid.any():
             valid = np.ones_like(valid)
@@ -912,7 +945,10 @@ def imu_along_reference(reference: Trajectory, imu_rate_hz: float = 100.0, max_g
     pitch_h = pitch_raw[held(speed_h > max(min_speed_mps, 3.0))]
     # smooth the held angles (10 Hz knots) so the rates are continuous
     step = max(int(imu_rate_hz // 10), 1)
-    ys = UnivariateSpline(tr[::step], yaw_h[::step], k=5, s=len(tr[::step]) * np.radians(0.2) ** 2)
+    # the direction of travel is as uncertain as velocity noise / speed: weigh the heading samples by speed
+    # (full weight from 3 m/s), or the smoothed heading swings at walking pace (1.4 rad/s at 1 m/s on ucr)
+    w_yaw = np.clip(speed_h[::step] / 3.0, 0.05, 1.0)
+    ys = UnivariateSpline(tr[::step], yaw_h[::step], w=w_yaw, k=5, s=len(tr[::step]) * np.radians(0.2) ** 2)
     ps = UnivariateSpline(tr[::step], pitch_h[::step], k=5, s=len(tr[::step]) * np.radians(0.1) ** 2)
     yaw, yaw_rate = ys(tr), ys.derivative(1)(tr)
     pitch, pitch_rate = ps(tr), ps.derivative(1)(tr)
