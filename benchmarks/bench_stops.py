@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from fgo_nav.config import load_config  # noqa: E402
 from fgo_nav.estimators.fixing import load_truth_ambiguities, truth_dd  # noqa: E402
-from fgo_nav.gnss.geodesy import ecef_to_enu_rotation, ecef_to_geodetic  # noqa: E402
+from fgo_nav.evaluate import horizontal_errors  # noqa: E402
 from fgo_nav.immobility import flags_from_stops  # noqa: E402
 from fgo_nav.pipeline import load_campaign, solve  # noqa: E402
 
@@ -163,7 +163,7 @@ def _growth(times, errs, ts, te):
 def stop_report(sol, rows, truth_amb, stops, reference, batch_values=None) -> list[dict]:
     """Ambiguity and position errors around each stop (see module docstring)."""
     times, errs = dd_errors(rows, truth_amb, batch_values)
-    t_ref = np.asarray(reference.t_gps_s, float)
+    matched = horizontal_errors(sol, reference)
     out = []
     for ts, te in stops:
         r = {"stop": (ts, te), "dd_before": _window_stat(times, errs, ts - 5.5, ts - 0.5),
@@ -171,16 +171,8 @@ def stop_report(sol, rows, truth_amb, stops, reference, batch_values=None) -> li
              "dd_after": _window_stat(times, errs, te + 0.5, te + 10.5),
              "dd_gross": _gross(times, errs, ts - 5.5, te + 10.5)}
         r["dd_growth_max"], r["dd_change_rms"] = _growth(times, errs, ts, te)
-        sel = np.flatnonzero((sol.t_gps_s > te + 0.5) & (sol.t_gps_s <= te + 10.5))
-        h = []
-        for k in sel:
-            j = int(np.argmin(np.abs(t_ref - sol.t_gps_s[k])))
-            if abs(t_ref[j] - sol.t_gps_s[k]) > 0.05 or not np.all(np.isfinite(sol.pos_ecef_m[k])):
-                continue
-            lat, lon, _ = ecef_to_geodetic(reference.pos_ecef_m[j])
-            d = ecef_to_enu_rotation(lat, lon) @ (sol.pos_ecef_m[k] - reference.pos_ecef_m[j])
-            h.append(float(np.hypot(d[0], d[1])))
-        r["h_after_m"] = float(np.mean(h)) if h else float("nan")
+        h = matched.horizontal_m[(matched.t_gps_s > te + 0.5) & (matched.t_gps_s <= te + 10.5)]
+        r["h_after_m"] = float(np.mean(h)) if len(h) else float("nan")
         out.append(r)
     return out
 

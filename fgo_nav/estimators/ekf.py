@@ -35,7 +35,8 @@ variable gets the process noise ``amb_tight_sigma2_cyc2``; arcs unused for ``amb
 Innovation test (section 4.3): :func:`fgo_nav.estimators.fde.innovation_test` on all GNSS rows of the epoch
 (global chi-square pfa 0.2, local pfa 0.03, largest rejected until the global test passes); adaptation: a
 channel whose phase fails in ``amb_reset_after`` consecutive epochs gets its ambiguity re-opened (an
-undetected slip). Cycle-slip detection gets the filter's INS prediction (antenna displacement and clock
+undetected slip): the new-arc variance, centred on the value its phase gives at the updated state.
+Cycle-slip detection gets the filter's INS prediction (antenna displacement and clock
 change with their covariances) through ``slip_source(epoch, prediction, rover_pos_ecef_m)``.
 
 Vehicle constraints (IMU modes, after the GNSS update): ZUPT and ZARU at epochs flagged by
@@ -109,8 +110,9 @@ class EkfParams:
             (dead reckoning at constant velocity) [m/sqrt(s)], [m/s/sqrt(s)].
         first_epoch_iterations: iterated update at the first epoch (the attitude prior is wide).
         amb_reset_after: a channel whose phase is rejected by the innovation test in this many consecutive
-            epochs gets its ambiguity variance re-inflated to the new-arc prior (adaptation step of section
-            4.3: an undetected slip would otherwise be rejected for the rest of the arc).
+            epochs gets its ambiguity variance re-inflated to the new-arc prior and its mean re-centred on the
+            phase (adaptation step of section 4.3: an undetected slip would otherwise be rejected for the rest
+            of the arc).
         constraint_pfa: ZUPT/ZARU/NHC updates whose normalised innovation fails a chi-square test at this
             false-alarm probability are skipped (a stop detector that fires while the car creeps off).
         diff_atmosphere: in the differential modes, subtract the modelled differential atmosphere from the
@@ -1016,10 +1018,12 @@ def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts, key
 
     The re-opened state is re-centred on the value that zeroes the channel's phase innovation at the updated
     state (``keys``: the epoch's keys; None keeps the old mean). Only inflating the variance is not enough
-    for a gross error: an arc continued wrongly across a loss of lock (338,563 cycles off on simulated suburban
-    seed 5) stays thousands of sigmas off its phase, every row is rejected again and the filter re-opened it
-    127 times in 265 s without ever using the channel. For a small error (a reflection) the next update
-    would move the wide state there anyway."""
+    for a gross error: with G30's arc continued across its loss of lock on simulated suburban seed 5 (a missed
+    loss of lock, 338,563 cycles), the state stayed thousands of sigmas off its phase, every row was rejected
+    again and the filter re-opened it 127 times in 265 s without ever using the channel. For a small error
+    (a reflection) the next update would move the wide state there anyway. The reference satellite has no
+    row of its own: a wrong reference arc fails every DD of its group, whose members are all re-centred by
+    the same amount, which leaves the DDs consistent."""
     bad = {(rows[j].sat, rows[j].band) for j in rejected if rows[j].kind == "phase"}
     bad_rows = {}
     for j in rejected:

@@ -1445,11 +1445,19 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             stats["nhc_rounds"] = len(ninfo.lm_iterations)
             stats["lm_initial_error"] = e0
             stats["lm_final_error"] = float(full_graph.error(result))
+            stats["batch_converged"] = bool(ninfo.converged)
         else:
             result, info = batch_optimize(full_graph, full_values, params.batch_max_iterations)
             stats["lm_iterations"] = info.iterations
+            stats["batch_converged"] = bool(info.iterations < params.batch_max_iterations)
             stats["lm_initial_error"] = info.initial_error
             stats["lm_final_error"] = info.final_error
+        if not stats["batch_converged"]:
+            # an unconverged smoother looks like a converged one in the output: say so (seen on a simulated
+            # urban canyon: 6 NHC rounds of 50 LM iterations each, p95 4.7 m against 7.1 m converged)
+            log.warning("batch: the smoother stopped before converging (%d LM iterations in all, limit %d a "
+                        "solve); raise [solver] max_iterations", stats["lm_iterations"],
+                        int(params.batch_max_iterations))
         cpu["lm"] = time.process_time() - c_lm
         if fix_hook is not None:
             result, stats["batch_fixing"] = fix_hook.after_batch(full_graph, result, params.batch_max_iterations)
