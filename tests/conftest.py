@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -37,3 +38,12 @@ def matrtk_dir() -> Path:
 @pytest.fixture
 def drive_dir() -> Path:
     return shared_path("rtklibexplorer_drive")
+
+
+@pytest.fixture(autouse=True)
+def _restore_fgo_nav_log_level():
+    """Some tests quieten the package logger; later tests assert on its warnings (caplog)."""
+    logger = logging.getLogger("fgo_nav")
+    level = logger.level
+    yield
+    logger.setLevel(level)

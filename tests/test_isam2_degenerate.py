@@ -29,14 +29,6 @@ from fgo_nav.pipeline import load_campaign, solve
 from fgo_nav.sim.campaign import simulate_campaign
 
 
-@pytest.fixture(autouse=True)
-def _restore_fgo_nav_log_level():
-    """The tests quieten the package logger; later test files assert on its warnings (caplog)."""
-    logger = logging.getLogger("fgo_nav")
-    level = logger.level
-    yield
-    logger.setLevel(level)
-
 N = lambda k: gtsam.symbol("N", k)  # noqa: E731
 
 

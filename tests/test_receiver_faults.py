@@ -26,15 +26,6 @@ from fgo_nav.sim.campaign import simulate_campaign
 from fgo_nav.sim.faults import FAULT_KINDS, parse_fault
 
 
-@pytest.fixture(autouse=True)
-def _restore_fgo_nav_log_level():
-    """The tests quieten the package logger; later test files assert on its warnings (caplog)."""
-    logger = logging.getLogger("fgo_nav")
-    level = logger.level
-    yield
-    logger.setLevel(level)
-
-
 SCENARIO, SEED, DURATION_S = "suburban", 5, 90.0
 MODE = "float-rtk-ins"
 
