@@ -47,7 +47,8 @@ def main() -> None:
     ap.add_argument("--sats", type=int, default=20)
     ap.add_argument("--mode", default="float-rtk-ins")
     ap.add_argument("--solvers", default="batch,isam2,fixed-lag")
-    ap.add_argument("--qr", action="store_true", help="ISAM2 with QR instead of Cholesky")
+    ap.add_argument("--qr", action="store_true",
+                    help="QR instead of Cholesky in every ISAM2 (the fixed-lag smoother too; iSAM2 uses QR anyway)")
     ap.add_argument("--no-fde", action="store_true")
     ap.add_argument("--no-constraints", action="store_true", help="no ZUPT/ZARU/NHC providers")
     ap.add_argument("--profile", default=None, help="write a cProfile of the (last) solver run here")
@@ -65,7 +66,7 @@ def main() -> None:
           f"{np.mean([e.n for e in epochs]):.1f} channels/epoch in {time.perf_counter() - t0:.1f} s")
     if a.qr:
         orig = S.isam2_params
-        G.isam2_params = lambda: orig(qr=True)
+        G.isam2_params = lambda **kw: orig(**{**kw, "qr": True})
     p = G.GraphParams(lever_arm_body_m=tuple(truth.lever_arm_body_m), imu_earth_rotation=False, fde=not a.no_fde)
     for solver in a.solvers.split(","):
         m0 = rss_mb()
