@@ -216,21 +216,32 @@ class Isam2Solver:
 
     def _rebuild(self, err: RuntimeError, newest_keys: list) -> None:
         """Refactorise from the solver's own factors (the failed update already holds the new ones, measured)
-        and linearisation point: with QR, and if that fails too, with regularising priors as well."""
+        and linearisation point."""
         graph = _valid_factors(self.isam.getFactorsUnsafe())
         lin = gtsam.Values(self.isam.getLinearizationPoint())
         newest = [k for k in newest_keys if lin.exists(k)]
-        # QR has no such check: a QR failure is a genuinely unconstrained variable, go straight to the priors
+
+        def restart(g: gtsam.NonlinearFactorGraph) -> None:
+            self.isam = gtsam.ISAM2(self._params)
+            self.isam.update(g, lin, [], _newest_last(newest) if newest else None)
+
+        self._refactorise_qr(err, graph, lin, restart)
+
+    def _refactorise_qr(self, err: RuntimeError, graph: gtsam.NonlinearFactorGraph, lin: gtsam.Values,
+                        restart) -> None:
+        """Run ``restart(graph)`` with QR, and if that fails too, with regularising priors added.
+
+        QR has no Cholesky's pivot check: a QR failure is a genuinely unconstrained variable, so a solver
+        already on QR goes straight to the priors."""
         for regularise in ((False, True) if self._params.getFactorization() != "QR" else (True,)):
-            log.warning("iSAM2 (%s) failed: %s; rebuilding with QR%s", self._params.getFactorization(),
+            log.warning("%s (%s) failed: %s; rebuilding with QR%s", self.name, self._params.getFactorization(),
                         str(err).strip().splitlines()[0], " and regularising priors" if regularise else "")
             g = gtsam.NonlinearFactorGraph(graph)
             if regularise:
                 g.push_back(regularising_priors(lin))
             self._params.setFactorization("QR")
-            self.isam = gtsam.ISAM2(self._params)
             try:
-                self.isam.update(g, lin, [], _newest_last(newest) if newest else None)
+                restart(g)
             except RuntimeError as err2:
                 if regularise or not is_indeterminant(err2):
                     raise
@@ -288,25 +299,12 @@ class FixedLagSolver(Isam2Solver):
             graph = _valid_factors(self.smoother.getFactors())
             lin = gtsam.Values(self.smoother.getLinearizationPoint())
             stamps = {k: float(v) for k, v in dict(self.smoother.timestamps()).items()}
-            for regularise in ((False, True) if self._params.getFactorization() != "QR" else (True,)):
-                log.warning("fixed-lag smoother (%s) failed: %s; rebuilding with QR%s",
-                            self._params.getFactorization(), str(err).strip().splitlines()[0],
-                            " and regularising priors" if regularise else "")
-                g = gtsam.NonlinearFactorGraph(graph)
-                if regularise:
-                    g.push_back(regularising_priors(lin))
-                self._params.setFactorization("QR")
+
+            def restart(g: gtsam.NonlinearFactorGraph) -> None:
                 self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
-                try:
-                    self.smoother.update(g, lin, stamps)
-                except RuntimeError as err2:
-                    if regularise or not is_indeterminant(err2):
-                        raise
-                    err = err2
-                    continue
-                self.fallbacks += 1
-                self.regularised += int(regularise)
-                break
+                self.smoother.update(g, lin, stamps)
+
+            self._refactorise_qr(err, graph, lin, restart)
 
     def estimate(self, key: int, kind: str):
         return _estimate_isam(self.smoother.getISAM2(), key, kind)
