@@ -6,8 +6,9 @@ of the wall time and of the thread CPU time (immune to other processes sharing t
 
 ``--sim``: also simulates 600 s urban-canyon and suburban campaigns (seeds 0 and 1) and scores the
 detector against events.csv with and without aiding (:func:`fgo_nav.slip_report.run_on_simulation`);
-``--sim-dir DIR`` keeps the simulated campaigns in DIR (reused when present). ``--no-screen``: the same with
-the C/N0 reflection screen off (the detector of the previous session).
+``--sim-dir DIR`` keeps the simulated campaigns in DIR (reused when present), ``--seeds 0,1,2`` chooses the
+seeds (default 0,1). ``--no-screen``: the same with the C/N0 reflection screen off (the detector of two sessions
+ago); ``--no-steady``: without the integer repair inside steady reflections (the previous session's).
 ``--ucr``: decision counts of the three methods on the first 600 epochs of the real ucr drive.
 """
 
@@ -69,8 +70,10 @@ def _ratio(a, b) -> str:
     return f"{a}/{b} = {a / b:.4f}" if b else f"{a}/0"
 
 
-def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0, screen: bool = True) -> None:
-    """Detection, false alarms (direct and reflected signals apart) and repair on simulated campaigns."""
+def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0, screen: bool = True,
+                  steady: bool = True) -> None:
+    """Detection, false alarms (direct and reflected signals apart) and repair on simulated campaigns
+    (``steady=False``: no integer repair inside a steady reflection, the previous session's detector)."""
     from fgo_nav.sim.campaign import simulate_campaign
     from fgo_nav.slip_report import run_on_simulation
 
@@ -82,6 +85,8 @@ def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0, scree
             for aided in (True, False):
                 off = {} if screen else dict(nlos_cn0_drop_db=None, nlos_envelope_drop_db=None,
                                              nlos_base_drop_db=None, suspect_in_s=True)
+                if not steady:
+                    off["nlos_steady_cn0_db"] = None
                 r, _ = run_on_simulation(d, aided=aided, params=CycleSlipParams(inertial_aiding=aided, **off))
                 clean = r["satellite_epochs"] - r["injected"]
                 nlos_clean = r["nlos_satellite_epochs"] - r["nlos_injected"]
@@ -93,7 +98,10 @@ def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0, scree
                       f"{_ratio(r['ge5_repaired_exact'], r['ge5_detected'])}, wrong "
                       f"{_ratio(r['ge5_repaired_wrong'], r['ge5_detected'])}; direct-signal slips: exact "
                       f"{_ratio(r['ge5_los_repaired_exact'], r['ge5_los_detected'])}, wrong "
-                      f"{_ratio(r['ge5_los_repaired_wrong'], r['ge5_los_detected'])}; integer ties of reflected "
+                      f"{_ratio(r['ge5_los_repaired_wrong'], r['ge5_los_detected'])}; slips inside a steady reflection: "
+                      f"exact {_ratio(r['ge5_steady_repaired_exact'], r['ge5_steady_detected'])}, wrong "
+                      f"{r['ge5_steady_repaired_wrong']}; at a reflection onset/end: exact "
+                      f"{_ratio(r['ge5_transition_repaired_exact'], r['ge5_transition_detected'])}; integer ties of reflected "
                       f"phases {r['nlos_repaired_wrong']}; re-acquisitions exact "
                       f"{_ratio(r['relocks_repaired_exact'], r['relocks'])}, wrong {r['relocks_wrong']}; "
                       f"direct-signal epochs on a tight chain with a wrong integer "
@@ -146,8 +154,11 @@ if __name__ == "__main__":
         import tempfile
 
         screen = "--no-screen" not in sys.argv
+        steady = "--no-steady" not in sys.argv
+        seeds = (tuple(int(x) for x in sys.argv[sys.argv.index("--seeds") + 1].split(","))
+                 if "--seeds" in sys.argv else (0, 1))
         if "--sim-dir" in sys.argv:
-            sim_campaigns(Path(sys.argv[sys.argv.index("--sim-dir") + 1]), screen=screen)
+            sim_campaigns(Path(sys.argv[sys.argv.index("--sim-dir") + 1]), seeds=seeds, screen=screen, steady=steady)
         else:
             with tempfile.TemporaryDirectory() as tmp:
-                sim_campaigns(Path(tmp), screen=screen)
+                sim_campaigns(Path(tmp), seeds=seeds, screen=screen, steady=steady)

@@ -10,8 +10,10 @@ motion ties instead of the IMU factor; ``shared``: one pose/velocity/bias state 
   median over the epochs of a window) before the stop (5 epochs), at its end (its last 5 epochs) and after it
   (10 epochs), with the largest per-DD growth from before to the end of the stop,
 - the horizontal position error over the 10 s after the stop,
-- the stop detector's wrong stationary epochs (against the truth antenna speed < 1 mm/s) with and without the
-  Doppler confirmation (``[constraints] immobility_doppler``).
+- the stop detector's wrong stationary epochs (against the truth antenna speed < 1 mm/s, ``--truth-speed``)
+  with and without the Doppler confirmation (``[constraints] immobility_doppler``); ``--immobility`` overrides
+  detector settings for both solvers (the detector before session 4:
+  ``--immobility edge_method=median,start_forward_window=false,edge_floor_mps=0.003``).
 
 Online solvers report the estimate at each epoch (filtered); batch the smoothed per-arc values.
 
@@ -19,7 +21,7 @@ Run::
 
     PYTHONPATH=. python3 benchmarks/bench_stops.py [--scenario suburban --seed 5 --duration 300]
         [--solvers batch,isam2,fixed-lag,ekf] [--stop-states per-epoch,shared] [--slips lli-only]
-        [--doppler]
+        [--doppler] [--truth-speed 1e-3] [--immobility KEY=VALUE,...]
 """
 
 from __future__ import annotations
@@ -84,14 +86,20 @@ def load(cfg_path: Path, systems=("G", "E", "C", "J")):
     return load_campaign(cfg, need_base=True, need_imu=True)
 
 
-def truth_stops(cfg_path: Path, min_s: float = 10.0, after_start_s: float = 20.0):
+def truth_stops(cfg_path: Path, min_s: float = 10.0, after_start_s: float = 20.0, speed_mps: float = 1e-3):
     """Truth stops (t_start, t_end) [s] of at least ``min_s``, leaving out the one at the start, and the
-    per-epoch (times, stationary) arrays. Stationary: antenna speed below 1 mm/s in ``truth.csv`` (the
-    ``stationary`` column of truth_gnss.csv also asks for a zero yaw rate, which some simulated stops lack)."""
+    per-epoch (times, stationary) arrays. Stationary: antenna speed below ``speed_mps`` (1 mm/s) in ``truth.csv``.
+
+    The ``stationary`` column of truth_gnss.csv is not used: it asks for ``speed == 0.0`` exactly, and the
+    simulator's speed after a stop is a running sum of its acceleration pulses that round-off leaves at
+    3.6e-15 m/s in most stops (suburban seed 7: 4 of its 5 stops, 106 stop epochs, are not marked stationary;
+    the yaw rate is exactly zero there). ``speed_mps=1e-6`` (``--truth-speed``) is the simulator's own stop,
+    the planned stop interval (``truth.csv`` prints its speed as 0.000000): stricter than 1 mm/s, it also
+    counts the last 0.2-0.7 s of creep below 1 mm/s at each end as moving."""
     d = np.genfromtxt(cfg_path.parent / "truth.csv", delimiter=",", names=True)
     t = np.asarray(d["t_gps_s"], float)
     speed = np.sqrt(d["vel_e_mps"] ** 2 + d["vel_n_mps"] ** 2 + d["vel_u_mps"] ** 2)
-    st = speed < 1e-3
+    st = speed < speed_mps
     out = []
     dd = np.diff(np.concatenate([[0], st.astype(int), [0]]))
     for a, b in zip(np.flatnonzero(dd == 1), np.flatnonzero(dd == -1) - 1):
@@ -203,11 +211,12 @@ def graph_size(rows) -> dict:
 
 
 def study(cfg_path: Path, solvers, stop_states, slips=None, systems=("G", "E", "C", "J"), doppler=False,
-          log_fn=print, doppler_speed_mps: float = 0.2) -> dict:
+          log_fn=print, doppler_speed_mps: float = 0.2, truth_speed_mps: float = 1e-3) -> dict:
     """Every (solver, stop_states) combination on one campaign; returns {(solver, rep): result dict}."""
     camp0 = load(cfg_path, systems)
     truth_amb = load_truth_ambiguities(cfg_path.parent / "ambiguities.csv")
-    stops, t_truth, st_truth = truth_stops(cfg_path)
+    stops, _, _ = truth_stops(cfg_path)
+    _, t_truth, st_truth = truth_stops(cfg_path, speed_mps=truth_speed_mps)
     log_fn(f"{cfg_path.parent.name}: {len(camp0.epochs)} epochs, truth stops "
            + ", ".join(f"{a - camp0.epochs[0].t_gps_s:.0f}-{b - camp0.epochs[0].t_gps_s:.0f} s" for a, b in stops))
     results = {}
@@ -249,6 +258,36 @@ def format_result(solver, rep, dop, res) -> str:
     return "\n".join(lines)
 
 
+def parse_overrides(text: str) -> dict:
+    """``"a=1,b=false,c=mean"`` -> {"a": 1.0, "b": False, "c": "mean"}."""
+    out = {}
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        k, _, v = item.partition("=")
+        low = v.strip().lower()
+        if low in ("true", "false"):
+            out[k.strip()] = low == "true"
+        else:
+            try:
+                out[k.strip()] = float(v)
+            except ValueError:
+                out[k.strip()] = v.strip()
+    return out
+
+
+def override_immobility(over: dict) -> None:
+    """Make ``pipeline.vehicle_constraint_params`` (the graph provider's and the EKF's settings) return its
+    ImmobilityParams with these fields replaced."""
+    import fgo_nav.pipeline as pipeline
+
+    orig = pipeline.vehicle_constraint_params
+
+    def patched(cfg):
+        vp, imm = orig(cfg)
+        return vp, dataclasses.replace(imm, **over)
+
+    pipeline.vehicle_constraint_params = patched
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="suburban")
@@ -260,9 +299,16 @@ def main(argv=None) -> None:
     ap.add_argument("--slips", default=None, help="[cycle_slip] method (default: the campaign's, csdr)")
     ap.add_argument("--doppler", action="store_true", help="also run with the Doppler confirmation of stops")
     ap.add_argument("--doppler-speed", type=float, default=0.2, help="its threshold [m/s]")
+    ap.add_argument("--truth-speed", type=float, default=1e-3,
+                    help="truth stationary below this antenna speed [m/s] (1e-6: the simulator's planned stops)")
     ap.add_argument("--dir", default=None, help="campaign folder (default: a temporary one)")
+    ap.add_argument("--immobility", default=None,
+                    help="ImmobilityParams overrides KEY=VALUE,... for both solvers, e.g. the earlier detector: "
+                         "edge_method=median,start_forward_window=false")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
+    if args.immobility:
+        override_immobility(parse_overrides(args.immobility))
     over = {} if args.p_stop is None else {"p_stop": args.p_stop}
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(args.dir) if args.dir else Path(tmp) / f"{args.scenario}_{args.seed}"
@@ -270,7 +316,7 @@ def main(argv=None) -> None:
         print(f"{args.scenario} seed {args.seed}, {args.duration:.0f} s, slips "
               f"{args.slips or 'campaign default'}, mode {MODE}, systems G E C J")
         study(cfg, args.solvers.split(","), args.stop_states.split(","), args.slips, doppler=args.doppler,
-              doppler_speed_mps=args.doppler_speed)
+              doppler_speed_mps=args.doppler_speed, truth_speed_mps=args.truth_speed)
 
 
 if __name__ == "__main__":

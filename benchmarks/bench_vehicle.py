@@ -174,6 +174,11 @@ def max_diff(a: gtsam.Values, b: gtsam.Values, n: int):
 
 # --------------------------------------------------------------------------------------------------
 # Acceptance on the project's simulator (fgo_nav.sim: trajectory with stops, grades, Earth rotation)
+# ImmobilityParams fields replaced in the acceptance problems (``--immobility``), e.g. the detector before
+# session 4: edge_method=median,start_forward_window=false,edge_floor_mps=0.003,departure_hysteresis=false
+IMMOBILITY_OVERRIDES: dict = {}
+
+
 def project_sim_problem(seed: int = 0, duration_s: float = 1800.0, scenario: str = "suburban",
                         fix_sigma_m: float = 0.02, outage_s: float = 30.0, n_outages: int = 6):
     """Loosely coupled problem from ``fgo_nav.sim`` truth: 1 Hz antenna fixes, 30 s outages while moving,
@@ -236,7 +241,7 @@ def project_sim_problem(seed: int = 0, duration_s: float = 1800.0, scenario: str
     sigma0 = learn_sigma_acc0(prob.imu, s0[0] + 1.0, s0[1] - 2.0) if s0[1] - s0[0] > 6.0 else None
     p = LooseParams(gravity_mps2=tr.gravity_mps2, lever_arm_body_m=tuple(tr.lever_arm_body_m),
                     accel_noise_density=1e-3, gyro_noise_density=1e-3, gyro_bias_rw=2e-5, accel_bias_rw=4e-5,
-                    immobility=ImmobilityParams(sigma_acc0_mps2=sigma0))
+                    immobility=ImmobilityParams(sigma_acc0_mps2=sigma0, **IMMOBILITY_OVERRIDES))
     return prob, p, tr, idx, gaps[: len(starts)], (gaps[-1] if stop else None), stop
 
 
@@ -327,7 +332,13 @@ def main(argv=None) -> None:
                     help="instead: constraint acceptance on fgo_nav.sim (suburban, 1800 s) for this many seeds")
     ap.add_argument("--configs", default=None,
                     help=f"with --acceptance: comma-separated subset of {', '.join(ALL_CONFIGS)}")
+    ap.add_argument("--immobility", default=None,
+                    help="with --acceptance: ImmobilityParams overrides KEY=VALUE,... (see IMMOBILITY_OVERRIDES)")
     args = ap.parse_args(argv)
+    if args.immobility:
+        from bench_stops import parse_overrides
+
+        IMMOBILITY_OVERRIDES.update(parse_overrides(args.immobility))
     if args.acceptance:
         print_acceptance(args.acceptance, args.configs.split(",") if args.configs else None)
         return

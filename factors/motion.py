@@ -102,7 +102,10 @@ def linear_factor(terms, b, lin_point: gtsam.Values | None = None) -> gtsam.Line
         else:
             _insert_vector(lp, key, x0)
         b_shift = b_shift - a @ x0
-    if scalars:
+    if scalars and lp.size() == 0 and lin_point is not None and lin_point.size() == len(scalars) == len(terms):
+        # every key a scalar taken from lin_point (the clock factor): the same doubles, one native call
+        lp = lin_point.extract([k for k, _ in scalars])
+    elif scalars:
         lp.insert(double_values(scalars))
     # the terms constructor exists only for conditionals; re-pack through a graph into a PLAIN JacobianFactor:
     # a conditional-derived factor inside iSAM2 made every update ~10x slower (measured, 11.5 vs 1.0 ms)
@@ -155,13 +158,25 @@ def clock_process_noise(dt_s: float, h=TCXO_H) -> np.ndarray:
     return np.array([[q11, q12], [q12, q22]])
 
 
+# whitened clock transition rows per (dt, covariance): one a campaign at a steady epoch rate (the inverse of
+# the Cholesky factor cost ~30 us an epoch); bounded
+_CLOCK_ROWS: dict = {}
+
+
 def clock_factor(bias0_key: int, drift0_key: int, bias1_key: int, drift1_key: int, dt_s: float,
                  cov: np.ndarray, lin_point: gtsam.Values | None = None) -> gtsam.LinearContainerFactor:
     """Exact two-state clock transition ``[b1 - b0 - d0 dt, d1 - d0] ~ N(0, cov)``, variables in s and s/s."""
-    w = whitening(cov)
-    # rows of e = [b1 - b0 - dt d0, d1 - d0] as coefficients of (b0, d0, b1, d1)
-    e = np.array([[-1.0, -dt_s, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0]])
-    a = w @ e
+    cov = np.asarray(cov, float)
+    ck = (float(dt_s), cov.tobytes())
+    a = _CLOCK_ROWS.get(ck)
+    if a is None:
+        w = whitening(cov)
+        # rows of e = [b1 - b0 - dt d0, d1 - d0] as coefficients of (b0, d0, b1, d1)
+        e = np.array([[-1.0, -dt_s, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0]])
+        a = w @ e
+        if len(_CLOCK_ROWS) > 256:
+            _CLOCK_ROWS.clear()
+        _CLOCK_ROWS[ck] = a
     terms = [(bias0_key, a[:, [0]]), (drift0_key, a[:, [1]]), (bias1_key, a[:, [2]]), (drift1_key, a[:, [3]])]
     return linear_factor(terms, np.zeros(2), lin_point)
 

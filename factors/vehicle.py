@@ -691,13 +691,14 @@ class NhcSolveInfo:
 
 def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, slots: NhcSlots,
                       lm_params: gtsam.LevenbergMarquardtParams | None = None, max_rounds: int = 6,
-                      tol: float = 1.0e-4, ordering: gtsam.Ordering | None = None
-                      ) -> tuple[gtsam.Values, NhcSolveInfo]:
+                      tol: float = 1.0e-4, ordering: gtsam.Ordering | None = None,
+                      remember_damping: bool = True) -> tuple[gtsam.Values, NhcSolveInfo]:
     """Outer loop: solve, re-linearise the NHC containers at the solution, until the states settle.
 
     Round 1 is a full Levenberg-Marquardt solve; later rounds start at a converged point of a nearly identical
     problem, so each is one Gauss-Newton step (one linearisation and one elimination), with a fall-back to LM
-    if that step does not lower the error. The rounds contract by about 100x each (measured: 2.3 m, 2.2 mm,
+    if that step does not lower the error (with ``remember_damping``, when round 1's LM ended above its initial
+    damping, the undamped step is skipped and the fall-back LM resumes at that damping). The rounds contract by about 100x each (measured: 2.3 m, 2.2 mm,
     0.02 mm, 0.3 um on a simulated drive).
 
     Args:
@@ -711,6 +712,10 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
         ordering: elimination ordering of every solve (LM and Gauss-Newton; e.g.
             :func:`fgo_nav.estimators.ordering.guarded_metis_ordering`); default: that of ``lm_params`` for LM
             and COLAMD for the Gauss-Newton steps.
+        remember_damping: when the previous LM solve ended with a damping (lambda) above ``lm_params``' initial
+            one, i.e. the system had to be damped to factorise, a later round skips the undamped Gauss-Newton step
+            and its LM starts at that damping (LM resumed rather than restarted) instead of failing through the
+            smaller lambdas again. Otherwise nothing changes.
 
     Returns:
         (solution, info); ``info.lm_iterations`` holds LM iterations (round 1, fall-backs) or 1 per GN step.
@@ -723,10 +728,15 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
     info = NhcSolveInfo()
     keys = list(slots.x_keys) + list(slots.v_keys)
     current = initial
+    lam0 = float(params.getlambdaInitial())
+    lam_resume = None       # the damping state the last LM solve ended with (``remember_damping``)
     for r in range(max_rounds):
         relinearize_nhc(slots, current)
         new = None
-        if r > 0:
+        # an LM that ended above its initial damping had its smaller lambdas rejected at (nearly) this point:
+        # the undamped Gauss-Newton step is rejected too (at 1 h it cost a linearisation and a failed
+        # elimination, ~0.7 s): straight to the LM fall-back
+        if r > 0 and (lam_resume is None or lam_resume <= lam0):
             try:
                 gn = gtsam.GaussNewtonOptimizer(graph, current, gn_params)
                 # the optimiser evaluates the error before and after its step anyway (a full-graph error costs
@@ -747,9 +757,21 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
                 new = current
                 info.lm_iterations.append(0)
         if new is None:
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, current, params)
+            if lam_resume is not None:
+                params.setlambdaInitial(lam_resume)
+            try:
+                opt = gtsam.LevenbergMarquardtOptimizer(graph, current, params)
+            finally:
+                params.setlambdaInitial(lam0)
             new = opt.optimize()
             info.lm_iterations.append(int(opt.iterations()))
+            if remember_damping:
+                # a fall-back LM resumes with the damping LM ended at (what one more iteration would try first),
+                # never below the configured start: GTSAM's Cholesky rejects this system at small damping
+                # (clock variables in seconds next to metres and cycles, solvers docstring) and every rejected
+                # lambda is a full elimination (at 1 h: round 2 failed at 1e-5 .. 1e-2 before 0.1 succeeded,
+                # 4 of the 12 eliminations, ~1.5 s); with no raise in round 1 it starts at the configured lambda
+                lam_resume = max(float(opt.lambda_()), lam0)
         info.rounds += 1
         change = _values_change(current, new, keys)
         info.max_change_m.append(change)
@@ -863,7 +885,7 @@ def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose
                       params: VehicleConstraintParams | None = None, nhc: bool = True, zupt: bool = True,
                       zaru: bool = True, stop_tie: bool = False, exact_nhc: bool = False,
                       omega_body_radps=None, nhc_samples: NhcRateSamples | None = None, bias_guess=None,
-                      gravity_mps2: float = 9.80665) -> EpochConstraints:
+                      gravity_mps2: float = 9.80665, lin_values: gtsam.Values | None = None) -> EpochConstraints:
     """All vehicle constraints of one epoch, as a graph builder's per-epoch hook calls them.
 
     Args:
@@ -884,6 +906,10 @@ def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose
             the NHC becomes the IMU-rate container on (X, V, B) (sigmas set here from the guess).
         bias_guess: ``imuBias.ConstantBias`` guess (linearisation point of the IMU-rate container).
         gravity_mps2: gravity magnitude of the nav frame [m/s^2] (IMU-rate NHC).
+        lin_values: optional ``gtsam.Values`` holding exactly ``pose_guess``, ``vel_guess_nav_mps`` and
+            ``bias_guess`` at ``x_key``, ``v_key``, ``b_key`` (e.g. ``predicted.extract(...)``): the IMU-rate
+            container's linearisation point without re-inserting them (the wrapper's insert of a bias costs
+            ~50 us in its overload resolution).
 
     Returns:
         :class:`EpochConstraints`.
@@ -912,10 +938,12 @@ def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose
         if exact_nhc:
             out.nhc = nhc_rate_factor(x_key, v_key, b_key, nhc_samples, gravity_mps2, M, lever)
         else:
-            vals = gtsam.Values()
-            vals.insert(x_key, pose_guess)
-            vals.insert(v_key, vel)
-            vals.insert(b_key, bias_guess if bias_guess is not None else gtsam.imuBias.ConstantBias())
+            vals = lin_values
+            if vals is None:
+                vals = gtsam.Values()
+                vals.insert(x_key, pose_guess)
+                vals.insert(v_key, vel)
+                vals.insert(b_key, bias_guess if bias_guess is not None else gtsam.imuBias.ConstantBias())
             out.nhc = nhc_rate_linear_factor(x_key, v_key, b_key, vals, nhc_samples, gravity_mps2, M, lever)
         out.nhc_spec = (x_key, v_key, float(sl), float(sv), None, b_key, nhc_samples)
     elif nhc:
@@ -1054,7 +1082,13 @@ class VehicleConstraintProvider:
             return 9.80665
 
     def _imu_still(self, imu, t: float) -> bool:
+        from fgo_nav.immobility import window_end_times
+
         p = self.immobility
+        if len(imu.t_gps_s):
+            # the log's first epoch has no window before it: the one after it (its ZUPT comes late, with the
+            # arrival-end creep test's deferral)
+            t = float(window_end_times(float(imu.t_gps_s[0]), t, p)[0])
         std, n = self._acc_std(imu, t)
         dt = self._imu_dt
         sigma0 = p.sigma_acc0_mps2 if p.sigma_acc0_mps2 is not None else p.default_sigma_acc0_mps2
@@ -1174,7 +1208,9 @@ class VehicleConstraintProvider:
                                 zaru=self.zaru and gyro_mean is not None, exact_nhc=self.exact_nhc,
                                 omega_body_radps=omega, nhc_samples=samples, bias_guess=bias,
                                 gravity_mps2=self._gravity(builder), stop_tie=self.stop_tie,
-                                prev_keys=self._prev_keys, prev_stationary=prev_still)
+                                prev_keys=self._prev_keys, prev_stationary=prev_still,
+                                lin_values=predicted.extract([keys.x, keys.v, keys.b]) if bias is not None and
+                                predicted.exists(keys.x) and predicted.exists(keys.v) else None)
         self._prev_keys = (keys.x, keys.b)
         if con.tied:
             self._tied.add(i)

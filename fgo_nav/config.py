@@ -195,6 +195,20 @@ class GnssConfig:
         glonass_icb: ``estimate`` (one code ICB state per frequency number, the paper's model),
             ``table`` (use ``glonass_icb_table``) or ``none``.
         glonass_icb_table: pre-calibrated GLONASS code ICB per frequency number [m].
+        nlos_code_sigma_factor: multiplier of the code sigma of a channel that the cycle-slip detector's C/N0
+            reflection screen (``[cycle_slip] nlos_*_drop_db``) suspects of NLOS reception, in the factor graph
+            and the EKF (modes with phase; 1: off). A reflected code carries the excess path, always positive
+            and several metres in a street canyon (twice the distance to the reflecting wall projected on the
+            line of sight), which the C/N0 weighting (a noise model) does not cover. Default 10: a weak
+            (35-40 dB-Hz) SD code has a sigma of 2-3 m, so the inflated 20-30 m covers the largest excess path
+            of a canyon with 10-m setbacks (2 x 10 m + 3 m) while the code still keeps an underdetermined start
+            determinate (urban seed 1 has < 5 direct CDMA satellites in 56 of its first 61 epochs; excluding
+            the reflected code there made it worse, 28.5 m mean). Measured on the simulated urban canyon
+            (seeds 0-2, isam2, with the 2-dB margin): p68 1.43/7.23/3.00 -> 0.48/1.68/0.88 m, p95
+            11.08/13.40/14.35 -> 9.60/12.16/10.32 m; suburban/open sky unchanged; ucr within a few mm.
+        nlos_code_margin_db: for the code de-weighting only, the screen's three thresholds are lowered by this
+            much [dB]: a false alarm there costs a little geometry, a missed reflection metres of bias, while
+            the detector's integer decisions keep the full thresholds.
     """
 
     systems: tuple[str, ...] = _fld(("G", "E", "C", "R"), choices=("G", "R", "E", "C", "J"))
@@ -211,6 +225,8 @@ class GnssConfig:
     signal_priority: dict | None = _fld(None, parse=_parse_signal_priority)
     glonass_icb: str = _fld("estimate", choices=("estimate", "table", "none"))
     glonass_icb_table: dict | None = _fld(None, parse=_parse_icb_table)
+    nlos_code_sigma_factor: float = _fld(10.0, minimum=1.0)
+    nlos_code_margin_db: float = _fld(2.0, minimum=0.0, unit="dB")
 
 
 @dataclass(frozen=True)
@@ -438,7 +454,12 @@ class CycleSlipConfig:
         nlos_cn0_drop_db, nlos_envelope_drop_db, nlos_base_drop_db (0: off), cn0_ref_decay_dbps,
             suspect_in_s: the C/N0 reflection screen: a rover channel this far below its own C/N0 reference,
             below the elevation envelope of all channels, or below the base's C/N0 for the satellite is
-            suspected of NLOS reception; its jumps are never integer-fixed [dB, dB/s].
+            suspected of NLOS reception; its jumps are never integer-fixed [dB, dB/s] except inside a steady
+            reflection:
+        nlos_steady_cn0_db (0: off), nlos_steady_witnesses: a jump of a channel suspected at both ends of a
+            one-epoch interval whose C/N0 changed by at most this [dB] (inside one reflection) may be
+            integer-fixed when the other such channels on its side of the street (at least this many; 3 while
+            moving) show that the reflection geometry did not change by half a cycle for it.
     """
 
     method: str = _fld("csdr", choices=("csdr", "lli-only", "reset"))
@@ -476,6 +497,8 @@ class CycleSlipConfig:
     nlos_base_drop_db: float = _fld(8.0, minimum=0.0, unit="dB")
     cn0_ref_decay_dbps: float = _fld(0.02, minimum=0.0, unit="dB/s")
     suspect_in_s: bool = _fld(False)
+    nlos_steady_cn0_db: float = _fld(1.0, minimum=0.0, unit="dB")
+    nlos_steady_witnesses: int = _fld(2, minimum=1)
 
     def to_params(self, path=None):
         """The detector's :class:`fgo_nav.cycle_slip.CycleSlipParams` (``0`` -> off where allowed).
@@ -487,7 +510,7 @@ class CycleSlipConfig:
 
         kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         for key in ("pfa_step2_recover", "max_cn0_jump_db", "nlos_cn0_drop_db", "nlos_envelope_drop_db",
-                    "nlos_base_drop_db"):
+                    "nlos_base_drop_db", "nlos_steady_cn0_db"):
             if kw[key] == 0.0:
                 kw[key] = None
         kw["repair_variance_bounds"] = tuple(kw["repair_variance_bounds"])

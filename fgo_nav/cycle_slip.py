@@ -81,6 +81,18 @@ slip-free only when their estimated jump is zero within its precision. When the 
 confirm S, S is searched among all and nothing of that epoch is integer-fixed. The decisions are the
 detector's, so the graph (every solver) and the EKF treat them the same way.
 
+Steady reflections: most urban-canyon slips happen on reflected channels (weak, 3 times more slips), and
+inside one reflection the excess path is common to both ends of an interval, so the jump is the integer slip
+plus the change of the excess path. A specular reflection on a building face parallel to the street has the
+excess path ``2 d cos(el) |sin(az - psi)|`` + const: it changes with the wall (a new face at another distance
+``d``, the same step for every channel reflected on that side), the heading ``psi``, or when the satellite
+crosses the street axis (the other wall takes over). A channel suspected at both ends with a steady C/N0
+(``nlos_steady_cn0_db``) may therefore be integer-fixed when the other steady channels on its side of the
+street, which did not jump, pin the wall shift and heading change (least squares, chi-square check) to
+change its excess path by less than half a cycle; that predicted change is taken off its float slip (its
+variance added) before the usual integer tests. Onsets and ends (a C/N0 step or a change of the suspicion)
+stay float: their jump is the slip plus the whole excess path, metres.
+
 Noise model: sigma of a phase = ``phase_sigma_m`` x 10^(-(C/N0 - 45)/20) (``weighting="cn0"``), of a
 Doppler likewise; half-cycle flagged channels are allowed half-integer slips. Known limits: a reflection
 that the C/N0 does not reveal (a loss of < 6 dB at a satellite seen only by reflection) can still get an
@@ -202,6 +214,14 @@ class CycleSlipParams:
             displacement/clock estimate (on the simulated urban canyon a reflected S member shifted theta by
             0.7 cycle and direct-signal slips were fixed one cycle off) and continue slip-free only when
             their estimated jump is zero within its precision (case a), else float.
+        nlos_steady_cn0_db: integer repair inside a steady reflection [dB]: a channel suspected at both ends of
+            a one-epoch interval whose C/N0 changed by at most this much is inside one reflection, whose excess
+            path is common to both ends; its jump may be integer-fixed when the other reflected channels show
+            that the reflection geometry did not change (see ``CycleSlipDetector._steady_reflection``). On the
+            simulated urban canyon (seeds 0-4, aided) exact repairs of detected slips rose from 6-15 % to
+            24-42 % with no wrong integer on a slipped channel. None: off (every suspected jump float).
+        nlos_steady_witnesses: standing, at least this many other steady channels without a jump; moving, at
+            least max(this, 3) on the same side of the street (the geometry change has two unknowns).
     """
 
     method: str = "csdr"
@@ -239,6 +259,8 @@ class CycleSlipParams:
     nlos_base_drop_db: float | None = 8.0
     cn0_ref_decay_dbps: float = 0.02
     suspect_in_s: bool = False
+    nlos_steady_cn0_db: float | None = 1.0
+    nlos_steady_witnesses: int = 2
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -285,8 +307,39 @@ class CycleSlipParams:
         if self.cn0_ref_decay_dbps < 0:
             raise ConfigError(f"must be >= 0, got {self.cn0_ref_decay_dbps}", section="cycle_slip",
                               key="cn0_ref_decay_dbps")
+        if self.nlos_steady_cn0_db is not None and not self.nlos_steady_cn0_db > 0.0:
+            raise ConfigError(f"must be > 0 (or absent), got {self.nlos_steady_cn0_db}", section="cycle_slip",
+                              key="nlos_steady_cn0_db")
+        if self.nlos_steady_witnesses < 1:
+            raise ConfigError(f"must be >= 1, got {self.nlos_steady_witnesses}", section="cycle_slip",
+                              key="nlos_steady_witnesses")
         if self.repair_variance_window < 0 or self.nonint_hold_s < 0:
             raise ConfigError("repair_variance_window and nonint_hold_s must be >= 0", section="cycle_slip")
+
+
+def _median(x: np.ndarray) -> float:
+    """``float(np.median(x))`` of a small 1-D float array, without numpy's per-call overhead.
+
+    The same value bit for bit: the middle element, or ``(a + b) / 2`` of the two middle ones (numpy's
+    ``mean`` of two), NaN when any element is NaN (numpy's NaN check). Called ~7 times an epoch.
+    """
+    v = x.tolist()
+    n = len(v)
+    if n == 0 or any(c != c for c in v):
+        return float(np.median(x))
+    v.sort()
+    m = n // 2
+    return v[m] if n % 2 else (v[m - 1] + v[m]) / 2.0
+
+
+def _vnorm(v: np.ndarray) -> float:
+    """``np.linalg.norm`` of one 1-D float vector: numpy computes exactly ``sqrt(v.dot(v))``."""
+    return math.sqrt(v.dot(v))
+
+
+def _rownorm(d: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(d, axis=1)`` of a real 2-D array (numpy: ``sqrt(add.reduce(d * d, axis=1))``)."""
+    return np.sqrt(np.add.reduce(d * d, axis=1))
 
 
 @lru_cache(maxsize=256)
@@ -435,8 +488,13 @@ class _Chain:
             self.cum[idx] = (prev[0], prev[1], prev[2] + 1)
         else:
             self.cum[idx] = (prev[0] + theta, prev[1] + cov, prev[2])
-        for k in [k for k in self.cum if k < idx - 200]:
-            del self.cum[k]
+        # epochs are added in increasing order, so the dict's first keys are the oldest (no full scan)
+        cum = self.cum
+        while cum:
+            k0 = next(iter(cum))
+            if k0 >= idx - 200:
+                break
+            del cum[k0]
 
     def between(self, m: int, k_prev: int):
         """Sum of theta over epochs m+1..k_prev, its covariance, or None when broken/unknown."""
@@ -477,9 +535,12 @@ class CycleSlipDetector:
         self._nonint: dict[tuple[str, str], float] = {}
         self._cn0_ref: dict[tuple[str, str], tuple[float, float]] = {}    # key -> (reference [dB-Hz], t [s])
         self._suspect = np.zeros(0, bool)
+        self._cn0_deficit = np.full((3, 0), np.nan)
         self._env = np.full(19, -np.inf)        # C/N0 envelope per 5-degree elevation bin [dB-Hz]
         self._env_t: float | None = None
         self._base_offset: tuple[float, float] | None = None    # (usual base - rover C/N0 [dB], t [s])
+        self._dx_last: tuple[int, np.ndarray] | None = None     # (epoch idx, phase-derived displacement [m])
+        self._turn_last: tuple[int, float] = (-2, math.inf)      # (epoch idx, heading change [rad])
         pp = self.params
         self._screen = any(v is not None for v in (pp.nlos_cn0_drop_db, pp.nlos_envelope_drop_db,
                                                    pp.nlos_base_drop_db))
@@ -493,6 +554,32 @@ class CycleSlipDetector:
         self._base.clear()
         self._chain = _Chain()
         self._base_chain = _Chain()
+        self._dx_last = None
+        self._turn_last = (-2, math.inf)
+
+    @property
+    def reflection_suspects(self) -> np.ndarray:
+        """Reflection-screen flags of the epoch last given to :meth:`process`, aligned with its channels (a copy;
+        empty before the first epoch). The graph and the EKF inflate the code sigma of these channels
+        (``[gnss] nlos_code_sigma_factor``)."""
+        return self._suspect.copy()
+
+    def reflection_suspects_with_margin(self, margin_db: float) -> np.ndarray:
+        """The last epoch's reflection suspects with every screen threshold lowered by ``margin_db`` [dB].
+
+        For uses where a false alarm costs less than for the integer decisions (down-weighting a code): the
+        flags of :attr:`reflection_suspects` or'ed with the three rules at ``nlos_*_drop_db - margin_db``
+        (a rule that is off stays off).
+        """
+        sus = self._suspect.copy()
+        dfc = self._cn0_deficit
+        if margin_db <= 0.0 or dfc.shape[1] != sus.size:
+            return sus
+        p = self.params
+        for row, thr in enumerate((p.nlos_cn0_drop_db, p.nlos_envelope_drop_db, p.nlos_base_drop_db)):
+            if thr is not None:
+                sus |= np.nan_to_num(dfc[row], nan=-np.inf) > thr - margin_db
+        return sus
 
     def variance_factor(self, receiver: str = "rover") -> float:
         """A-posteriori variance factor of the phase model used for the repair (1 until enough data).
@@ -578,6 +665,9 @@ class CycleSlipDetector:
         p = self.params
         n = epoch.n
         sus = np.zeros(n, bool)
+        # what each rule measured (own maximum, envelope, base difference beyond the usual) [dB], for
+        # reflection_suspects_with_margin; NaN where a rule had no reference
+        deficit = self._cn0_deficit = np.full((3, n), np.nan)
         if not self._screen or epoch.cn0_dbhz is None:
             return sus
         cn0 = np.asarray(epoch.cn0_dbhz, float).tolist()
@@ -591,6 +681,8 @@ class CycleSlipDetector:
             got = ref.get(keys[i])
             r = c if got is None else max(c, got[0] - decay * max(t - got[1], 0.0))
             sus[i] = c < r - drop
+            if got is not None:
+                deficit[0, i] = r - c
             ref[keys[i]] = (r, t)
         if len(ref) > 4 * max(n, 1):
             for k in [k for k, (_, tr) in ref.items() if t - tr > 600.0]:
@@ -609,6 +701,7 @@ class CycleSlipDetector:
             up = np.max(env[None, :] + _ENV_SLOPE, axis=1)
             near = np.maximum(np.maximum.accumulate(env), up)
             sus |= ok & (c < near[b] - p.nlos_envelope_drop_db)
+            deficit[1] = np.where(ok & np.isfinite(near[b]), near[b] - c, np.nan)
             if ok.any():
                 np.maximum.at(env, b[ok], c[ok])
         if p.nlos_base_drop_db is not None and epoch.base_cn0_dbhz is not None:
@@ -618,7 +711,7 @@ class CycleSlipDetector:
             # (reflections only make the difference larger; in a canyon they may be most channels)
             ref_ok = ok & ~sus
             if ref_ok.sum() >= 4:
-                q = float(np.median(d[ref_ok]))
+                q = _median(d[ref_ok])
                 # a leaky minimum: unrecognised reflections only raise the median, so the lowest recent value
                 # is the direct-signal difference (rising at the C/N0 references' decay rate)
                 off = q if self._base_offset is None else min(
@@ -626,6 +719,7 @@ class CycleSlipDetector:
                 self._base_offset = (off, t)
             if self._base_offset is not None:
                 sus |= ok & (d > self._base_offset[0] + p.nlos_base_drop_db)
+                deficit[2] = np.where(ok, d - self._base_offset[0], np.nan)
         return sus
 
     def _rover_position(self, epoch: GnssEpoch, given) -> np.ndarray | None:
@@ -708,37 +802,41 @@ class CycleSlipDetector:
             dx0 = x_now - x_prev
         else:
             dx0 = np.zeros(3)
-        if not np.all(np.isfinite(dx0)) or np.linalg.norm(dx0) > 500.0 * (t - self._t_prev):
+        if not np.all(np.isfinite(dx0)) or _vnorm(dx0) > 500.0 * (t - self._t_prev):
             dx0 = np.zeros(3)
         x_lin = x_prev + dx0
         pr = [prev[i] for i in L]
         s_k = sat_pos[L]
         s_r = np.array([c.sat_pos for c in pr])
+        # the previous records' scalars in one pass (one list per field, several times over, cost more)
+        pr_clk, pr_atmo, pr_t, pr_phase, pr_dop, pr_cn0, pr_sus, pr_idx = np.array(
+            [(c.sat_clk, c.atmo, c.t, c.phase, c.doppler, c.cn0, c.suspect, c.idx) for c in pr], float).T
+        pr_sus = pr_sus != 0.0
         chain_th = np.array([c[0] for c in chain])
         chain_cov = np.array([c[1] for c in chain])
         d = s_k - x_lin
-        rho_lin = np.linalg.norm(d, axis=1)
+        rho_lin = _rownorm(d)
         e = d / rho_lin[:, None]
         x_ref = x_prev - chain_th[:, :3]
-        rho_ref = np.linalg.norm(s_r - x_ref, axis=1)
+        rho_ref = _rownorm(s_r - x_ref)
         geo = rho_lin + e @ dx0 - rho_ref
         sat_clk = _nz(epoch.sat_clk_s)[L]
         atmo = _tropo_mapped(s_k, x_lin)
-        corr = geo - C_MPS * (sat_clk - np.array([c.sat_clk for c in pr])) + _nz(atmo - np.array([c.atmo for c in pr]))
+        corr = geo - C_MPS * (sat_clk - pr_clk) + _nz(atmo - pr_atmo)
         corr = corr + chain_th[:, 3]
         lam_l = lam[L]
-        dt_i = t - np.array([c.t for c in pr])
+        dt_i = t - pr_t
         h = np.hstack([-e, np.ones((L.size, 1))])
         h_ref = np.hstack([-(s_r - x_ref) / rho_ref[:, None], np.ones((L.size, 1))])
         chain_var = np.einsum("ij,ijk,ik->i", h_ref, chain_cov, h_ref)
-        y_phi = lam_l * (phase[L] - np.array([c.phase for c in pr])) - corr
+        y_phi = lam_l * (phase[L] - pr_phase) - corr
         el = np.asarray(epoch.el_rad, float)[L]
         scale = self._noise_scale(el, None if epoch.cn0_dbhz is None else np.asarray(epoch.cn0_dbhz, float)[L])
         sig_phi = p.phase_sigma_m * scale
         vf_det = self.variance_factor("rover") if p.detection_variance_factor else 1.0
         var_phi = 2.0 * sig_phi**2 * vf_det + chain_var
         dop_k = np.asarray(epoch.doppler_hz, float)[L]
-        dop_r = np.array([c.doppler for c in pr])
+        dop_r = pr_dop
         y_dop = -lam_l * 0.5 * (dop_k + dop_r) * dt_i - corr
         var_dop = 0.5 * (p.doppler_sigma_mps * scale * dt_i) ** 2 + (p.los_jerk_sigma_mps3 * dt_i**3 / 12.0) ** 2 + chain_var
         has_dop = np.isfinite(y_dop)
@@ -748,7 +846,7 @@ class CycleSlipDetector:
         # a sudden C/N0 change marks a new propagation path (blockage, reflection): its phase may jump by
         # any amount, so it is treated like an LLI and never integer-fixed
         cn0_now = np.full(L.size, np.nan) if epoch.cn0_dbhz is None else np.asarray(epoch.cn0_dbhz, float)[L]
-        cn0_jump = (np.abs(cn0_now - np.array([c.cn0 for c in pr])) > p.max_cn0_jump_db
+        cn0_jump = (np.abs(cn0_now - pr_cn0) > p.max_cn0_jump_db
                     if p.max_cn0_jump_db is not None else np.zeros(L.size, bool))
         forced |= cn0_jump
         self.stats["cn0_jumps"] = self.stats.get("cn0_jumps", 0) + int(cn0_jump.sum())
@@ -757,9 +855,16 @@ class CycleSlipDetector:
         no_fix = cn0_jump.copy()
         if self._screen:
             sus_now = self._suspect[L] if self._suspect.size == n else np.zeros(L.size, bool)
-            no_fix |= sus_now | np.array([c.suspect for c in pr], bool)
+            no_fix |= sus_now | pr_sus
             if p.nlos_cn0_drop_db is not None:
-                no_fix |= np.abs(cn0_now - np.array([c.cn0 for c in pr])) > p.nlos_cn0_drop_db
+                no_fix |= np.abs(cn0_now - pr_cn0) > p.nlos_cn0_drop_db
+        steady = np.zeros(L.size, bool)
+        if self._screen and p.nlos_steady_cn0_db is not None and not p.suspect_in_s:
+            # suspected at both ends of a one-epoch interval with the same C/N0: inside one reflection (an LLI
+            # is the tracking loop's event, not the path's: it does not end the reflection)
+            steady = (sus_now & pr_sus & ~cn0_jump
+                      & (np.abs(cn0_now - pr_cn0) <= p.nlos_steady_cn0_db)
+                      & (pr_idx == k - 1))
 
         diff = y_phi - y_dop
         var_t = 2.0 * sig_phi**2 + var_dop - chain_var
@@ -841,8 +946,18 @@ class CycleSlipDetector:
             # redundancy of the phase rows only (the prediction rows' residuals are not phase noise)
             n_s = int(in_s.sum())
             self._record_variance("rover", sol[2][:n_s] * math.sqrt(vf_det), float(np.sum(1.0 - sol[3][:n_s])))
-            fixed, z = self._fix(a_e, q_e * (self.variance_factor("rover") / vf_det), lli_half[L][est], ~no_fix[est],
-                                 [keys[i] for i in L[est]], t)
+            q_fix = q_e * (self.variance_factor("rover") / vf_det)
+            allow = ~no_fix[est]
+            a_fix = a_e
+            turning = self._track_heading(theta[:3], x_lin, k)
+            if n_pass == 0 and steady.any():
+                ok_st, d_st, v_st = self._steady_reflection(steady[est], a_e, q_fix, e[est], lam_l[est], theta[:3],
+                                                            x_lin, turning)
+                allow |= ok_st
+                # the excess-path change the witnesses predict is taken off before the integer test
+                a_fix = a_e - d_st
+                q_fix = q_fix + np.diag(v_st)
+            fixed, z = self._fix(a_fix, q_fix, lli_half[L][est], allow, [keys[i] for i in L[est]], t)
             self.stats["snooped"] = self.stats.get("snooped", 0) + len(snooped)
         if confirmed:
             self.stats["case_a"] += 1
@@ -889,6 +1004,121 @@ class CycleSlipDetector:
             self._apply(side, L[est], a_e, q_e, fixed, z)
         self._chain.add(k, theta, c_theta)
         return side
+
+    def _track_heading(self, dx, x, k: int) -> bool:
+        """Record the phase-derived displacement of a confirmed epoch; True while the vehicle may be turning.
+
+        The displacements are chords: the heading change between two of them lags the one between the epochs,
+        so the previous change must be small too (the end of a turn). Unknown (no previous displacement, or
+        too short to have a direction) counts as turning.
+        """
+        up = x / _vnorm(x)
+        v = dx - (dx @ up) * up
+        n1 = _vnorm(v)
+        turn_rad = math.inf
+        last = self._dx_last
+        if last is not None and last[0] == k - 1 and n1 >= 0.2:
+            v0 = last[1] - (last[1] @ up) * up
+            n0 = _vnorm(v0)
+            if n0 >= 0.2:
+                turn_rad = math.acos(float(np.clip(v0 @ v / (n0 * n1), -1.0, 1.0)))
+        turning = turn_rad > 0.01 or self._turn_last[0] != k - 1 or self._turn_last[1] > 0.01
+        self._dx_last = (k, np.array(dx, float))
+        self._turn_last = (k, turn_rad)
+        return turning
+
+    def _steady_reflection(self, steady, a, q, e, lam, dx, x, turning: bool):
+        """Channels whose jump lies inside a steady reflection, so that it may be integer-fixed.
+
+        The excess path of a reflection on a vertical wall parallel to the street is ``2 d cos(el) |sin(az
+        - psi)|`` plus a constant (``d`` the wall's distance, ``psi`` the heading): it changes when the
+        reflecting wall does (a new building face: ``d`` steps for every channel reflected on that side at
+        once), when the vehicle turns, or when the satellite crosses the street axis (the other wall takes
+        over). A slip is one channel's event. So a jump on a ``steady`` channel (suspected at both ends of a
+        one-epoch interval, same C/N0) is taken as an integer slip only when
+
+        * the vehicle stands (no wall change without motion) and at least ``nlos_steady_witnesses`` other
+          steady channels show no jump and none shows a path change; or
+        * it moves without turning (heading changes between the phase-derived displacements ``dx`` of the
+          last three epochs below 0.01 rad), the satellite is off the street axis (``|sin(az - psi)| >=
+          0.2``), none of the other steady channels on the same side shows a path change (a jump that is not
+          a precisely named nonzero integer; those may have slipped and are left out), and at least
+          ``max(nlos_steady_witnesses, 3)`` of them without a jump pin the geometry change of that side:
+          ``a_j lam_j = 2 f_j dd + 2 c_j d dpsi`` (``f = cos(el) |sin(az - psi)|``, ``c = df/dpsi``; wall
+          shift ``dd`` and heading term ``d dpsi``) by least squares on their covariance, whose residuals
+          pass the chi-square test at ``pfa_step1``, such that the change predicted for this channel is
+          below half a cycle at the step-1 confidence (``|D_i| + T sd(D_i) <= 0.5``).
+
+        Args:
+            steady: (m,) candidates among the estimated channels.
+            a, q: their float slips [cycles] and covariance (scaled like the repair's).
+            e: (m, 3) unit vectors to the satellites (ECEF); lam: (m,) wavelengths [m].
+            dx: estimated rover displacement since the previous epoch (ECEF) [m]; x: rover position [m].
+            turning: :meth:`_track_heading` of this epoch.
+
+        Returns:
+            ``(ok, change, change_var)``: which channels may be fixed, and the predicted excess-path change of
+            each [cycles] with its variance [cycle^2] (0 where not predicted), to take off before the fix.
+        """
+        p = self.params
+        sd = np.sqrt(np.diag(q))
+        tol = self._t1 * sd
+        jump = (np.abs(a) > tol) | (np.abs(a) >= 0.5)
+        # a jump that is not a whole number of cycles is a path change, not a slip; one precise enough to
+        # name its integer (nonzero) may be either, and is left out of the witnesses; any other jump, even
+        # imprecise, counts as a path change
+        slip_like = jump & (tol < 0.5) & (np.abs(a - np.round(a)) <= tol) & (np.round(a) != 0.0)
+        path_change = jump & ~slip_like
+        up = x / _vnorm(x)
+        v = dx - (dx @ up) * up
+        speed = _vnorm(v)
+        out = np.zeros(a.size, bool)
+        corr = np.zeros(a.size)
+        corr_var = np.zeros(a.size)
+        if speed < 0.2:
+            # standing: the geometry changes only with the satellites' motion (mm per second)
+            for i in np.flatnonzero(steady):
+                others = steady.copy()
+                others[i] = False
+                out[i] = (not (others & path_change).any()
+                          and int(np.count_nonzero(others & ~jump)) >= p.nlos_steady_witnesses)
+        elif not turning:
+            u = v / speed
+            cr = np.cross(u[None, :], e) @ up          # cos(el) sin(az - psi), sign = side of the street
+            f = np.abs(cr)
+            sin_a = f / np.maximum(np.linalg.norm(e - (e @ up)[:, None] * up[None, :], axis=1), 1e-9)
+            side = np.sign(cr)
+            # d/dpsi of cos(el) |sin(az - psi)|: the excess-path change of a heading change
+            c_turn = -(e @ u) * side
+            for i in np.flatnonzero(steady & (sin_a >= 0.2)):
+                same = steady & (side == side[i])
+                same[i] = False
+                if (same & path_change).any():
+                    continue
+                wit = np.flatnonzero(same & ~jump)
+                if wit.size < max(p.nlos_steady_witnesses, 3):
+                    continue
+                # the geometry change of that side from the witnesses' jumps: a_j lam_j = 2 f_j dd + 2 c_j
+                # d dpsi (wall shift dd, heading change dpsi; c = -cos(el) cos(az - psi) sgn(sin(az - psi)))
+                # by weighted least squares on their (correlated) covariance
+                g = np.column_stack([f[wit], c_turn[wit]]) * (2.0 / lam[wit])[:, None]
+                try:
+                    qi = np.linalg.inv(q[np.ix_(wit, wit)])
+                    c_geo = np.linalg.inv(g.T @ qi @ g)
+                except np.linalg.LinAlgError:
+                    continue
+                geo_hat = c_geo @ (g.T @ qi @ a[wit])
+                r = a[wit] - g @ geo_hat
+                # the witnesses must agree with one change of the geometry
+                if float(r @ qi @ r) > _chi2_thr(wit.size - 2, p.pfa_step1):
+                    continue
+                h_i = np.array([f[i], c_turn[i]]) * (2.0 / lam[i])
+                d_i, v_i = float(h_i @ geo_hat), float(h_i @ c_geo @ h_i)
+                out[i] = abs(d_i) + self._t1 * math.sqrt(v_i) <= 0.5
+                if out[i]:
+                    corr[i], corr_var[i] = d_i, v_i
+        self.stats["steady_reflection_fixable"] = self.stats.get("steady_reflection_fixable", 0) + int(out.sum())
+        return out, corr, corr_var
 
     @staticmethod
     def _solver(h, y_phi, w_phi, pri_a, pri_y, use_prior: bool):
@@ -1148,7 +1378,7 @@ class CycleSlipDetector:
         xb = np.asarray(epoch.base_pos_ecef_m, float)
         pr = [prev[i] for i in L]
         s_r = np.array([c.sat_pos for c in pr])
-        rho = np.linalg.norm(sat_pos[L] - xb, axis=1) - np.linalg.norm(s_r - xb, axis=1)
+        rho = _rownorm(sat_pos[L] - xb) - _rownorm(s_r - xb)
         clk = bclk_all[L]
         atmo = _tropo_mapped(sat_pos[L], xb)
         chain_dt = np.array([c[0][3] for c in chain])
@@ -1167,7 +1397,7 @@ class CycleSlipDetector:
             side.detected[L[~ok]] = True
             self._base_chain.add(k, None, None)
             return side
-        med = float(np.median(y[use]))
+        med = _median(y[use])
         sd = np.sqrt(var)
         in_s = use & (np.abs(y - med) <= self._t1 * sd * 1.5 + (p.margin_cycles * lam[L] if p.method == "reset" else 0.0))
         if p.method == "reset":
@@ -1217,23 +1447,29 @@ class CycleSlipDetector:
     def _combine(self, keys, out_mask, rover: _Side, base: _Side | None) -> dict:
         p = self.params
         out: dict[tuple[str, str], SlipDecision] = {}
-        for i in np.flatnonzero(out_mask):
-            act = int(rover.action[i])
-            slip = float(rover.slip[i])
-            var = float(rover.var[i])
-            det = bool(rover.detected[i])
-            rep = bool(rover.repaired[i])
-            lli_f = bool(rover.lli[i])
+        # plain Python scalars: element-wise numpy indexing and conversion dominated this loop
+        r_act, r_slip, r_var, r_det, r_rep, r_lli = (np.asarray(x).tolist() for x in (
+            rover.action, rover.slip, rover.var, rover.detected, rover.repaired, rover.lli))
+        if base is not None:
+            b_act, b_slip, b_var, b_det, b_rep, b_lli = (np.asarray(x).tolist() for x in (
+                base.action, base.slip, base.var, base.detected, base.repaired, base.lli))
+        for i in np.flatnonzero(out_mask).tolist():
+            act = int(r_act[i])
+            slip = float(r_slip[i])
+            var = float(r_var[i])
+            det = bool(r_det[i])
+            rep = bool(r_rep[i])
+            lli_f = bool(r_lli[i])
             if base is not None:
-                act = max(act, int(base.action[i]))
-                slip -= float(base.slip[i])
-                var += float(base.var[i])
-                det |= bool(base.detected[i])
-                rep |= bool(base.repaired[i])
-                lli_f |= bool(base.lli[i])
-                if base.detected[i]:
+                act = max(act, int(b_act[i]))
+                slip -= float(b_slip[i])
+                var += float(b_var[i])
+                det |= bool(b_det[i])
+                rep |= bool(b_rep[i])
+                lli_f |= bool(b_lli[i])
+                if b_det[i]:
                     self.stats["base_slips_detected"] += 1
-            if rover.detected[i]:
+            if r_det[i]:
                 self.stats["rover_slips_detected"] += 1
             if act == _NEW:
                 slip, var = 0.0, math.inf
@@ -1260,19 +1496,22 @@ class CycleSlipDetector:
         lli_l = np.asarray(lli, int).tolist()
         sus_l = (self._suspect.tolist() if self._suspect.size == epoch.n else [False] * epoch.n)
         bands = [str(b) for b in epoch.bands]
+        # one copy for the epoch; each record keeps its row (a view: same values, no copy per channel)
+        sat_pos = sat_pos.copy()
         for i in np.flatnonzero(np.isfinite(phase) & np.isfinite(lam)).tolist():
-            self._rover[(epoch.sats[i], bands[i])] = _Chan(k, t, ph_l[i], dop_l[i], sat_pos[i].copy(), clk_l[i],
+            self._rover[(epoch.sats[i], bands[i])] = _Chan(k, t, ph_l[i], dop_l[i], sat_pos[i], clk_l[i],
                                                           atmo_l[i], lam_l[i], cn0_l[i], lli_l[i], sus_l[i])
         if has_base:
             bp = np.asarray(epoch.base_phase_cyc, float)
             blli = (np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(epoch.n, int))
             bpos, bclk = _base_geometry(epoch)
+            bpos = bpos.copy()
             tb = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else t)
             batmo = (_tropo_mapped(bpos, np.asarray(epoch.base_pos_ecef_m, float))
                      if epoch.base_pos_ecef_m is not None else np.full(epoch.n, np.nan))
             bp_l, bclk_l, batmo_l, blli_l = bp.tolist(), bclk.tolist(), np.asarray(batmo, float).tolist(), blli.tolist()
             for i in np.flatnonzero(np.isfinite(bp) & np.isfinite(lam)).tolist():
-                self._base[(epoch.sats[i], bands[i])] = _Chan(k, tb, bp_l[i], math.nan, bpos[i].copy(), bclk_l[i],
+                self._base[(epoch.sats[i], bands[i])] = _Chan(k, tb, bp_l[i], math.nan, bpos[i], bclk_l[i],
                                                              batmo_l[i], lam_l[i], lli=blli_l[i])
         else:
             self._base_chain.add(k, None, None)
@@ -1312,7 +1551,7 @@ def _unique_consensus(r: np.ndarray, thr: np.ndarray) -> float | None:
     rivals = np.flatnonzero((cnt == cnt[j]) & ~np.any(inl & inl[:, [j]], axis=0))
     if rivals.size:
         return None
-    return float(np.median(r[inl[:, j]]))
+    return _median(r[inl[:, j]])
 
 
 def _consensus_offset(r: np.ndarray, thr: np.ndarray) -> float:
@@ -1331,7 +1570,7 @@ def _consensus_offset(r: np.ndarray, thr: np.ndarray) -> float:
     j = best[np.argmin(np.abs(cand[best]))]
     if j == 0 and cnt[0] == 0:
         return 0.0
-    return float(np.median(r[inl[:, j]]))
+    return _median(r[inl[:, j]])
 
 
 def _base_geometry(epoch: GnssEpoch) -> tuple[np.ndarray, np.ndarray]:
@@ -1392,8 +1631,8 @@ def _tropo_mapped(sat_pos_ecef_m: np.ndarray, rx_ecef_m: np.ndarray) -> np.ndarr
     elevation seen from our reference position cannot. (The ionosphere's change, mm/s, is neglected.)
     """
     d = np.asarray(sat_pos_ecef_m, float) - rx_ecef_m
-    up = rx_ecef_m / np.linalg.norm(rx_ecef_m)
-    sin_el = (d @ up) / np.linalg.norm(d, axis=-1)
+    up = rx_ecef_m / _vnorm(rx_ecef_m)
+    sin_el = (d @ up) / _rownorm(d)
     return 2.3 / np.maximum(sin_el, 0.05)
 
 
@@ -1443,18 +1682,19 @@ def code_position(epoch: GnssEpoch, x0=None, n_iter: int = 8) -> np.ndarray | No
     sys_col = np.array([systems.index(str(epoch.systems[i])) for i in rows])
     x = np.zeros(3) if x0 is None else np.asarray(x0, float).copy()
     clk = np.zeros(len(systems))
+    # the clock columns do not change between iterations (lstsq does not write into its matrix)
+    a = np.zeros((rows.size, 3 + len(systems)))
+    a[np.arange(rows.size), 3 + sys_col] = 1.0
     for _ in range(n_iter):
         d = s - x
-        r = np.linalg.norm(d, axis=1)
-        a = np.zeros((rows.size, 3 + len(systems)))
+        r = _rownorm(d)
         a[:, :3] = -d / r[:, None]
-        a[np.arange(rows.size), 3 + sys_col] = 1.0
         v = pr - (r + clk[sys_col])
         dx, *_ = np.linalg.lstsq(a, v, rcond=None)
         x += dx[:3]
         clk += dx[3:]
-        if np.linalg.norm(dx[:3]) < 1e-3:
+        if _vnorm(dx[:3]) < 1e-3:
             break
-    if not np.all(np.isfinite(x)) or np.linalg.norm(x) < 6.0e6:
+    if not np.all(np.isfinite(x)) or _vnorm(x) < 6.0e6:
         return None
     return x

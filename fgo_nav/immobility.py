@@ -9,6 +9,13 @@ Both window tests pass while the car creeps at a few cm/s at the ends of a stop 
 keeps the specific-force std at its static level, and no velocity estimate resolves 0.01 m/s); the ends of
 each detected stop are then trimmed by the velocity that the integrated specific force shows relative to
 the neighbouring epochs of the same stop (:class:`EdgeTester`, :func:`trim_stop_edges`).
+
+The window is trailing, ``[t - T_imm, t)``: at an arrival it holds the last of the deceleration, but in the
+default ``"norm"`` mode a horizontal acceleration ``a`` changes ``|f|`` by only ``a^2 / 2g`` (0.3 m/s^2: 5 mm/s^2),
+so the std stays at its static level; at a departure the window is before the first motion. Neither the
+Doppler speed (stop epochs: median 0.025 m/s, p95 0.059) nor the gyro std resolves the last mm/s of creep
+(the same distributions at static and creeping epochs of ten simulated suburban campaigns): the creep test
+does, down to about 2-3 mm/s (1-sigma about 0.6 mm/s with a 100 Hz MEMS IMU).
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from .records import ImuData
 log = logging.getLogger(__name__)
 
 ACC_STD_MODES = ("norm", "axis")
+EDGE_METHODS = ("mean", "median")
 
 
 @dataclass(frozen=True)
@@ -45,8 +53,20 @@ class ImmobilityParams:
             pass while the car creeps at a few cm/s at the ends of a stop: a smooth start or arrival keeps
             the specific-force std at its static level, but the integrated specific force shows the speed).
         edge_ref_epochs, edge_max_epochs, edge_k_sigma, edge_floor_mps: its settings (reference epochs,
-            most epochs trimmed per end, threshold in sigmas of the integrated accelerometer noise, floor
-            of that threshold [m/s]).
+            most epochs trimmed per end, threshold in sigmas of the integrated accelerometer noise, least
+            velocity difference that counts as moving [m/s]; 1 mm/s, the simulated truth's stop speed).
+        edge_method: ``"mean"`` (default) or ``"median"`` (the earlier test, whose floor was 3 mm/s), see
+            :class:`EdgeTester`.
+        edge_span_epochs: ``"mean"`` test: the velocity at the epoch is compared with the mean velocity
+            over the span to its ``edge_span_epochs``-th nearest reference epoch (1: the next epoch inward;
+            the shorter span has the lower noise, sqrt(L/3); creep right after an arrival or before a
+            departure lowers the difference by about a quarter of its duration in s, i.e. ~10 %).
+        start_forward_window: an epoch whose window would begin before the first IMU sample (the first
+            epoch of a log that starts with it) is tested on the window [t, t + window_s) that follows it
+            instead of being declared moving; online users apply its ZUPT late (the creep test at the
+            arrival end of a stop defers the first epochs anyway).
+        departure_hysteresis: online (:class:`StopEdgeTracker`): a stop ends only when two consecutive epochs
+            fail the departure creep test; a single failure is re-flagged one epoch late.
     """
 
     window_s: float = 1.0
@@ -62,13 +82,19 @@ class ImmobilityParams:
     edge_ref_epochs: int = 3
     edge_max_epochs: int = 5
     edge_k_sigma: float = 4.0
-    edge_floor_mps: float = 0.003
+    edge_floor_mps: float = 0.001
+    edge_method: str = "mean"
+    edge_span_epochs: int = 1
+    start_forward_window: bool = True
+    departure_hysteresis: bool = True
 
     def __post_init__(self):
         if self.acc_std_mode not in ACC_STD_MODES:
             raise ValueError(f"acc_std_mode must be one of {ACC_STD_MODES}, got {self.acc_std_mode!r}")
         if self.window_s <= 0:
             raise ValueError(f"window_s must be positive, got {self.window_s}")
+        if self.edge_method not in EDGE_METHODS:
+            raise ValueError(f"edge_method must be one of {EDGE_METHODS}, got {self.edge_method!r}")
 
 
 def _signal(imu: ImuData, mode: str) -> np.ndarray:
@@ -128,6 +154,16 @@ class WindowAccStd:
         return std, i1 - i0
 
 
+def window_end_times(t_imu_first_s: float, epoch_times_gps_s, params: ImmobilityParams) -> np.ndarray:
+    """End times of the specific-force window of each epoch: the epoch itself, or ``t + window_s`` (the
+    window that follows it) for an epoch whose window would begin before the first IMU sample, when
+    ``params.start_forward_window``."""
+    te = np.atleast_1d(np.asarray(epoch_times_gps_s, float))
+    if not params.start_forward_window:
+        return te
+    return np.where(te - params.window_s < t_imu_first_s, te + params.window_s, te)
+
+
 def window_acc_std(imu: ImuData, epoch_times_gps_s, window_s: float, mode: str = "norm"):
     """Std of the specific force of the samples in [t - window, t) for each epoch time, vectorised with cumulative sums.
 
@@ -168,8 +204,9 @@ def detect_stationary(imu: ImuData, epoch_times_gps_s, speeds_mps=None, params: 
     if te.ndim != 1 or (te.size > 1 and np.any(np.diff(te) <= 0)):
         raise ValueError("epoch_times_gps_s must be a strictly increasing 1-D array")
     sigma0 = p.sigma_acc0_mps2 if p.sigma_acc0_mps2 is not None else p.default_sigma_acc0_mps2
-    std, n = window_acc_std(imu, te, p.window_s, p.acc_std_mode)
     t_imu = np.asarray(imu.t_gps_s, float)
+    t_win = window_end_times(t_imu[0], te, p) if t_imu.size else te
+    std, n = window_acc_std(imu, t_win, p.window_s, p.acc_std_mode)
     dt_imu = float(np.median(np.diff(t_imu))) if t_imu.size > 1 else np.inf
     enough = n >= max(2, p.min_samples_fraction * p.window_s / dt_imu)
     with np.errstate(invalid="ignore"):
@@ -206,35 +243,124 @@ def _integrated_force(imu: ImuData):
     return c
 
 
+class _ForceIntegrals:
+    """First and second integrals of the specific force (zero-order hold) and cumulative squared first
+    differences of the samples, for the creep test's velocity trace, its mean over a span and its noise."""
+
+    def __init__(self, imu: ImuData):
+        t = np.asarray(imu.t_gps_s, float)
+        f = np.asarray(imu.accel_mps2, float)
+        f = f - f[0]  # keeps the sums small (a constant offset drops out of every difference used)
+        dt = np.diff(t, append=t[-1] + (t[-1] - t[-2]))
+        self.t, self.f = t, f
+        self.C = np.vstack([np.zeros((1, 3)), np.cumsum(f * dt[:, None], axis=0)])[:-1]   # C at each t_i
+        # C is linear between samples, so its integral over a sample interval is exact by the trapezoid rule
+        self.D = np.concatenate([np.zeros((1, 3)), np.cumsum(dt[:, None] * self.C + 0.5 * dt[:, None] ** 2 * f,
+                                                            axis=0)])[:-1]
+        df2 = np.diff(f, axis=0) ** 2
+        self.Q = np.vstack([np.zeros((1, 3)), np.cumsum(df2, axis=0)])  # Q[i] = sum of the first i squared diffs
+
+    def _idx(self, times):
+        times = np.atleast_1d(np.asarray(times, float))
+        i = np.clip(np.searchsorted(self.t, times, side="right") - 1, 0, self.t.size - 1)
+        return i, np.clip(times - self.t[i], 0.0, None)[:, None]
+
+    def first(self, times) -> np.ndarray:
+        """Integral of f from the first sample to each time (n, 3) [m/s]."""
+        i, tau = self._idx(times)
+        return self.C[i] + self.f[i] * tau
+
+    def second(self, times) -> np.ndarray:
+        """Integral of :meth:`first` from the first sample to each time (n, 3) [m]."""
+        i, tau = self._idx(times)
+        return self.D[i] + self.C[i] * tau + 0.5 * self.f[i] * tau ** 2
+
+    def white_sigma(self, t0: float, t1: float) -> tuple[np.ndarray, int]:
+        """Per-axis white-noise std of the samples in [t0, t1] from their first differences (a slow ramp,
+        e.g. the last of a deceleration, or a bias drift does not enter) (3,) [m/s^2], and the sample count."""
+        i0 = int(np.searchsorted(self.t, t0, side="left"))
+        i1 = int(np.searchsorted(self.t, t1, side="right"))
+        m = i1 - i0 - 1   # differences inside the span
+        if m < 1:
+            return np.full(3, np.nan), max(i1 - i0, 0)
+        return np.sqrt((self.Q[i1 - 1] - self.Q[i0]) / (2.0 * m)), i1 - i0
+
+
 class EdgeTester:
     """Creeping test at the ends of a stop (see :func:`trim_stop_edges`), usable epoch by epoch.
 
     Within a stop the attitude is constant, so the body velocity at an epoch relative to other epochs of the
     stop is the integral of the specific force minus its mean over the stop; its noise is the random walk of
-    the accelerometer white noise, ``sigma_acc0 sqrt(dt_imu)`` per sqrt(s).
+    the accelerometer white noise, ``sigma sqrt(dt_imu)`` per sqrt(s).
+
+    ``edge_method="mean"`` (default): the velocity at the tested epoch is compared with the MEAN of the
+    velocity trace over the span from it to its ``edge_span_epochs``-th nearest reference epoch (noise
+    variance ``sigma^2 dt L / 3`` for a span of length L: 1 s gives 1/3, against about ``sigma^2 dt * 2 s`` for
+    the median of three reference epochs 1-3 s away), and the white-noise std ``sigma`` is measured per axis on
+    the stop's own samples (first differences over the stop span, so that the last of a deceleration or a bias
+    drift does not enter) instead of taken from ``sigma_acc0`` (the default 0.02 m/s^2 is twice the noise of
+    the simulated MEMS IMU, which doubled the creep speed that passed). The epoch is moving when the whitened
+    3-D difference ``|dv / sd|`` exceeds ``edge_k_sigma`` AND ``|dv|`` exceeds ``edge_floor`` (see
+    :meth:`statistic`). On static epochs of ten simulated suburban campaigns the whitened statistic follows
+    the chi distribution with 3 degrees of freedom (2482 tests: median 1.49, 99.9 % 3.98, 0.12 % above 4),
+    so ``edge_k_sigma = 4`` rejects about 0.1 % of static epochs; its 1-sigma speed is about 0.6 mm/s there.
+    ``edge_method="median"``: the earlier test, the velocity relative to the median of those at the reference
+    epochs against ``max(edge_floor, k sigma_acc0 sqrt(dt gap))``.
 
     Args:
         imu: IMU samples (body frame).
         params: :class:`ImmobilityParams` (edge settings).
-        sigma_acc0_mps2: static specific-force std per sample [m/s^2] (default: the params').
+        sigma_acc0_mps2: static specific-force std per sample [m/s^2] (default: the params'); with
+            ``edge_method="mean"`` only the fallback when a stop span has too few samples to measure it.
     """
 
     def __init__(self, imu: ImuData, params: ImmobilityParams | None = None, sigma_acc0_mps2: float | None = None):
         self.p = params or ImmobilityParams()
         s0 = sigma_acc0_mps2 if sigma_acc0_mps2 is not None else (
             self.p.sigma_acc0_mps2 if self.p.sigma_acc0_mps2 is not None else self.p.default_sigma_acc0_mps2)
+        self.sigma0 = float(s0)
         t_imu = np.asarray(imu.t_gps_s, float)
         self.ok = t_imu.size >= 2
-        self.density = s0 * np.sqrt(float(np.median(np.diff(t_imu)))) if self.ok else np.inf
+        self.dt = float(np.median(np.diff(t_imu))) if self.ok else np.inf
+        self.density = s0 * np.sqrt(self.dt) if self.ok else np.inf
         self.c = _integrated_force(imu) if self.ok else None
+        self.ints = _ForceIntegrals(imu) if self.ok and self.p.edge_method == "mean" else None
+
+    def statistic(self, t_k: float, t_refs, span_lo_s: float, span_hi_s: float) -> tuple[float, float]:
+        """(whitened velocity difference |dv / sd|, |dv| [m/s]) of the ``"mean"`` test: the velocity at ``t_k``
+        minus the mean velocity over [min(t_k, t_refs), max(t_k, t_refs)], the mean specific force and the
+        per-axis noise taken over the stop span [span_lo, span_hi]."""
+        t_refs = np.atleast_1d(np.asarray(t_refs, float))
+        ig = self.ints
+        S = max(span_hi_s - span_lo_s, 1e-9)
+        f_mean = (ig.first(span_hi_s)[0] - ig.first(span_lo_s)[0]) / S
+        near = t_refs[np.argsort(np.abs(t_refs - t_k), kind="stable")[:max(1, int(self.p.edge_span_epochs))]]
+        a, b = float(min(t_k, near.min())), float(max(t_k, near.max()))
+        L = max(b - a, 1e-9)
+        mean_c = (ig.second(b)[0] - ig.second(a)[0]) / L
+        # velocity at t_k minus the mean over [a, b], both relative to the stop's mean specific force
+        dv = ig.first(t_k)[0] - mean_c + f_mean * (0.5 * (a + b) - t_k)
+        sig, n = ig.white_sigma(span_lo_s, span_hi_s)
+        if n < 20:
+            sig = np.full(3, self.sigma0)
+        # noise-free (synthetic) samples: the configured sigma, not a zero variance
+        sig = np.where(np.isfinite(sig) & (sig > 0.0), sig, self.sigma0)
+        # Brownian motion: Var(W(t_k) - mean over [a, b] of W) = L/3 when t_k is an end of [a, b]; the error
+        # of the mean specific force (S / dt samples) adds a ramp of lever (a + b) / 2 - t_k
+        var = sig ** 2 * self.dt * (L / 3.0 + (0.5 * (a + b) - t_k) ** 2 / S)
+        z = dv / np.sqrt(var)
+        return float(np.linalg.norm(z)), float(np.linalg.norm(dv))
 
     def moving(self, t_k: float, t_refs, span_lo_s: float, span_hi_s: float) -> bool:
-        """True when the velocity at ``t_k`` relative to the median of those at ``t_refs`` (epochs of the same
-        stop) exceeds ``max(edge_floor, k sigma)``; the mean specific force is taken over [span_lo, span_hi]."""
+        """True when the velocity at ``t_k`` relative to the epochs at ``t_refs`` (of the same stop) is
+        significant; the mean specific force is taken over [span_lo, span_hi] (see the class docstring)."""
         t_refs = np.atleast_1d(np.asarray(t_refs, float))
         if not self.ok or t_refs.size == 0:
             return False
         p = self.p
+        if p.edge_method == "mean":
+            z, dv = self.statistic(t_k, t_refs, span_lo_s, span_hi_s)
+            return bool(z > p.edge_k_sigma and dv > p.edge_floor_mps)
         (c_lo, c_hi), _ = self.c([span_lo_s, span_hi_s])
         f_mean = (c_hi - c_lo) / max(span_hi_s - span_lo_s, 1e-9)
         times = np.concatenate([[t_k], t_refs])
@@ -255,6 +381,11 @@ class StopEdgeTracker:
     :func:`trim_stop_edges`); :meth:`update` returns them once confirmed, so their ZUPT/ZARU can be added
     late (a factor on existing keys; the online estimate of those epochs is made without them).
 
+    Hysteresis at the departure end (``departure_hysteresis``): every epoch of a stop is tested causally, so a
+    noise false alarm of the creep test (about 0.1 % a test) would end a stop in its middle; an epoch whose
+    creep test fails is held, and when the next epoch passes the window tests and has not moved relative to the
+    same reference epochs, the held epoch is returned (late) as stationary and the stop goes on.
+
     Args:
         tester: :class:`EdgeTester`.
     """
@@ -266,6 +397,8 @@ class StopEdgeTracker:
         self.run_start: int | None = None
         self.deferred: list[int] = []
         self.confirmed = False
+        # epoch held by a failed departure test: (epoch, reference times, stop span start, its run start)
+        self.pending: tuple[int, list[float], float, int] | None = None
 
     def update(self, k: int, t_k: float, stat: bool) -> tuple[bool, list[int]]:
         """Epoch ``k`` at ``t_k`` with the window tests' verdict ``stat``.
@@ -278,10 +411,20 @@ class StopEdgeTracker:
         for old in [j for j in self.t if j < k - 4 * (p.edge_ref_epochs + p.edge_max_epochs) - 10]:
             if self.run_start is None or old < self.run_start:
                 del self.t[old]
+        pending, self.pending = self.pending, None
+        if pending is not None and stat and pending[0] == k - 1:
+            pk, ref_t, lo, run_start = pending
+            if not self.tester.moving(t_k, ref_t, lo, ref_t[-1]):
+                # the held epoch was a false alarm: still at rest relative to the epochs before it
+                self.run_start, self.deferred, self.confirmed = run_start, [], True
+                return True, [pk]
         if stat and self.confirmed:
             refs = [j for j in range(max(self.run_start, k - p.edge_ref_epochs), k) if j in self.t]
-            if refs and self.tester.moving(t_k, [self.t[j] for j in refs], self.t[self.run_start], self.t[k - 1]):
+            ref_t = [self.t[j] for j in refs]
+            if refs and self.tester.moving(t_k, ref_t, self.t[self.run_start], self.t[k - 1]):
                 stat = False
+                if p.departure_hysteresis:
+                    self.pending = (k, ref_t, self.t[self.run_start], self.run_start)
         if not stat:
             self.run_start, self.deferred, self.confirmed = None, [], False
             return False, []

@@ -222,7 +222,8 @@ def graph_params(cfg: Config):
         gyro_bias_prior_radps=im.gyro_turn_on_bias_sigma_radps, accel_bias_prior_mps2=im.accel_turn_on_bias_sigma_mps2,
         lag_s=sv.lag_s, fde=fde.enabled, fde_pfa_global=fde.pfa_global, fde_pfa_local=fde.pfa_local,
         robust=None if fde.robust_kernel == "none" else fde.robust_kernel, robust_k=fde.robust_k,
-        fde_max_reject=fde.max_rejections,
+        fde_max_reject=fde.max_rejections, nlos_code_sigma_factor=g.nlos_code_sigma_factor,
+        nlos_code_margin_db=g.nlos_code_margin_db,
         batch_max_iterations=sv.max_iterations)
 
 

@@ -31,6 +31,12 @@ jumps minus base jumps since the channel's previous decision:
   (line-of-sight) slip-free channel-epochs is the false-alarm rate of the slip test proper
   (``los_false_alarm_rate`` in :func:`run_on_simulation`), ``ge5_los_*`` the repair figures of slips on
   direct signals, ``nlos_repaired_wrong`` the integer ties of reflected phases.
+* ``ge5_steady_*``: the >= 5 slip-free figures of slips inside one reflected run (reflected at both epochs,
+  same run: the excess path is common to both ends, so the jump is the integer slip plus the small change of
+  the excess path, and "exact" is well defined); ``ge5_transition_*``: the other slips on reflected channels
+  (a reflection starting, ending or replaced between the epochs). At a transition the phase jump is the slip
+  plus the whole excess path (metres): the ambiguity truth still defines "exact", but no phase-only decision
+  can reach it except by chance, so a float tie there is the right decision, scored as not exact.
 """
 
 from __future__ import annotations
@@ -76,7 +82,7 @@ def _plain(d: SlipDecision) -> bool:
 
 
 def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_times: list | None = None,
-                            max_gap_s: float = 5.0, time_tol_s: float = 1e-3) -> dict:
+                            max_gap_s: float = 5.0, time_tol_s: float = 1e-3, details: list | None = None) -> dict:
     """Detection, false alarms and repair of cycle-slip decisions against the simulated truth.
 
     Args:
@@ -87,6 +93,10 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
             default: the rover time.
         max_gap_s: the detector's ``max_gap_s`` (longer intervals start new arcs, not scored).
         time_tol_s: tolerance when comparing event and epoch times [s].
+        details: when a list, one dict per linked channel-epoch with a nonzero truth jump or a wrong integer
+            is appended (``t``, ``t_prev``, ``key``, ``action``, ``slip``, ``truth``, ``n_clean``, ``nlos``,
+            ``reflection``: ``"direct"``, ``"steady"`` (one reflected run spans both epochs), ``"onset"``,
+            ``"end"`` or ``"change"`` (reflected at both ends, different runs)), for per-slip analysis.
 
     Returns:
         The metrics.json ``cycle_slips`` block (``injected``, ``detected``, ``missed``, ``false_alarms``,
@@ -142,13 +152,26 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
     def _nlos(sat, t0, t1):
         return any(a <= t1 + time_tol_s and b >= t0 - time_tol_s for a, b in nlos["rover"].get(sat, ()))
 
+    def _reflection(sat, t0, t1):
+        runs = nlos["rover"].get(sat, ())
+        at0 = [r for r in runs if r[0] - time_tol_s <= t0 <= r[1] + time_tol_s]
+        at1 = [r for r in runs if r[0] - time_tol_s <= t1 <= r[1] + time_tol_s]
+        if at0 and at1:
+            return "steady" if at0[0] == at1[0] else "change"
+        if at1:
+            return "onset"
+        if at0:
+            return "end"
+        return "change" if _nlos(sat, t0, t1) else "direct"
+
     out = dict(injected=0, detected=0, missed=0, false_alarms=0, satellite_epochs=0, repaired_exact=0,
                nlos_satellite_epochs=0, nlos_false_alarms=0, nlos_injected=0, nlos_detected=0,
                nlos_repaired_exact=0, nlos_repaired_wrong=0, ge5_los_detected=0, ge5_los_repaired_exact=0,
                ge5_los_repaired_wrong=0,
                repaired_wrong=0, ge5_detected=0, ge5_repaired_exact=0, ge5_repaired_wrong=0, relocks=0,
                relocks_repaired_exact=0, relocks_new_arc=0, relocks_wrong=0, relocks_wrong_nlos=0,
-               chain_los_epochs=0, chain_los_wrong=0,
+               chain_los_epochs=0, chain_los_wrong=0, ge5_steady_detected=0, ge5_steady_repaired_exact=0,
+               ge5_steady_repaired_wrong=0, ge5_transition_detected=0, ge5_transition_repaired_exact=0,
                decisions={ARC_CONTINUE: 0, ARC_CONTINUE_FLOAT: 0, ARC_NEW: 0})
     sat_n: dict[str, int] = defaultdict(int)
     sat_free: dict[str, int] = defaultdict(int)
@@ -207,6 +230,10 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
             wrong = d.action == ARC_CONTINUE and d.slip_cycles != sd and d.slip_cycles != 0.0
             out["repaired_wrong"] += wrong
             out["nlos_repaired_wrong"] += wrong and is_nlos
+            if details is not None and (sd != 0 or wrong):
+                details.append({"t": t, "t_prev": prev_t, "key": key, "action": d.action, "slip": d.slip_cycles,
+                                "truth": sd, "n_clean": n_clean, "nlos": is_nlos,
+                                "reflection": _reflection(key[0], prev_t, t)})
             if sd != 0:
                 out["injected"] += 1
                 out["nlos_injected"] += is_nlos
@@ -226,6 +253,13 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
                         out["ge5_los_detected"] += 1
                         out["ge5_los_repaired_exact"] += exact
                         out["ge5_los_repaired_wrong"] += wrong
+                    elif _reflection(key[0], prev_t, t) == "steady":
+                        out["ge5_steady_detected"] += 1
+                        out["ge5_steady_repaired_exact"] += exact
+                        out["ge5_steady_repaired_wrong"] += wrong
+                    else:
+                        out["ge5_transition_detected"] += 1
+                        out["ge5_transition_repaired_exact"] += exact
             elif not plain:
                 out["false_alarms"] += 1
                 out["nlos_false_alarms"] += is_nlos

@@ -206,13 +206,32 @@ def test_arc_broken_while_masked_is_not_continued():
 # The urban canyon's first epochs: GTSAM's Cholesky check fires, nothing reaches the user
 @pytest.fixture(scope="module")
 def urban_start(tmp_path_factory):
+    import dataclasses
+
     files = simulate_campaign(tmp_path_factory.mktemp("urban"), scenario="urban-canyon", seed=0, duration_s=20.0)
-    camp = load_campaign(load_config(files.config), need_imu=True)
+    cfg = load_config(files.config)
+    # the code weights as measured when this case was found: with the reflection suspects' code de-weighted
+    # ([gnss] nlos_code_sigma_factor, default 10) these 10 epochs no longer meet GTSAM's Cholesky check
+    object.__setattr__(cfg, "gnss", dataclasses.replace(cfg.gnss, nlos_code_sigma_factor=1.0))
+    camp = load_campaign(cfg, need_imu=True)
     camp.epochs = camp.epochs[:10]
     return camp
 
 
 def test_urban_start_cholesky_and_qr_agree(urban_start, monkeypatch, caplog):
+    import dataclasses
+
+    import fgo_nav.pipeline as pipeline
+
+    # the campaign as measured: its first epoch without a ZUPT (the stop detector now tests the log's first
+    # epoch on the window after it, and that ZUPT alone keeps GTSAM's Cholesky check from firing here)
+    orig = pipeline.vehicle_constraint_params
+
+    def no_first_epoch_zupt(cfg):
+        vp, imm = orig(cfg)
+        return vp, dataclasses.replace(imm, start_forward_window=False)
+
+    monkeypatch.setattr(pipeline, "vehicle_constraint_params", no_first_epoch_zupt)
     sols = {}
     for fac in ("QR", "CHOLESKY"):
         monkeypatch.setattr(G, "Isam2Solver", functools.partial(S.Isam2Solver, factorization=fac))

@@ -302,6 +302,23 @@ def test_trajectory_truth_stops_and_nhc(urban):
     assert np.allclose(d, np.linalg.norm([0.5, 0.0, -1.2]), atol=2e-4)
 
 
+def test_truth_gnss_stationary_flag_marks_the_stops(tmp_path):
+    """truth_gnss.csv flags an epoch stationary exactly when the trajectory is at rest. Suburban seed 7 has stops
+    whose speed integrates to ~1e-15 m/s instead of 0: an exact comparison with 0 missed most of them."""
+    res = run_campaign("suburban", seed=7, duration_s=300.0)
+    files = write_campaign(res, tmp_path)
+    tr = _cols(files.truth)
+    tg = _cols(files.truth_gnss)
+    v = np.column_stack([tr["imu_vel_e_mps"], tr["imu_vel_n_mps"], tr["imu_vel_u_mps"]])
+    speed = _interp_rows(tg["t_gps_s"], tr["t_gps_s"], [np.linalg.norm(v, axis=1)])[:, 0]
+    flag = tg["stationary"].astype(bool)
+    at_rest = speed < 1e-6
+    assert at_rest.sum() >= 20                   # the campaign has stops
+    # the truth file's speed is rounded to its print format: allow the epochs at a stop's first/last instant
+    assert np.sum(flag != at_rest) <= 2 * max(1, np.sum(np.diff(at_rest.astype(int)) != 0))
+    assert np.all(speed[flag] < 1e-3)
+
+
 def test_static_scenario_at_rest(tmp_path):
     res = run_campaign("static", seed=1, duration_s=60.0)
     assert np.all(res.traj.speed_mps == 0.0)

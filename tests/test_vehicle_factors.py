@@ -378,12 +378,14 @@ def test_provider_hook_for_the_graph_builder():
         for f in prov(k, sim.t_s[i], keys, pred, builder):
             graph.add(f)
     flags = np.array(list(prov.stationary.values()))
-    # at rest until t = 10 s (epoch 0 has no IMU window before it; epoch 10's window [9, 10) is still at rest)
-    assert not flags[0] and flags[1:11].all() and not flags[11:].any()
+    # at rest until t = 10 s (epoch 0, with no IMU window before it, is tested on the window [0, 1) after it;
+    # epoch 10's window [9, 10) is still at rest)
+    assert flags[0:11].all() and not flags[11:].any()
     kinds = [type(graph.at(j)).__name__ for j in range(graph.size())]
     assert kinds.count("LinearContainerFactor") == len(sim.every(100))
-    assert kinds.count("PriorFactorConstantBias") == 10  # ZARU at every stationary epoch
-    assert kinds.count("PriorFactorVector") == len(sim.every(100)) + 10  # the test's priors + ZUPT
+    # ZARU at every stationary epoch with an interval before it (not epoch 0)
+    assert kinds.count("PriorFactorConstantBias") == 10
+    assert kinds.count("PriorFactorVector") == len(sim.every(100)) + 11  # the test's priors + ZUPT
     slots = prov.nhc_slots(graph)
     assert len(slots) == len(sim.every(100))
     # the truth satisfies NHC: the IMU-rate rows' exact error there is far below one sigma per row (the

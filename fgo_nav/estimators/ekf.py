@@ -657,12 +657,17 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
         flt.nhc_cache.t_epochs = t_epochs
     stationary = np.zeros(n, bool)
     if use_imu and (ep.zupt or ep.zaru) and n:
-        doppler = None
-        if ep.immobility.use_doppler and init is not None:
+        doppler = init_speeds = None
+        if init is not None:
             from fgo_nav.pipeline import doppler_speeds
 
-            doppler = doppler_speeds(init, t_epochs)
-        stationary = detect_stationary(imu, t_epochs, None, ep.immobility, doppler_speeds_mps=doppler)
+            # the initialiser's velocities are the window's velocity estimates (paper: every one below 0.5 m/s;
+            # the filter's own speed exists only at the epoch): without them the IMU window test alone accepted
+            # smooth cruising, and the stop runs reached far beyond the creep test's reach at their ends (6-7 %
+            # wrong stationary epochs with the Doppler confirmation off, against 0-0.5 % with them)
+            init_speeds = doppler_speeds(init, t_epochs)
+            doppler = init_speeds if ep.immobility.use_doppler else None
+        stationary = detect_stationary(imu, t_epochs, init_speeds, ep.immobility, doppler_speeds_mps=doppler)
     still_used = np.zeros(n, bool)
     prev_state: EpochState | None = None
     prev_t = None
@@ -757,6 +762,8 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
                  "base_fallback_epochs": len(builder.fallback_epochs),
                  "earth_model": ep.earth_model if use_imu else None,
                  "detected_stops": stops_report(t_epochs, still_used) if use_imu else None}
+    if builder.n_code_suspects:
+        sol.stats["nlos_code_deweighted"] = builder.n_code_suspects   # code rows of reflection suspects
     if cov_pv is not None:
         sol.stats.update(cov_pv_enu=cov_pv, imu_pos_ecef_m=imu_pos, imu_vel_enu_mps=imu_vel)
     return sol

@@ -173,6 +173,10 @@ class GraphParams:
             epoch is re-tested with its state covariance inflated, at most this many rows then rejected
             ([fde] max_rejections; None: off).
         robust: None, "huber" or "cauchy" on the GNSS factors; robust_k: kernel parameter (whitened units).
+        nlos_code_sigma_factor: code sigma multiplier of the channels the slip detector's C/N0 reflection screen
+            suspects of NLOS reception ([gnss] nlos_code_sigma_factor; 1: off). Modes without phase run no
+            detector and are unaffected. nlos_code_margin_db: for this, the screen's thresholds lowered by this
+            much ([gnss] nlos_code_margin_db).
         batch_max_iterations: LM iterations.
         batch_ordering: elimination ordering of the batch solve with vehicle constraints: ``"metis"`` (computed in
             a child process, COLAMD when that fails: ``fgo_nav.estimators.ordering``; 1.6x faster LM at 1 h) or
@@ -230,6 +234,8 @@ class GraphParams:
     fde_max_reject: int | None = 10
     robust: str | None = None
     robust_k: float = 1.345
+    nlos_code_sigma_factor: float = 1.0
+    nlos_code_margin_db: float = 0.0
     batch_max_iterations: int = 100
     batch_ordering: str = "metis"
     isam2_rekey_s: float | None = 30.0
@@ -356,6 +362,7 @@ class GraphBuilder:
         self.differential = mode != "standalone"
         self.init = init
         self.slip_source = slip_source or LliSlipSource()
+        self.n_code_suspects = 0     # code rows whose sigma the reflection screen inflated
         self.providers = list(providers or [])
         self.origin = None if origin_ecef_m is None else np.asarray(origin_ecef_m, float)
         self.lever = np.asarray(params.lever_arm_body_m, float) if self.use_imu else np.zeros(3)
@@ -626,6 +633,14 @@ class GraphBuilder:
         sat = np.asarray(e.sat_pos_ecef_m, float)
         rho_rov = np.linalg.norm(sat - rx0, axis=1)
         code_meas, code_sig, code_sel = self._code_measurements(e, ok, use_base)
+        # the slip detector runs before any code is used: its reflection screen weights this epoch's code
+        decisions = None
+        if self.use_phase and use_base:
+            prediction = None
+            if self.prev_state is not None and not first:
+                prediction = MotionPrediction(rx0 - self.prev_state.pos_ecef_m, self._prediction_cov(proc))
+            decisions = self.slip_source(e, prediction) or {}
+        code_sig = self._suspect_code_sigma(e, code_sig)
         clock_kind = "rx" if self.standalone_now else "sd"
         if self.standalone_now and code_sel.any():
             self.fallback_epochs.add(i)
@@ -711,11 +726,7 @@ class GraphBuilder:
         self._add_code(e, keys, code_meas, code_sig, code_sel, rx_nom, values, factors, rows, clk0)
         if self.p.use_doppler:
             self._add_doppler(e, ok, keys, rx_nom, vel_ecef0, omega_b, rows)
-        if self.use_phase and use_base:
-            prediction = None
-            if self.prev_state is not None and not first:
-                prediction = MotionPrediction(rx0 - self.prev_state.pos_ecef_m, self._prediction_cov(proc))
-            decisions = self.slip_source(e, prediction) or {}
+        if decisions is not None:
             if proc.get("clock_reset"):
                 # a clock jump seen in the code need not be in the phase (u-blox): the GLONASS SD phase, which
                 # sees the clock, restarts its arcs (the DD phase does not see the clock at all)
@@ -827,6 +838,38 @@ class GraphBuilder:
             # GLONASS undifferenced code carries the receiver's ICBs and the GLONASS time offset: left out
             sel &= np.asarray(e.systems) != "R"
         return meas, sig, sel
+
+    def _suspect_code_sigma(self, e: GnssEpoch, sig: np.ndarray) -> np.ndarray:
+        """Code sigmas with those of reflection suspects multiplied by ``nlos_code_sigma_factor``.
+
+        The suspects are the slip detector's C/N0 reflection screen for this epoch
+        (:attr:`fgo_nav.cycle_slip.CycleSlipDetector.reflection_suspects`, reached through the wrappers'
+        ``source``); a slip source without a screen changes nothing.
+        """
+        fac = self.p.nlos_code_sigma_factor
+        if fac == 1.0:
+            return sig
+        src = self.slip_source
+        det = None
+        for _ in range(4):
+            obj = getattr(src, "__self__", src)
+            if hasattr(obj, "reflection_suspects"):
+                det = obj
+                break
+            src = getattr(src, "source", None)
+            if src is None:
+                break
+        if det is None:
+            return sig
+        margin = self.p.nlos_code_margin_db
+        if margin > 0.0 and hasattr(det, "reflection_suspects_with_margin"):
+            flags = np.asarray(det.reflection_suspects_with_margin(margin), bool)
+        else:
+            flags = np.asarray(det.reflection_suspects, bool)
+        if flags.size != e.n or not flags.any():
+            return sig
+        self.n_code_suspects += int(flags.sum())
+        return np.where(flags, sig * fac, sig)
 
     def _add_code(self, e, keys, meas, sig, sel, rx0, values, factors, rows, clk0):
         p = self.p
@@ -1085,6 +1128,20 @@ def _imu_error_propagation(pim, pose0: gtsam.Pose3, pose1: gtsam.Pose3, dt: floa
 # ------------------------------------------------------------------------------------------------
 # Driver
 def _read_state(solver, keys: EpochKeys, builder: GraphBuilder) -> EpochState:
+    bulk = getattr(solver, "estimates", None)
+    if bulk is not None:
+        # one native extract/retract of the epoch's state (the same values bit for bit as key by key)
+        o_key = builder.current_key(O_KEY)
+        if keys.pose:
+            v = bulk((o_key, keys.x, keys.v, keys.b, keys.c, keys.d))
+            pose = v.atPose3(keys.x)
+            return EpochState(pose, builder._antenna_ecef(pose), np.asarray(v.atVector(keys.v), float),
+                              v.atDouble(keys.c), v.atDouble(keys.d), bias=v.atConstantBias(keys.b),
+                              offset=v.atDouble(o_key))
+        v = bulk((o_key, keys.x, keys.v, keys.a, keys.c, keys.d))
+        return EpochState(None, np.asarray(v.atPoint3(keys.x), float), np.asarray(v.atVector(keys.v), float),
+                          v.atDouble(keys.c), v.atDouble(keys.d), accel=np.asarray(v.atVector(keys.a), float),
+                          offset=v.atDouble(o_key))
     offset = solver.estimate(builder.current_key(O_KEY), "double")
     if keys.pose:
         pose = solver.estimate(keys.x, "pose")
@@ -1143,10 +1200,17 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     row_keys = list(rows_graph.keyVector())
     row_key_set = set(row_keys)
     existing = [k for k in row_keys if not vals.exists(k)]
-    for k in existing:
-        if not solver.has(k):
+    if hasattr(solver, "estimates"):
+        # one native extract/retract (the same doubles as key by key: ~25 keys an epoch)
+        if not solver.has_all(existing):
             return []
-    vals.insert(fm.double_values((k, solver.estimate(k, "double")) for k in existing))
+        if existing:
+            vals.insert(solver.estimates(existing))
+    else:
+        for k in existing:
+            if not solver.has(k):
+                return []
+        vals.insert(fm.double_values((k, solver.estimate(k, "double")) for k in existing))
     # predicted covariance: joint marginal of the previous state and existing keys, shifted to the new
     # state keys and inflated by the process noise (cross-covariances kept, dynamics coupling approximated)
     state_map = [(prev.x, keys.x), (prev.v, keys.v), (prev.c, keys.c), (prev.d, keys.d)]
@@ -1163,6 +1227,10 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
         pm = solver.joint_marginal(query)
     except RuntimeError:
         return []
+    # the previous pose's block: the batch driver's std of that epoch (solve_graph, ``defer_std``)
+    d_prev = _key_dim(prev.x)
+    if pm.shape[0] >= d_prev:
+        builder.fde_prev_cov = (prev.x, pm[:d_prev, :d_prev].copy())
     new_of = {a: b for a, b in state_map}
     order = [new_of.get(k, k) for k in query]
     dims = [_key_dim(k) for k in order]
@@ -1348,72 +1416,121 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
     state = None
     # CPU seconds per stage (stats["timing_s"]): the development machine is shared, CPU time is what compares
     cpu = {"build": 0.0, "fde": 0.0, "update": 0.0, "read": 0.0}
-    for i, e in enumerate(epochs):
-        t0 = time.perf_counter()
-        c0 = time.process_time()
-        inc = builder.build_epoch(i, e, state)
-        c1 = time.process_time()
-        rej = _fde_filter(inc, online, builder, params) if params.fde else []
-        c2 = time.process_time()
-        cpu["build"] += c1 - c0
-        cpu["fde"] += c2 - c1
-        rej_set = set(rej)
-        g = gtsam.NonlinearFactorGraph(inc.factors)
-        used_sats = set()
-        for ir, row in enumerate(inc.gnss):
-            if ir in rej_set:
-                rejected[row.kind] += 1
-                fde_list.append({"t_gps_s": inc.t_gps_s, "sat": row.sat, "band": row.band, "kind": row.kind})
-                continue
-            g.add(row.factor)
-            if row.kind != "doppler":
-                used_sats.add(row.sat)
-        # new keys touched only by rejected rows must not enter without a factor: they always have a prior
-        online.update(g, inc.values, inc.timestamps)
-        c3 = time.process_time()
-        cpu["update"] += c3 - c2
-        if fix_hook is not None:
-            fix_hook.after_update(i, e, inc, online, builder, rej_set)
-        state = _read_state(online, inc.keys, builder)
-        builder.prev_state = state
-        n_sats[i] = len(used_sats)
-        has_gnss[i] = len(used_sats) > 0
-        _write_row(sol, i, inc, state, builder, online, std=True)
-        latency[i] = time.perf_counter() - t0
-        cpu["read"] += time.process_time() - c3
-        if full_graph is not None:
-            epoch_keys.append(inc.keys)   # batch only (rows rewritten after LM): online runs keep no per-epoch keys
-            full_graph.push_back(g)
-            vals = gtsam.Values(inc.values)
-            _overwrite_state(vals, inc.keys, state)
-            full_values.insert(vals)
+    # batch: the forward pass's std of epoch i is the pose block of the joint marginal that the FDE of epoch i + 1
+    # computes anyway (the solver has not moved in between): its row is finished, and handed to on_epoch, then
+    # (0.25 ms an epoch less). Not with integer fixing or an ambiguity-reading callback (they read the solver and
+    # the builder's arcs as of epoch i).
+    defer_std = solver == "batch" and fix_hook is None and not getattr(on_epoch, "wants_ambiguities", False)
+    pending = None      # (epoch index, keys) of the row waiting for its std
+
+    def finish_pending(deliver: bool = True) -> int | None:
+        """Write the pending row's std; hand the row to on_epoch (``deliver``) or return its index."""
+        nonlocal pending
+        if pending is None:
+            return None
+        j, keys_j, st_j = pending
+        pending = None
+        cov = getattr(builder, "fde_prev_cov", None)
+        if cov is not None and cov[0] == keys_j.x:
+            _write_std(sol, j, keys_j, builder, cov[1], st_j)
         else:
-            # the NHC specs (with their IMU samples, ~3 KB an epoch) serve the batch's LM only: an online run
-            # that kept them grew through the campaign (benchmarks/bench_long.py)
-            for prov in builder.providers:
-                if getattr(prov, "nhc_specs", None):
-                    prov.nhc_specs.clear()
-        if on_epoch is not None:
-            row = _row_dict(sol, i)
-            row["n_sats"] = int(n_sats[i])
-            if not has_gnss[i] and builder.use_imu:
-                row["quality"] = 6
+            try:
+                _write_std(sol, j, keys_j, builder, online.marginal(keys_j.x), st_j)
+            except RuntimeError:
+                pass
+        if deliver and on_epoch is not None:
+            on_epoch(j, _epoch_row(j))
+            return None
+        return j
+
+    def _epoch_row(j: int) -> dict:
+        row = _row_dict(sol, j)
+        row["n_sats"] = int(n_sats[j])
+        if not has_gnss[j] and builder.use_imu:
+            row["quality"] = 6
+        if fix_hook is not None:
+            row["quality"] = 1 if fix_hook.epoch_fixed(j) else QUALITY[mode]
+        if j in builder.fallback_epochs and has_gnss[j]:
+            row["quality"] = 5   # base fallback: standalone code
+        if full_graph is not None:
+            # batch: the forward pass's filtered estimate (what a failed/interrupted run can still keep)
+            row["forward_pass"] = True
+        return row
+
+    try:
+        for i, e in enumerate(epochs):
+            t0 = time.perf_counter()
+            c0 = time.process_time()
+            builder.fde_prev_cov = None     # set by this epoch's FDE only (never a stale one: shared stop keys)
+            inc = builder.build_epoch(i, e, state)
+            c1 = time.process_time()
+            rej = _fde_filter(inc, online, builder, params) if params.fde else []
+            c2 = time.process_time()
+            done = finish_pending(deliver=False)
+            c2b = time.process_time()
+            cpu["build"] += c1 - c0
+            cpu["fde"] += c2 - c1
+            cpu["read"] += c2b - c2
+            if done is not None and on_epoch is not None:
+                on_epoch(done, _epoch_row(done))    # outside the stage timings, as for the online solvers
+                c2b = time.process_time()
+            rej_set = set(rej)
+            g = gtsam.NonlinearFactorGraph(inc.factors)
+            used_sats = set()
+            for ir, row in enumerate(inc.gnss):
+                if ir in rej_set:
+                    rejected[row.kind] += 1
+                    fde_list.append({"t_gps_s": inc.t_gps_s, "sat": row.sat, "band": row.band, "kind": row.kind})
+                    continue
+                g.add(row.factor)
+                if row.kind != "doppler":
+                    used_sats.add(row.sat)
+            # new keys touched only by rejected rows must not enter without a factor: they always have a prior
+            online.update(g, inc.values, inc.timestamps)
+            c3 = time.process_time()
+            cpu["update"] += c3 - c2b
             if fix_hook is not None:
-                row["quality"] = 1 if fix_hook.epoch_fixed(i) else QUALITY[mode]
-            if i in builder.fallback_epochs and has_gnss[i]:
-                row["quality"] = 5   # base fallback: standalone code
+                fix_hook.after_update(i, e, inc, online, builder, rej_set)
+            state = _read_state(online, inc.keys, builder)
+            builder.prev_state = state
+            n_sats[i] = len(used_sats)
+            has_gnss[i] = len(used_sats) > 0
+            _write_row(sol, i, inc, state, builder, online, std=not defer_std)
+            latency[i] = time.perf_counter() - t0
+            cpu["read"] += time.process_time() - c3
             if full_graph is not None:
-                # batch: the forward pass's filtered estimate (what a failed/interrupted run can still keep)
-                row["forward_pass"] = True
-            if getattr(on_epoch, "wants_ambiguities", False):
-                row.update(ambiguity_row(builder, inc.t_gps_s, lambda k: online.estimate(k, "double")))
-                row["state_keys"] = (inc.keys.x, inc.keys.v, inc.keys.b)
-                row["n_new_values"] = int(inc.values.size())
-                row["n_factors"] = int(inc.factors.size())     # motion, clock, priors, ties, constraints
-                row["n_gnss_rows"] = int(g.size() - inc.factors.size())
-            on_epoch(i, row)
+                epoch_keys.append(inc.keys)   # batch only (rows rewritten after LM): online runs keep no per-epoch keys
+                full_graph.push_back(g)
+                full_values.insert(_forward_values(online, inc, state))
+            else:
+                # the NHC specs (with their IMU samples, ~3 KB an epoch) serve the batch's LM only: an online run
+                # that kept them grew through the campaign (benchmarks/bench_long.py)
+                for prov in builder.providers:
+                    if getattr(prov, "nhc_specs", None):
+                        prov.nhc_specs.clear()
+            if defer_std:
+                pending = (i, inc.keys, state)
+            elif on_epoch is not None:
+                row = _epoch_row(i)
+                if getattr(on_epoch, "wants_ambiguities", False):
+                    row.update(ambiguity_row(builder, inc.t_gps_s, lambda k: online.estimate(k, "double")))
+                    row["state_keys"] = (inc.keys.x, inc.keys.v, inc.keys.b)
+                    row["n_new_values"] = int(inc.values.size())
+                    row["n_factors"] = int(inc.factors.size())     # motion, clock, priors, ties, constraints
+                    row["n_gnss_rows"] = int(g.size() - inc.factors.size())
+                on_epoch(i, row)
+        finish_pending()
+    except BaseException:
+        # a failed or interrupted forward pass still delivers the last finished row (as without the deferral)
+        try:
+            finish_pending()
+        except Exception:   # pragma: no cover - the original error is the one to report
+            pass
+        raise
     stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "solver_fallbacks": online.fallbacks,
              "timing_s": cpu}
+    if builder.n_code_suspects:
+        stats["nlos_code_deweighted"] = builder.n_code_suspects   # code rows of reflection suspects
     if full_graph is not None:
         c_lm = time.process_time()
         # refresh the ambiguity/constant initial values from the forward pass where still available
@@ -1517,6 +1634,26 @@ def ambiguity_row(builder: GraphBuilder, t_gps_s: float, estimate) -> dict:
     return {"ambiguities": amb, "ambiguity_keys": akeys, "ambiguity_refs": dict(builder.refs)}
 
 
+def _forward_values(solver, inc: EpochIncrement, st: EpochState) -> gtsam.Values:
+    """The epoch's new values with its state at the forward pass's estimate (the batch's initial values).
+
+    The state keys are read from the solver in one native call (the same values as ``st``, which was read from
+    it; ``Values.update`` with a Python object costs ~25 us a key in the wrapper's overload resolution)."""
+    if not hasattr(solver, "estimates"):
+        vals = gtsam.Values(inc.values)
+        _overwrite_state(vals, inc.keys, st)
+        return vals
+    keys = inc.keys
+    new = inc.values
+    state = [k for k in (keys.x, keys.v, keys.b if keys.pose else keys.a, keys.c, keys.d) if new.exists(k)]
+    out = solver.estimates(state)
+    done = set(state)
+    rest = [k for k in new.keys() if k not in done]
+    if rest:
+        out.insert(new.extract(rest))
+    return out
+
+
 def _overwrite_state(vals: gtsam.Values, keys: EpochKeys, st: EpochState) -> None:
     if keys.pose and not vals.exists(keys.x):
         # a shared stop state (GraphBuilder: ``shares_stop_state``) has its value from the stop's first epoch
@@ -1561,15 +1698,21 @@ def _write_row(sol: Solution, i: int, inc, st: EpochState, builder: GraphBuilder
         sol.vel_enu_mps[i] = r_en.T @ st.vel
     if std and solver is not None:
         try:
-            cov = solver.marginal(keys.x)
-            if keys.pose:
-                r_nb = st.pose.rotation().matrix()
-                c = r_nb @ cov[3:, 3:] @ r_nb.T
-            else:
-                c = r_en.T @ cov @ r_en
-            sol.std_enu_m[i] = np.sqrt(np.clip(np.diag(c), 0, None))
+            _write_std(sol, i, keys, builder, solver.marginal(keys.x), st)
         except RuntimeError:
             pass
+
+
+def _write_std(sol: Solution, i: int, keys: EpochKeys, builder: GraphBuilder, cov: np.ndarray,
+               st: EpochState) -> None:
+    """``std_enu_m`` of row ``i`` from the marginal covariance of its pose (IMU) or ECEF position."""
+    if keys.pose:
+        r_nb = st.pose.rotation().matrix()
+        c = r_nb @ cov[3:, 3:] @ r_nb.T
+    else:
+        r_en = builder.R_en
+        c = r_en.T @ cov @ r_en
+    sol.std_enu_m[i] = np.sqrt(np.clip(np.diag(c), 0, None))
 
 
 def _row_dict(sol: Solution, i: int) -> dict:

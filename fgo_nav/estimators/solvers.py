@@ -119,6 +119,13 @@ def _estimate_isam(isam: gtsam.ISAM2, key: int, kind: str):
     raise ValueError(kind)
 
 
+def _estimates_isam(isam: gtsam.ISAM2, keys) -> gtsam.Values:
+    """The estimates of ``keys`` as one ``gtsam.Values`` (linearisation point retracted by the delta): the same
+    values bit for bit as :func:`_estimate_isam` key by key, in two native calls instead of ~3 wrapper calls and
+    a Python conversion per key (the FDE and the state read-back take ~30 keys an epoch)."""
+    return isam.getLinearizationPoint().extract(list(keys)).retract(isam.getDelta())
+
+
 def _estimate(obj, key: int, kind: str):
     if kind == "pose":
         return obj.calculateEstimatePose3(key)
@@ -254,6 +261,14 @@ class Isam2Solver:
     def estimate(self, key: int, kind: str):
         return _estimate_isam(self.isam, key, kind)
 
+    def estimates(self, keys) -> gtsam.Values:
+        """Estimates of ``keys`` (all present: see :meth:`has_all`) as one ``gtsam.Values``."""
+        return _estimates_isam(self.isam, keys)
+
+    def has_all(self, keys) -> bool:
+        lin = self.isam.getLinearizationPoint()
+        return all(lin.exists(k) for k in keys)
+
     def marginal(self, key: int) -> np.ndarray:
         return np.asarray(self.isam.marginalCovariance(key))
 
@@ -308,6 +323,13 @@ class FixedLagSolver(Isam2Solver):
 
     def estimate(self, key: int, kind: str):
         return _estimate_isam(self.smoother.getISAM2(), key, kind)
+
+    def estimates(self, keys) -> gtsam.Values:
+        return _estimates_isam(self.smoother.getISAM2(), keys)
+
+    def has_all(self, keys) -> bool:
+        lin = self.smoother.getISAM2().getLinearizationPoint()
+        return all(lin.exists(k) for k in keys)
 
     def marginal(self, key: int) -> np.ndarray:
         return np.asarray(self.smoother.marginalCovariance(key))

@@ -10,6 +10,7 @@ residual (w-test), repeated while the test fails.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass
@@ -59,6 +60,13 @@ class EpochFix:
     n_used: int
     rejected: int
     rejected_doppler: int
+
+
+@functools.lru_cache(maxsize=4096)
+def _chi2_threshold(pfa: float, dof: int) -> float:
+    """``stats.chi2.ppf(1 - pfa, dof)``, memoised: scipy's ppf costs ~0.2 ms a call, two or more calls an
+    epoch, over a handful of distinct (pfa, dof) pairs."""
+    return float(stats.chi2.ppf(1.0 - pfa, dof))
 
 
 def _wls(h, y, sigma):
@@ -135,7 +143,7 @@ def _solve_position(sat_pos, meas, sigma, systems, x0, p: SppParams, glo_k=None)
         if kcol is not None:
             h[:, -1] = kcol
         sq = np.sum((res / sigma[idx]) ** 2)
-        if sq <= stats.chi2.ppf(1.0 - p.pfa_global, dof):
+        if sq <= _chi2_threshold(p.pfa_global, int(dof)):
             break
         # normalised residuals (w-test): r_i / sqrt(Q_rr,ii), Q_rr = R - H P H^T
         w = 1.0 / sigma[idx]
@@ -176,7 +184,7 @@ def _solve_velocity(g: GnssEpoch, x: np.ndarray, use: np.ndarray, p: SppParams):
         dof = int(np.sum(keep)) - 4
         if dof <= 0 or rej >= p.max_rejections:
             break
-        if np.sum((res / sigma[keep]) ** 2) <= stats.chi2.ppf(1.0 - p.pfa_global, dof):
+        if np.sum((res / sigma[keep]) ** 2) <= _chi2_threshold(p.pfa_global, dof):
             break
         kidx = np.flatnonzero(keep)
         keep[kidx[int(np.argmax(np.abs(res / sigma[keep])))]] = False
@@ -246,7 +254,7 @@ def _solve_all(epochs: list[GnssEpoch], p: SppParams, fn, mode: str, quality: in
             continue
         x_prev = fix.pos_ecef_m
         sol.pos_ecef_m[k] = fix.pos_ecef_m
-        lat_, lon_, _ = ecef_to_geodetic(fix.pos_ecef_m)
+        lat_, lon_, _ = _geodetic(fix.pos_ecef_m)
         r = ecef_to_enu_rotation(lat_, lon_)
         if fix.vel_ecef_mps is not None:
             sol.vel_enu_mps[k] = r @ fix.vel_ecef_mps
@@ -262,6 +270,16 @@ def _solve_all(epochs: list[GnssEpoch], p: SppParams, fn, mode: str, quality: in
     sol.epoch_latency_s = np.array(lat) if lat else None
     sol.stats["outliers_rejected"] = {"code": rej_code, "phase": 0, "doppler": rej_dop}
     return sol
+
+
+def _geodetic(pos_ecef_m):
+    """:func:`ecef_to_geodetic` of one point (the same values, ~8x faster: pairing's scalar form)."""
+    from ..gnss.pairing import _geodetic_point
+
+    p = np.asarray(pos_ecef_m, float)
+    if p.shape == (3,) and np.isfinite(p).all():
+        return tuple(np.float64(v) for v in _geodetic_point(*p.tolist()))
+    return ecef_to_geodetic(p)
 
 
 def _seed_position(g: GnssEpoch):

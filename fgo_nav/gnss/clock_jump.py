@@ -78,6 +78,40 @@ def _wavelengths(obs: ObsData, sats, band_index: int, glo_k: dict, cache: dict |
     return out
 
 
+def _strictly_sorted(key: tuple, cache: dict) -> bool:
+    hit = cache.get(key)
+    if hit is None:
+        hit = cache[key] = all(a < b for a, b in zip(key, key[1:]))
+        if len(cache) > 4096:
+            cache.clear()
+    return hit
+
+
+def _intersect(a_key: tuple, a: np.ndarray, b_key: tuple, b: np.ndarray, cache: dict):
+    """``np.intersect1d(a, b, return_indices=True)``, the same arrays, without sorting when both are strictly
+    sorted (sorted unique ids, as the readers give them): then the common ids are b's members of a, in b's
+    order, each at its only index in a and in b."""
+    if not (_strictly_sorted(a_key, cache) and _strictly_sorted(b_key, cache)):
+        return np.intersect1d(a, b, return_indices=True)
+    if a_key == b_key:
+        idx = np.arange(len(b_key), dtype=np.intp)
+        return b, idx, idx.copy()
+    pos = {s: i for i, s in enumerate(a_key)}
+    ib = [j for j, s in enumerate(b_key) if s in pos]
+    ia = [pos[b_key[j]] for j in ib]
+    ib_a = np.array(ib, np.intp)
+    return b[ib_a], np.array(ia, np.intp), ib_a
+
+
+def _median(v: np.ndarray) -> float:
+    """``np.median`` of a 1-D array without NaN: the middle element or the mean of the two middle ones (the
+    same order statistics, summed and halved as np.median does), without its overhead."""
+    w = np.sort(v)
+    m = w.size
+    h = m // 2
+    return float(w[h] if m % 2 else np.mean(w[h - 1:h + 1]))
+
+
 def detect_clock_jumps(obs: ObsData, glo_k: dict | None = None, tol_ms: float = 0.05, min_agree: float = 0.75,
                        max_gap_s: float = 300.0) -> list[ClockJump]:
     """Millisecond clock jumps of one receiver (see the module docstring).
@@ -95,22 +129,28 @@ def detect_clock_jumps(obs: ObsData, glo_k: dict | None = None, tol_ms: float = 
     prev_rate = None     # (sats, code rate) for the second-difference fallback
     tol_m = tol_ms * MS_M
     lam_cache: dict = {}
+    sorted_cache: dict = {}
+    lam_last: tuple = ((), None)
     for ep in obs.epochs:
+        key = tuple(ep.sats)
         sats = np.asarray(ep.sats)
         code = np.asarray(ep.code_m, float)[:, 0]
         cur = (sats, code, np.asarray(ep.phase_cyc, float)[:, 0], np.asarray(ep.doppler_hz, float)[:, 0],
-               np.asarray(ep.lli)[:, 0], float(ep.t_gps_s))
+               np.asarray(ep.lli)[:, 0], float(ep.t_gps_s), key)
         if prev is None or not (0.0 < cur[5] - prev[5] <= max_gap_s):
             prev, prev_rate = cur, None
             continue
         dt = cur[5] - prev[5]
-        common, ia, ib = np.intersect1d(prev[0], sats, return_indices=True)
-        lam = _wavelengths(obs, common, 0, glo_k, lam_cache)
+        common, ia, ib = _intersect(prev[6], prev[0], key, sats, sorted_cache)
+        common_key = key if common is sats else tuple(common.tolist())
+        if lam_last[0] != common_key:
+            lam_last = (common_key, _wavelengths(obs, common, 0, glo_k, lam_cache))
+        lam = lam_last[1]
         d_p = cur[1][ib] - prev[1][ia]
         pred = -lam * 0.5 * (prev[3][ia] + cur[3][ib]) * dt
         if prev_rate is not None:
             # fallback without Doppler: the previous code rate (second difference of the code)
-            _, ja, jb = np.intersect1d(prev_rate[0], common, return_indices=True)
+            _, ja, jb = _intersect(prev_rate[2], prev_rate[0], common_key, common, sorted_cache)
             alt = np.full(common.size, np.nan)
             alt[jb] = prev_rate[1][ja] * dt
             pred = np.where(np.isfinite(pred), pred, alt)
@@ -118,7 +158,7 @@ def detect_clock_jumps(obs: ObsData, glo_k: dict | None = None, tol_ms: float = 
         ok = np.isfinite(r)
         jumped = None
         if ok.sum() >= 2:
-            med = float(np.median(r[ok]))
+            med = _median(r[ok])
             j_ms = round(med / MS_M)
             if j_ms != 0 and abs(med - j_ms * MS_M) < tol_m:
                 agree = np.abs(r[ok] - j_ms * MS_M) < tol_m
@@ -130,13 +170,13 @@ def detect_clock_jumps(obs: ObsData, glo_k: dict | None = None, tol_ms: float = 
                      & ((cur[4][ib] & LLI_SLIP) == 0))
             phase_jumped = True
             if ph_ok.any():
-                q = float(np.median(lam[ph_ok] * (cur[2][ib][ph_ok] - prev[2][ia][ph_ok]) - d_p[ph_ok]))
+                q = _median(lam[ph_ok] * (cur[2][ib][ph_ok] - prev[2][ia][ph_ok]) - d_p[ph_ok])
                 phase_jumped = abs(q) < abs(q + j_ms * MS_M)
             out.append(ClockJump(cur[5], j_ms, phase_jumped, n_ag))
             # the code rate across the jump is meaningless: restart the second-difference fallback
             prev, prev_rate = cur, None
             continue
-        prev_rate = (common, d_p / dt)
+        prev_rate = (common, d_p / dt, common_key)
         prev = cur
     return out
 

@@ -208,11 +208,16 @@ def _kepler_row(rec: KeplerEphemeris) -> np.ndarray:
     return row
 
 
-def _kepler_states(rows: np.ndarray, t_ref: np.ndarray, dt: np.ndarray):
+def _kepler_states(rows: np.ndarray, t_ref: np.ndarray, dt: np.ndarray, group_counts=None):
     """Positions, velocities, clocks, drifts of Kepler records ``rows`` (m, 26) at GPST ``t_ref + dt``.
 
     The time is split so that ``t - toe`` keeps full precision when ``dt`` is a small offset (a float64
     GPS time alone resolves only 2.4e-7 s, i.e. 1 mm of satellite motion).
+
+    ``group_counts`` (positive ints summing to m): the rows are consecutive groups, each of which gets the
+    Kepler iterations it would get alone (the iteration stops when all rows of a call have converged, so
+    a row's last bits depend on its companions); every other operation is elementwise, so each group's
+    values equal those of a call with that group only, to the last bit.
     """
     (toe, toc, af0, af1, af2, crs, dn, m0, cuc, e, cus, sqrt_a, cic, omega0, cis, i0, crc, omega, omega_dot,
      idot, mu, omge, toes, geo, _tgd, _ok) = rows.T
@@ -222,11 +227,29 @@ def _kepler_states(rows: np.ndarray, t_ref: np.ndarray, dt: np.ndarray):
     m = m0 + n_mean * tk
     ecc = e
     ea = m.copy()
-    for _ in range(_KEPLER_MAX_ITER):
-        d = (ea - ecc * np.sin(ea) - m) / (1.0 - ecc * np.cos(ea))
-        ea -= d
-        if np.all(np.abs(d) <= _KEPLER_TOL_RAD):
-            break
+    if group_counts is None or len(group_counts) <= 1:
+        for _ in range(_KEPLER_MAX_ITER):
+            d = (ea - ecc * np.sin(ea) - m) / (1.0 - ecc * np.cos(ea))
+            ea -= d
+            if np.all(np.abs(d) <= _KEPLER_TOL_RAD):
+                break
+    else:
+        counts = np.asarray(group_counts, np.intp)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        active = np.ones(counts.size, bool)
+        live = slice(None)          # rows still iterating: all, then an index array
+        for _ in range(_KEPLER_MAX_ITER):
+            e_l, m_l, a_l = ecc[live], m[live], ea[live]
+            d = (a_l - e_l * np.sin(a_l) - m_l) / (1.0 - e_l * np.cos(a_l))
+            ea[live] = a_l - d
+            conv = np.ones(m.size, bool)
+            conv[live] = np.abs(d) <= _KEPLER_TOL_RAD
+            done = np.logical_and.reduceat(conv, starts) & active
+            if done.any():
+                active &= ~done
+                if not active.any():
+                    break
+                live = np.flatnonzero(np.repeat(active, counts))
     sin_e, cos_e = np.sin(ea), np.cos(ea)
     one_m_ecos = 1.0 - ecc * cos_e
     ea_dot = n_mean / one_m_ecos
@@ -456,7 +479,10 @@ def _states(nav: NavData, sats: list[str], t_ref: np.ndarray, dt: np.ndarray, t_
 
 def _broadcast_clock_s(nav: NavData, sats: Sequence[str], t_rx: float, dt_sv: np.ndarray) -> np.ndarray:
     """Clock polynomial without relativity at satellite-clock time ``t_rx + dt_sv``, ephemeris selected
-    at ``t_rx`` (RTKLIB ``eph2clk``/``geph2clk``, including their two fixed-point iterations)."""
+    at ``t_rx`` (RTKLIB ``eph2clk``/``geph2clk``, including their two fixed-point iterations).
+
+    The scalar reference form: :func:`transmit_states_from_code_many` evaluates the same expressions
+    elementwise over all channels (kept to check it against)."""
     out = np.full(len(sats), np.nan)
     for i, sat in enumerate(sats):
         if not math.isfinite(dt_sv[i]):
@@ -497,15 +523,167 @@ def transmit_states_from_code(nav: NavData, sats: Sequence[str], t_rx_gps_s: flo
         returned float64 ``t_tx``.
     """
     sats = list(sats)
-    n = len(sats)
-    t_rx = float(t_rx_gps_s)
-    code = np.asarray(code_m, float).reshape(n)
+    return transmit_states_from_code_many(nav, [sats], [float(t_rx_gps_s)], [code_m])[0]
+
+
+def _select_rows(nav: NavData, sats: list[str], t: np.ndarray) -> list:
+    """:func:`select_ephemeris` of every (sats[i], t[i]), the same records: per satellite, the nearest-toe
+    search of :func:`_nearest` for all its times at once (searchsorted on the sorted toe lists; the same
+    float subtractions and comparisons)."""
+    out: list = [None] * len(sats)
+    by_sat: dict[str, list[int]] = {}
+    for i, sat in enumerate(sats):
+        by_sat.setdefault(sat, []).append(i)
+    for sat, rows in by_sat.items():
+        sys_ = sat[:1]
+        recs = nav.glonass.get(sat) if sys_ == "R" else nav.kepler.get(sat)
+        if not recs or sys_ not in MAX_DTOE_S:
+            continue
+        idx = _index(recs, sys_ == "E")
+        tmax = MAX_DTOE_S[sys_]
+        rows_a = np.array(rows, np.intp)
+        tt = t[rows_a]
+        pick = np.full(rows_a.size, -1, np.intp)
+        pick_group = np.full(rows_a.size, -1, np.intp)
+        unsorted = False
+        for gi, (group, toes) in enumerate(idx.groups):
+            todo = pick < 0
+            if not todo.any():
+                break
+            toe_a = np.array(toes, float)
+            if toe_a.size > 1 and not np.all(toe_a[1:] >= toe_a[:-1]):
+                unsorted = True     # hand-made NavData: the binary searches may differ, select one by one
+                break
+            tq = tt[todo]
+            best = np.full(tq.size, -1, np.intp)
+            if sys_ == "E":
+                # the last record strictly before t (bisect_right, then back over toes equal to t)
+                i = np.searchsorted(toe_a, tq, side="left") - 1
+                ic = np.maximum(i, 0)
+                hit = (i >= 0) & ((tq - toe_a[ic]) <= tmax)
+                best[hit] = i[hit]
+            else:
+                j = np.searchsorted(toe_a, tq, side="right")
+                i = j - 1
+                ic = np.maximum(i, 0)
+                dt_b = tq - toe_a[ic]
+                hit_b = (i >= 0) & (dt_b <= tmax)
+                best[hit_b] = i[hit_b]
+                best_dt = np.where(hit_b, dt_b, tmax)
+                jc = np.minimum(j, toe_a.size - 1)
+                dt_a = toe_a[jc] - tq
+                # the last of a run of equal toe values after t
+                last = np.searchsorted(toe_a, toe_a[jc], side="right") - 1
+                hit_a = (j < toe_a.size) & (dt_a <= best_dt)
+                best[hit_a] = last[hit_a]
+            sel = np.flatnonzero(todo)
+            found = best >= 0
+            pick[sel[found]] = best[found]
+            pick_group[sel[found]] = gi
+        if unsorted:
+            for r in rows:
+                out[r] = select_ephemeris(nav, sat, t[r])
+            continue
+        for r, p_, g_ in zip(rows, pick.tolist(), pick_group.tolist()):
+            if p_ >= 0:
+                out[r] = idx.groups[g_][0][p_]
+    return out
+
+
+def transmit_states_from_code_many(nav: NavData, sats_list: Sequence[Sequence[str]], t_rx_list: Sequence[float],
+                                   code_list: Sequence[np.ndarray]) -> list[tuple[SatStates, np.ndarray]]:
+    """:func:`transmit_states_from_code` of many epochs at once, the same values to the last bit.
+
+    The ephemeris is selected once per satellite and epoch (not twice per channel), the clock polynomial
+    and the Kepler model run over all epochs together (elementwise operations; each epoch keeps its own
+    Kepler iteration count, see :func:`_kepler_states`), GLONASS states one epoch at a time as before.
+
+    Args:
+        nav: broadcast navigation data.
+        sats_list: satellite ids per epoch.
+        t_rx_list: reception time per epoch by the receiver clock [s GPST].
+        code_list: (n_j,) pseudoranges [m] per epoch.
+
+    Returns:
+        One (states, t_tx) per epoch, as :func:`transmit_states_from_code` returns them.
+    """
+    n_groups = len(sats_list)
+    counts = np.fromiter((len(s) for s in sats_list), np.intp, n_groups)
+    total = int(counts.sum())
+    t_rx_g = np.fromiter((float(t) for t in t_rx_list), float, n_groups)
+    t_rx = np.repeat(t_rx_g, counts)
+    code = (np.concatenate([np.asarray(c, float).reshape(len(s)) for c, s in zip(code_list, sats_list)])
+            if n_groups else np.zeros(0))
     dt_sv = -code / k.C_MPS
-    dt_tx = dt_sv - _broadcast_clock_s(nav, sats, t_rx, dt_sv)
-    t_ref = np.full(n, t_rx)
-    states = _states(nav, sats, t_ref, dt_tx, t_ref)
-    states.ok &= np.isfinite(dt_tx)
-    return states, t_rx + dt_tx
+    sats_all: list = []
+    for sats in sats_list:
+        sats_all.extend(sats)
+    recs = _select_rows(nav, sats_all, t_rx)
+    kep_i = [i for i, r in enumerate(recs) if r is not None and not isinstance(r, GlonassEphemeris)]
+    glo_i = [i for i, r in enumerate(recs) if isinstance(r, GlonassEphemeris)]
+    # Broadcast clock polynomial without relativity, RTKLIB eph2clk/geph2clk with their two fixed-point
+    # iterations: the same IEEE operations in the same order as the scalar form, elementwise.
+    poly = np.full(total, np.nan)
+    kep_rows = None
+    if kep_i:
+        ki = np.array(kep_i, np.intp)
+        kep_rows = np.array([_kepler_row(recs[i]) for i in kep_i])
+        toc, af0, af1, af2 = kep_rows[:, 1], kep_rows[:, 2], kep_rows[:, 3], kep_rows[:, 4]
+        ts = tt = (t_rx[ki] - toc) + dt_sv[ki]
+        for _ in range(2):
+            tt = ts - (af0 + af1 * tt + af2 * tt * tt)
+        poly[ki] = af0 + af1 * tt + af2 * tt * tt
+    if glo_i:
+        gi = np.array(glo_i, np.intp)
+        toe = np.array([recs[i].toe_gps_s for i in glo_i], float)
+        tau = np.array([recs[i].tau_n_s for i in glo_i], float)
+        gam = np.array([recs[i].gamma_n for i in glo_i], float)
+        ts = tt = (t_rx[gi] - toe) + dt_sv[gi]
+        for _ in range(2):
+            tt = ts - (-tau + gam * tt)
+        poly[gi] = -tau + gam * tt
+    dt_tx = dt_sv - poly
+    # satellite states at t_rx + dt_tx (channels with a non-finite time or no record stay empty)
+    out = SatStates.empty(total)
+    fin = np.isfinite(t_rx + dt_tx)
+    if kep_i:
+        use = fin[ki]
+        idx = ki[use]
+        if idx.size:
+            rows = kep_rows[use]
+            grp = np.repeat(np.arange(n_groups), counts)[idx]
+            g_counts = np.bincount(grp, minlength=n_groups)
+            pos, vel, clk, drift = _kepler_states(rows, t_rx[idx], dt_tx[idx], g_counts[g_counts > 0])
+            out.pos_ecef_m[idx] = pos
+            out.vel_ecef_mps[idx] = vel
+            out.clk_s[idx] = clk
+            out.clk_drift_sps[idx] = drift
+            out.tgd_s[idx] = rows[:, 24]
+            out.ok[idx] = rows[:, 25] > 0.5
+    if glo_i:
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        gsel = gi[fin[gi]]
+        grp = np.searchsorted(bounds, gsel, side="right") - 1
+        for g in np.unique(grp).tolist():
+            idx = gsel[grp == g]
+            g_recs = [recs[i] for i in idx.tolist()]
+            pos, vel, clk, drift = _glonass_states(g_recs, t_rx[idx], dt_tx[idx])
+            out.pos_ecef_m[idx] = pos
+            out.vel_ecef_mps[idx] = vel
+            out.clk_s[idx] = clk
+            out.clk_drift_sps[idx] = drift
+            out.ok[idx] = [_healthy(r) for r in g_recs]
+    out.ok &= np.isfinite(dt_tx)
+    t_tx = t_rx + dt_tx
+    res = []
+    a = 0
+    for n in counts.tolist():
+        b = a + n
+        res.append((SatStates(out.pos_ecef_m[a:b].copy(), out.vel_ecef_mps[a:b].copy(), out.clk_s[a:b].copy(),
+                              out.clk_drift_sps[a:b].copy(), out.tgd_s[a:b].copy(), out.ok[a:b].copy()),
+                    t_tx[a:b].copy()))
+        a = b
+    return res
 
 
 def transmit_states(nav: NavData, sats: Sequence[str], t_rx_gps_s: float, rx_pos_ecef_m,

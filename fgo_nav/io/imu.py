@@ -7,8 +7,10 @@ a free-running millisecond counter (RTKLIB ``str2str``/rtklibexplorer logs).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import struct
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -157,6 +159,21 @@ def _numbers(path: Path, fields: list[list[str]], rows: list[str], line_nos: lis
     return data.reshape(len(rows), n_cols)
 
 
+def _loadtxt_rows(rows: list[str], delimiter: str) -> np.ndarray | None:
+    """Rows to an (n, m) float array in one C-level parse (~10x faster than per-line lists), or None when a row
+    has another number of fields or a field is not a number in np.loadtxt's syntax, which is stricter than
+    Python's ``float`` (no ``1_0``); the caller then takes the per-field path, which finds and names the error.
+    Where both accept a field they give the same correctly rounded value."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            a = np.loadtxt(rows, delimiter=None if delimiter in (" ", "whitespace", "") else delimiter,
+                           comments=None, ndmin=2, dtype=float)
+    except ValueError:
+        return None
+    return a if a.shape[0] == len(rows) else None
+
+
 def _parse_numeric_rows(path: Path, rows: list[str], line_nos: list[int], delimiter: str) -> np.ndarray:
     """Rows of numbers to an (n, m) float array; errors name the first bad line."""
     fields = [_split(r, delimiter) for r in rows]
@@ -209,13 +226,13 @@ def read_imu(path, fmt: ImuFormat | None = None, t_ref_gps_s: float | None = Non
     err: InputFileError | None = None
     err_is_columns = False
     for line0, lines in _text_pieces(text, _CHUNK_CHARS):
-        rows: list[str] = []
-        line_nos: list[int] = []
-        for i, line in enumerate(lines, line0):
-            s = line.strip()
-            if s and not s.startswith("#"):
-                rows.append(s)
-                line_nos.append(i)
+        rows = list(map(str.strip, lines))
+        if all(rows) and not any(map(str.startswith, rows, itertools.repeat("#"))):
+            line_nos = list(range(line0, line0 + len(rows)))     # the usual piece: no blank or comment line
+        else:
+            kept = [(i, s) for i, s in enumerate(rows, line0) if s and not s.startswith("#")]
+            line_nos = [i for i, _ in kept]
+            rows = [s for _, s in kept]
         del lines
         if rows:
             any_line = True
@@ -237,6 +254,15 @@ def read_imu(path, fmt: ImuFormat | None = None, t_ref_gps_s: float | None = Non
         n_rows += len(rows)
         if err_is_columns:
             continue                 # only counting now: the column error is the one to report
+        fast = _loadtxt_rows(rows, fmt.delimiter)
+        if fast is not None and (not first_line or fast.shape[1] == n_cols):
+            # the usual piece: equal columns, all numbers; the same outcome as the per-field path below
+            if not first_line:
+                n_cols, first_line = fast.shape[1], line_nos[0]
+            if err is None:
+                blocks.append(fast)
+                block_nos.append(np.asarray(line_nos, np.int64))
+            continue
         fields = [_split(r, fmt.delimiter) for r in rows]
         if not first_line:
             n_cols, first_line = len(fields[0]), line_nos[0]

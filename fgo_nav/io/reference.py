@@ -19,6 +19,7 @@ A time-of-week column whose values exceed one week is taken as continuous GPS se
 
 from __future__ import annotations
 
+import itertools
 import logging
 import re
 from pathlib import Path
@@ -291,14 +292,34 @@ def _split(line: str, delimiter: str) -> list[str]:
     return [f.strip() for f in line.split(delimiter)]
 
 
+def _numeric_columns(rows: list[str], delimiter: str, split_rows, n_cols: int, cols: list[int]) -> dict | None:
+    """The columns ``cols`` of all rows as float arrays in one C-level parse, or None when a field of them is not
+    a number in the strict syntax of np.loadtxt (then the caller's per-line path parses, with Python's more
+    lenient ``float`` syntax, e.g. ``1_0``, and names the offending line): ~10x faster than lists per line on a
+    100-Hz truth. Both give the same correctly rounded values wherever both accept a field."""
+    try:
+        if split_rows is None:
+            tab = np.loadtxt(rows, delimiter=delimiter, comments=None, usecols=cols, ndmin=2, dtype=float)
+        else:
+            tab = np.array([f for r in split_rows for f in r], dtype=float).reshape(len(rows), n_cols)[:, cols]
+    except ValueError:
+        return None
+    if tab.shape != (len(rows), len(cols)):
+        return None
+    return {j: tab[:, k] for k, j in enumerate(cols)}
+
+
 def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t_ref_gps_s) -> Trajectory:
-    rows: list[str] = []
-    line_nos: list[int] = []
-    for i, ln in enumerate(lines, 1):
-        s = ln.strip()
-        if s and not s.startswith("#") and not (fmt.comment and s.startswith(fmt.comment)):
-            rows.append(s)
-            line_nos.append(i)
+    stripped = list(map(str.strip, lines))
+    prefixes = ("#", fmt.comment) if fmt.comment else ("#",)
+    if all(stripped) and not any(map(str.startswith, stripped, itertools.repeat(prefixes))):
+        rows, line_nos = stripped, list(range(1, len(stripped) + 1))   # the usual file: no blank/comment line
+    else:
+        rows, line_nos = [], []
+        for i, s in enumerate(stripped, 1):
+            if s and not s.startswith(prefixes):
+                rows.append(s)
+                line_nos.append(i)
     if not rows:
         raise InputFileError(path, "empty reference file: no data lines")
     has_header = fmt.header
@@ -320,14 +341,20 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
     if not rows:
         raise InputFileError(path, "no data lines after the header")
 
-    fields = [_split(r, delimiter) for r in rows]
-    counts = np.fromiter((len(f) for f in fields), int, len(fields))
+    whitespace = delimiter in (" ", "whitespace", "")
+    split_rows = [r.split() for r in rows] if whitespace else None
+    if whitespace:
+        counts = np.fromiter(map(len, split_rows), int, len(rows))
+    else:
+        counts = np.fromiter((r.count(delimiter) for r in rows), int, len(rows)) + 1
     bad = np.flatnonzero(counts != counts[0])
     if bad.size:
         i = int(bad[0])
         raise InputFileError(path, f"expected {counts[0]} columns (as on line {line_nos[0]}), found {counts[i]}",
                              line_nos[i])
     n_cols = int(counts[0])
+    fields: list[list[str]] = []     # per-line split fields, made only when the numeric table fails
+    table: dict = {}
 
     mapping: dict[str, str | int] = dict(PRESET_COLUMNS.get(preset, {}))
     mapping.update(fmt.columns)
@@ -362,6 +389,12 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
 
     def column(role: str) -> np.ndarray:
         j = idx[role]
+        if "cols" not in table:
+            table["cols"] = _numeric_columns(rows, delimiter, split_rows, n_cols, sorted(set(idx.values())))
+        if table["cols"] is not None:
+            return table["cols"][j].copy()
+        if not fields:
+            fields.extend(split_rows if whitespace else (_split(r, delimiter) for r in rows))
         try:
             return np.array([f[j] for f in fields], dtype=float)
         except ValueError:

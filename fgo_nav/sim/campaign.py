@@ -692,7 +692,8 @@ def _write_truth_gnss(path: Path, res: CampaignResult) -> None:
     t = rv.t_tag_gps_s
     idx = np.clip(np.round((t - res.traj.t_gps_s[0]) * res.params.imu_rate_hz).astype(int), 0,
                   len(res.traj.t_gps_s) - 1)
-    stationary = (res.traj.speed_mps[idx] == 0.0) & (np.abs(res.traj.yaw_rate_radps[idx]) == 0.0)
+    # a planned stop integrates to a speed of ~1e-15 m/s, not exactly 0: compare with a round-off bound
+    stationary = (res.traj.speed_mps[idx] < 1e-9) & (np.abs(res.traj.yaw_rate_radps[idx]) < 1e-9)
     cols = [t, rv.clock_s * c, rv.clock_drift_sps * c, bs.clock_s * c, bs.clock_drift_sps * c]
     header = ["t_gps_s", "rover_clock_m", "rover_clock_drift_mps", "base_clock_m", "base_clock_drift_mps"]
     fmts = ["%.4f", "%.6f", "%.7f", "%.6f", "%.7f"]
