@@ -100,10 +100,13 @@ class Geometry:
         return self.ecef_T_nav is not None
 
 
-def _noise(sigma: float, robust: str | None = None, robust_k: float = 1.345) -> gtsam.noiseModel.Base:
+def _noise(sigma: float, robust: str | tuple | None = None, robust_k: float = 1.345) -> gtsam.noiseModel.Base:
+    """Scalar noise model, optionally robust: ``robust`` is a kernel name or a ``(name, k)`` pair [whitened units]."""
     base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
     if not robust:
         return base
+    if isinstance(robust, tuple):
+        robust, robust_k = robust
     if robust == "huber":
         est = gtsam.noiseModel.mEstimator.Huber.Create(robust_k)
     elif robust == "cauchy":

@@ -321,7 +321,8 @@ def _median(x: np.ndarray) -> float:
     """``float(np.median(x))`` of a small 1-D float array, without numpy's per-call overhead.
 
     The same value bit for bit: the middle element, or ``(a + b) / 2`` of the two middle ones (numpy's
-    ``mean`` of two), NaN when any element is NaN (numpy's NaN check). Called ~7 times an epoch.
+    ``mean`` of two), NaN when any element is NaN (numpy's NaN check); a zero result is numpy's own (the
+    sign of a zero depends on its partition's order). Called ~7 times an epoch.
     """
     v = x.tolist()
     n = len(v)
@@ -329,7 +330,25 @@ def _median(x: np.ndarray) -> float:
         return float(np.median(x))
     v.sort()
     m = n // 2
-    return v[m] if n % 2 else (v[m - 1] + v[m]) / 2.0
+    r = v[m] if n % 2 else (v[m - 1] + v[m]) / 2.0
+    # which of equal -0.0 / 0.0 numpy's partition puts in the middle is its own business
+    return float(np.median(x)) if r == 0.0 else r
+
+
+def _flatnz(a) -> np.ndarray:
+    """``np.flatnonzero(a)`` (which is ``np.nonzero(np.ravel(a))[0]``) without its dispatch overhead."""
+    return np.asarray(a).ravel().nonzero()[0]
+
+
+def _cross_rows(u: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """``np.cross(u[None, :], e)`` for a 3-vector and (m, 3) rows: numpy's own products and differences in
+    the same order (no fused multiply-add), into the same C-ordered (m, 3) array, without its setup."""
+    cp = np.empty(e.shape)
+    e0, e1, e2 = e[:, 0], e[:, 1], e[:, 2]
+    cp[:, 0] = u[1] * e2 - u[2] * e1
+    cp[:, 1] = u[2] * e0 - u[0] * e2
+    cp[:, 2] = u[0] * e1 - u[1] * e0
+    return cp
 
 
 def _vnorm(v: np.ndarray) -> float:
@@ -437,12 +456,23 @@ def _wls(a: np.ndarray, y: np.ndarray):
         c = np.linalg.inv(n_)
     except np.linalg.LinAlgError:
         return None
-    if not np.all(np.isfinite(c)) or np.linalg.cond(n_) > 1e12:
+    if not np.isfinite(c).all() or _cond2(n_) > 1e12:
         return None
     x = c @ (a.T @ y)
     v = y - a @ x
     lev = np.einsum("ij,jk,ik->i", a, c, a)
     return x, c, v, lev
+
+
+def _cond2(n_: np.ndarray) -> float:
+    """``np.linalg.cond(n_)`` of a square matrix (its 2-norm branch: the ratio of the extreme singular
+    values, a NaN ratio turned into inf unless the matrix has NaN) without the wrapper's overhead."""
+    s = np.linalg.svd(n_, compute_uv=False)
+    with np.errstate(all="ignore"):
+        r = s[0] / s[-1]
+    if r != r:
+        return math.nan if np.isnan(n_).any() else math.inf
+    return float(r)
 
 
 @dataclass
@@ -477,6 +507,12 @@ class _Side:
                    np.zeros(n, bool))
 
 
+_ZERO4 = np.zeros(4)
+_ZERO44 = np.zeros((4, 4))
+_ZERO4.flags.writeable = False
+_ZERO44.flags.writeable = False
+
+
 @dataclass
 class _Chain:
     """Prefix sums of the per-epoch estimated (dX, ddt) and covariance, to link across short outages."""
@@ -499,7 +535,9 @@ class _Chain:
     def between(self, m: int, k_prev: int):
         """Sum of theta over epochs m+1..k_prev, its covariance, or None when broken/unknown."""
         if m == k_prev:
-            return np.zeros(4), np.zeros((4, 4))
+            # the common case (linked to the previous epoch): shared read-only zeros (callers only read or
+            # copy them), not two new arrays per channel
+            return _ZERO4, _ZERO44
         a, b = self.cum.get(m), self.cum.get(k_prev)
         if a is None or b is None or b[2] != a[2]:
             return None
@@ -601,7 +639,7 @@ class CycleSlipDetector:
         return float(np.clip(chi / dof, lo, hi)) if dof > 0 else 1.0
 
     def _record_variance(self, receiver: str, v: np.ndarray, dof: float) -> None:
-        if dof >= 1 and np.all(np.isfinite(v)):
+        if dof >= 1 and np.isfinite(v).all():
             self._vf_hist[receiver].append((float(v @ v), float(dof)))
 
     def cs_free_rate(self) -> dict[str, float]:
@@ -695,7 +733,7 @@ class CycleSlipDetector:
                 self._env -= decay * max(t - self._env_t, 0.0)
             self._env_t = t
             env = self._env
-            b = np.clip((np.degrees(np.where(ok, el, 0.0)) / 5.0).astype(int), 0, env.size - 1)
+            b = np.minimum(np.maximum((np.degrees(np.where(ok, el, 0.0)) / 5.0).astype(int), 0), env.size - 1)
             # direct C/N0 grows with elevation (antenna gain): a lower bin bounds a bin from below, a higher one
             # from above less 2 dB per bin
             up = np.max(env[None, :] + _ENV_SLOPE, axis=1)
@@ -725,7 +763,7 @@ class CycleSlipDetector:
     def _rover_position(self, epoch: GnssEpoch, given) -> np.ndarray | None:
         if given is not None:
             x = np.asarray(given, float).reshape(3)
-            if np.all(np.isfinite(x)):
+            if np.isfinite(x).all():
                 return x
         return code_position(epoch, self._x_prev)
 
@@ -734,11 +772,11 @@ class CycleSlipDetector:
         p = self.params
         if p.weighting == "none":
             return np.ones(el.shape)
-        s = np.sin(np.clip(np.where(np.isfinite(el), el, 0.5), math.radians(5.0), None))
+        s = np.sin(np.maximum(np.where(np.isfinite(el), el, 0.5), math.radians(5.0)))
         sc = np.sqrt(0.5 + 0.5 / s**2)
         if p.weighting == "cn0" and cn0 is not None:
             c = np.asarray(cn0, float)
-            sc = np.where(np.isfinite(c), 10.0 ** (-(np.clip(c, 15.0, 60.0) - 45.0) / 20.0), sc)
+            sc = np.where(np.isfinite(c), 10.0 ** (-(np.minimum(np.maximum(c, 15.0), 60.0) - 45.0) / 20.0), sc)
         return sc
 
     def _links(self, store: dict, keys_idx: np.ndarray, keys, t: float, lam: np.ndarray, sat_pos: np.ndarray):
@@ -752,7 +790,7 @@ class CycleSlipDetector:
         n = len(keys)
         ok = np.zeros(n, bool)
         prev: list[_Chan | None] = [None] * n
-        pos_ok = np.all(np.isfinite(sat_pos), axis=1).tolist() if need_pos else [True] * n
+        pos_ok = np.isfinite(sat_pos).all(axis=1).tolist() if need_pos else [True] * n
         lam_l = lam.tolist()
         for i in keys_idx.tolist():
             c = store.get(keys[i])
@@ -768,7 +806,7 @@ class CycleSlipDetector:
         side = _Side.new(n)
         keys = list(zip(epoch.sats, [str(b) for b in epoch.bands]))
         sat_pos = np.asarray(epoch.sat_pos_ecef_m, float)
-        have = np.flatnonzero(np.isfinite(phase) & np.isfinite(lam))
+        have = _flatnz(np.isfinite(phase) & np.isfinite(lam))
         link, prev = self._links(self._rover, have, keys, t, lam, sat_pos)
         side.lli, lli_half = _lli_flags(lli, link, prev)
 
@@ -783,13 +821,13 @@ class CycleSlipDetector:
         idx_prev = k - 1
         geo_ok = self._x_prev is not None
         chain = []
-        for i in np.flatnonzero(link):
+        for i in _flatnz(link):
             ch = self._chain.between(prev[i].idx, idx_prev) if geo_ok else None
             if ch is None:
                 link[i] = False
             chain.append(ch)
         chain = [c for c in chain if c is not None]
-        L = np.flatnonzero(link)
+        L = _flatnz(link)
         if L.size == 0:
             self._chain.add(k, None, None)
             return side
@@ -802,7 +840,7 @@ class CycleSlipDetector:
             dx0 = x_now - x_prev
         else:
             dx0 = np.zeros(3)
-        if not np.all(np.isfinite(dx0)) or _vnorm(dx0) > 500.0 * (t - self._t_prev):
+        if not np.isfinite(dx0).all() or _vnorm(dx0) > 500.0 * (t - self._t_prev):
             dx0 = np.zeros(3)
         x_lin = x_prev + dx0
         pr = [prev[i] for i in L]
@@ -913,7 +951,7 @@ class CycleSlipDetector:
                 # with step-1 failures (likely slipped) only makes the confirmation harder
                 s_target = max(1, p.min_s_size - n_pri_a)
                 if in_s.sum() < s_target:
-                    extra = np.flatnonzero(eligible & ~in_s)
+                    extra = _flatnz(eligible & ~in_s)
                     extra = extra[np.argsort(stat1[extra], kind="stable")][: s_target - int(in_s.sum())]
                     in_s[extra] = True
                 got, snooped = self._step2(in_s, use_prior, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L,
@@ -941,7 +979,7 @@ class CycleSlipDetector:
         # ---- step 3: slip estimation
         if confirmed:
             theta, c_theta = sol[0], sol[1]
-            est = np.flatnonzero(~in_s)
+            est = _flatnz(~in_s)
             a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
             # redundancy of the phase rows only (the prediction rows' residuals are not phase noise)
             n_s = int(in_s.sum())
@@ -978,7 +1016,7 @@ class CycleSlipDetector:
             self.stats["case_b"] += 1
             in_s[:] = False
             rows_a, rows_y = [], []
-            di = np.flatnonzero(has_dop)
+            di = _flatnz(has_dop)
             if di.size:
                 wd = 1.0 / np.sqrt(var_dop[di])
                 rows_a.append(h[di] * wd[:, None])
@@ -1077,25 +1115,25 @@ class CycleSlipDetector:
         corr_var = np.zeros(a.size)
         if speed < 0.2:
             # standing: the geometry changes only with the satellites' motion (mm per second)
-            for i in np.flatnonzero(steady):
+            for i in _flatnz(steady):
                 others = steady.copy()
                 others[i] = False
                 out[i] = (not (others & path_change).any()
                           and int(np.count_nonzero(others & ~jump)) >= p.nlos_steady_witnesses)
         elif not turning:
             u = v / speed
-            cr = np.cross(u[None, :], e) @ up          # cos(el) sin(az - psi), sign = side of the street
+            cr = _cross_rows(u, e) @ up          # cos(el) sin(az - psi), sign = side of the street
             f = np.abs(cr)
-            sin_a = f / np.maximum(np.linalg.norm(e - (e @ up)[:, None] * up[None, :], axis=1), 1e-9)
+            sin_a = f / np.maximum(_rownorm(e - (e @ up)[:, None] * up[None, :]), 1e-9)
             side = np.sign(cr)
             # d/dpsi of cos(el) |sin(az - psi)|: the excess-path change of a heading change
             c_turn = -(e @ u) * side
-            for i in np.flatnonzero(steady & (sin_a >= 0.2)):
+            for i in _flatnz(steady & (sin_a >= 0.2)):
                 same = steady & (side == side[i])
                 same[i] = False
                 if (same & path_change).any():
                     continue
-                wit = np.flatnonzero(same & ~jump)
+                wit = _flatnz(same & ~jump)
                 if wit.size < max(p.nlos_steady_witnesses, 3):
                     continue
                 # the geometry change of that side from the witnesses' jumps: a_j lam_j = 2 f_j dd + 2 c_j
@@ -1152,7 +1190,7 @@ class CycleSlipDetector:
         snooped: list[int] = []
         solve = self._solver(h, y_phi, w_phi, pri_a, pri_y, use_prior)
         for _ in range(p.max_exclusions + 1):
-            si = np.flatnonzero(in_s)
+            si = _flatnz(in_s)
             a_rows = h[si] * w_phi[si, None]
             y_rows = y_phi[si] * w_phi[si]
             if use_prior:
@@ -1190,7 +1228,7 @@ class CycleSlipDetector:
             # (Several rows whose removal passes is the normal case when the chi-square barely fails: the
             # largest w-test is then removed as in Baarda's data snooping, unless it is not identifiable.
             # A wrongly removed row is not lost: its slip is estimated in step 3, near zero, and repaired.)
-            passing = np.flatnonzero(chi - w2 <= _chi2_thr(dof - 1, p.pfa_step2))
+            passing = _flatnz(chi - w2 <= _chi2_thr(dof - 1, p.pfa_step2))
             if passing.size == 1:
                 worst = int(passing[0])
             elif si.size >= 2:
@@ -1273,7 +1311,7 @@ class CycleSlipDetector:
         c = _unique_consensus(r[eligible], thr[eligible])
         if c is None:
             return None
-        si = np.flatnonzero(eligible & (np.abs(r - c) <= thr))
+        si = _flatnz(eligible & (np.abs(r - c) <= thr))
         if si.size == 0:
             return None
         got = solve(si, True)
@@ -1317,7 +1355,7 @@ class CycleSlipDetector:
         fixed, z, _ = bootstrap_fix(a, q, grid, p.repair_max_sigma_cyc, p.repair_min_success_rate, p.repair_pfa,
                                     allowed, rej, p.repair_value_pfa)
         if keys is not None:
-            for j in np.flatnonzero(rej):
+            for j in _flatnz(rej):
                 self._nonint[keys[j]] = t
         return fixed, z
 
@@ -1353,7 +1391,7 @@ class CycleSlipDetector:
         lli = np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(n, int)
         t_b = float(epoch.base_t_gps_s if epoch.base_t_gps_s is not None else epoch.t_gps_s)
         sat_pos, bclk_all = _base_geometry(epoch)
-        have = np.flatnonzero(np.isfinite(phase) & np.isfinite(lam))
+        have = _flatnz(np.isfinite(phase) & np.isfinite(lam))
         # the base epoch may repeat (lower base rate): a zero interval is a valid link
         link, prev = self._links(self._base, have, keys, t_b + 1e-9, lam, sat_pos)
         side.lli, half = _lli_flags(lli, link, prev)
@@ -1365,13 +1403,13 @@ class CycleSlipDetector:
             self._base_chain.add(k, None, None)
             return side
         chain = []
-        for i in np.flatnonzero(link):
+        for i in _flatnz(link):
             ch = self._base_chain.between(prev[i].idx, k - 1)
             if ch is None:
                 link[i] = False
             else:
                 chain.append(ch)
-        L = np.flatnonzero(link)
+        L = _flatnz(link)
         if L.size == 0:
             self._base_chain.add(k, None, None)
             return side
@@ -1408,7 +1446,7 @@ class CycleSlipDetector:
             return side
         confirmed = False
         for _ in range(p.max_exclusions + 1):
-            si = np.flatnonzero(in_s)
+            si = _flatnz(in_s)
             if si.size < 2:
                 break
             w = 1.0 / var[si]
@@ -1430,11 +1468,11 @@ class CycleSlipDetector:
             self._base_chain.add(k, None, None)
             return side
         var_dt = 1.0 / float(np.sum(1.0 / var[in_s]))
-        si = np.flatnonzero(in_s)
+        si = _flatnz(in_s)
         self._record_variance("base", (y[si] - dt_hat) / sd[si], si.size - 1.0)
         side.action[L[in_s]] = _CONT
         side.var[L[in_s]] = p.tight_sigma2_cyc2
-        est = np.flatnonzero(~in_s)
+        est = _flatnz(~in_s)
         if est.size:
             lam_e = lam[L][est]
             a = (y[est] - dt_hat) / lam_e
@@ -1453,7 +1491,7 @@ class CycleSlipDetector:
         if base is not None:
             b_act, b_slip, b_var, b_det, b_rep, b_lli = (np.asarray(x).tolist() for x in (
                 base.action, base.slip, base.var, base.detected, base.repaired, base.lli))
-        for i in np.flatnonzero(out_mask).tolist():
+        for i in _flatnz(out_mask).tolist():
             act = int(r_act[i])
             slip = float(r_slip[i])
             var = float(r_var[i])
@@ -1498,7 +1536,7 @@ class CycleSlipDetector:
         bands = [str(b) for b in epoch.bands]
         # one copy for the epoch; each record keeps its row (a view: same values, no copy per channel)
         sat_pos = sat_pos.copy()
-        for i in np.flatnonzero(np.isfinite(phase) & np.isfinite(lam)).tolist():
+        for i in _flatnz(np.isfinite(phase) & np.isfinite(lam)).tolist():
             self._rover[(epoch.sats[i], bands[i])] = _Chan(k, t, ph_l[i], dop_l[i], sat_pos[i], clk_l[i],
                                                           atmo_l[i], lam_l[i], cn0_l[i], lli_l[i], sus_l[i])
         if has_base:
@@ -1510,7 +1548,7 @@ class CycleSlipDetector:
             batmo = (_tropo_mapped(bpos, np.asarray(epoch.base_pos_ecef_m, float))
                      if epoch.base_pos_ecef_m is not None else np.full(epoch.n, np.nan))
             bp_l, bclk_l, batmo_l, blli_l = bp.tolist(), bclk.tolist(), np.asarray(batmo, float).tolist(), blli.tolist()
-            for i in np.flatnonzero(np.isfinite(bp) & np.isfinite(lam)).tolist():
+            for i in _flatnz(np.isfinite(bp) & np.isfinite(lam)).tolist():
                 self._base[(epoch.sats[i], bands[i])] = _Chan(k, tb, bp_l[i], math.nan, bpos[i], bclk_l[i],
                                                              batmo_l[i], lam_l[i], lli=blli_l[i])
         else:
@@ -1548,7 +1586,7 @@ def _unique_consensus(r: np.ndarray, thr: np.ndarray) -> float | None:
     inl = np.abs(r[:, None] - r[None, :]) <= thr[:, None]
     cnt = inl.sum(axis=0)
     j = int(np.argmax(cnt))
-    rivals = np.flatnonzero((cnt == cnt[j]) & ~np.any(inl & inl[:, [j]], axis=0))
+    rivals = _flatnz((cnt == cnt[j]) & ~np.any(inl & inl[:, [j]], axis=0))
     if rivals.size:
         return None
     return _median(r[inl[:, j]])
@@ -1566,7 +1604,7 @@ def _consensus_offset(r: np.ndarray, thr: np.ndarray) -> float:
     cand = np.concatenate([[0.0], r])
     inl = np.abs(r[:, None] - cand[None, :]) <= thr[:, None]
     cnt = inl.sum(axis=0)
-    best = np.flatnonzero(cnt == cnt.max())
+    best = _flatnz(cnt == cnt.max())
     j = best[np.argmin(np.abs(cand[best]))]
     if j == 0 and cnt[0] == 0:
         return 0.0
@@ -1590,7 +1628,7 @@ def _base_geometry(epoch: GnssEpoch) -> tuple[np.ndarray, np.ndarray]:
     clk = np.asarray(epoch.base_sat_clk_s if epoch.base_sat_clk_s is not None else rov_clk, float)
     t_b = epoch.base_t_gps_s if epoch.base_t_gps_s is not None else epoch.t_gps_s
     if abs(float(t_b) - float(epoch.t_gps_s)) < 0.05:
-        miss = ~np.all(np.isfinite(pos), axis=1)
+        miss = ~np.isfinite(pos).all(axis=1)
         if miss.any():
             pos = pos.copy()
             pos[miss] = rov_pos[miss]
@@ -1640,7 +1678,7 @@ def _prior_rows(pred: MotionPrediction):
     """Whitened rows of the predicted displacement (and clock change) for the unknowns (dX, ddt)."""
     dx = np.asarray(pred.delta_pos_ecef_m, float).reshape(3)
     cov = np.asarray(pred.cov_delta_pos_m2, float).reshape(3, 3)
-    if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(cov))):
+    if not (np.isfinite(dx).all() and np.isfinite(cov).all()):
         return None, None
     try:
         lo = np.linalg.cholesky(0.5 * (cov + cov.T))
@@ -1665,21 +1703,23 @@ def code_position(epoch: GnssEpoch, x0=None, n_iter: int = 8) -> np.ndarray | No
     (about 2e-4 per second), so metre-level accuracy is plenty.
     """
     code = np.asarray(epoch.code_m, float)
-    ok = np.isfinite(code) & np.all(np.isfinite(epoch.sat_pos_ecef_m), axis=1) & np.asarray(epoch.sat_ok, bool)
+    ok = np.isfinite(code) & np.isfinite(epoch.sat_pos_ecef_m).all(axis=1) & np.asarray(epoch.sat_ok, bool)
     # one row per satellite: take the first band's code
     seen = set()
     rows = []
-    for i in np.flatnonzero(ok):
-        if epoch.sats[i] not in seen:
-            seen.add(epoch.sats[i])
+    sats = epoch.sats
+    for i in _flatnz(ok).tolist():
+        if sats[i] not in seen:
+            seen.add(sats[i])
             rows.append(i)
+    row_sys = [str(epoch.systems[i]) for i in rows]
     rows = np.array(rows, int)
-    systems = sorted(set(str(epoch.systems[i]) for i in rows))
+    systems = sorted(set(row_sys))
     if rows.size < 3 + len(systems):
         return None
     s = np.asarray(epoch.sat_pos_ecef_m, float)[rows]
     pr = code[rows] + C_MPS * _nz(epoch.sat_clk_s)[rows] - _nz(epoch.tropo_m)[rows] - _nz(epoch.iono_m)[rows]
-    sys_col = np.array([systems.index(str(epoch.systems[i])) for i in rows])
+    sys_col = np.array([systems.index(sy) for sy in row_sys])
     x = np.zeros(3) if x0 is None else np.asarray(x0, float).copy()
     clk = np.zeros(len(systems))
     # the clock columns do not change between iterations (lstsq does not write into its matrix)
@@ -1695,6 +1735,6 @@ def code_position(epoch: GnssEpoch, x0=None, n_iter: int = 8) -> np.ndarray | No
         clk += dx[3:]
         if _vnorm(dx[:3]) < 1e-3:
             break
-    if not np.all(np.isfinite(x)) or _vnorm(x) < 6.0e6:
+    if not np.isfinite(x).all() or _vnorm(x) < 6.0e6:
         return None
     return x

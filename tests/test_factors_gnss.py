@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 import pytest
@@ -189,3 +191,33 @@ def test_robust_kernel_reduces_weight_of_outlier(geom):
     assert hub.error(v) < 0.2 * plain.error(v)
     with pytest.raises(ValueError):
         fg.code_factor(geom, 0, 1, 0.0, SAT1, rx, 1.0, robust="tukey-ish")
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy"])
+def test_robust_k_reaches_every_gnss_factor(kernel):
+    """[fde] robust_k sets the kernel width of every GNSS row the builder makes (it used to stay at 1.345)."""
+    import synthetic as syn
+    from fgo_nav.estimators import graph as G
+
+    epochs, imu, truth = syn.generate(duration_s=3, seed=3)
+    k = 3.0
+    p = G.GraphParams(lever_arm_body_m=tuple(truth.lever_arm_body_m), imu_earth_rotation=False, robust=kernel,
+                      robust_k=k)
+    from fgo_nav.estimators.solvers import Isam2Solver
+
+    builder = G.GraphBuilder(p, "float-rtk-ins", imu, syn.noisy_init(truth, 0.5))
+    inc0 = builder.build_epoch(0, epochs[0], None)
+    g = gtsam.NonlinearFactorGraph(inc0.factors)
+    for r in inc0.gnss:
+        g.add(r.factor)
+    online = Isam2Solver()
+    online.update(g, inc0.values, inc0.timestamps)
+    state = G._read_state(online, inc0.keys, builder)
+    builder.prev_state = state
+    rows = builder.build_epoch(1, epochs[1], state).gnss
+    assert {r.kind for r in rows} >= {"code", "phase", "doppler"}
+    d2 = 100.0          # squared whitened residual (10 sigma)
+    expected = {"huber": k * math.sqrt(d2) - 0.5 * k * k,
+                "cauchy": 0.5 * k * k * math.log1p(d2 / (k * k))}[kernel]
+    for r in rows:
+        assert r.factor.noiseModel().loss(d2) == pytest.approx(expected, rel=1e-9), r.kind

@@ -303,3 +303,29 @@ def test_degenerate_geometry_isam2_other_modes(degenerate, mode):
 @pytest.mark.parametrize("mode", ["float-rtk", "gnss-ins", "float-rtk-ins", "dgnss", "standalone"])
 def test_degenerate_geometry_matrix(degenerate, mode, solver):
     _check_degenerate(degenerate, mode, solver)
+
+
+@pytest.mark.parametrize("solver", ["batch", "isam2", "fixed-lag"])
+def test_start_without_a_fix_is_skipped_not_fatal(solver):
+    """The first epochs have 3 usable satellites and no initial solution: they stay unsolved, the graph starts at
+    the first epoch that can be positioned (it used to raise and the run reported nothing solved)."""
+    epochs, imu, truth = syn.generate(duration_s=20, code_sigma_m=0.3, phase_sigma_m=0.003, doppler_sigma_mps=0.05,
+                                      seed=3)
+    n_blind = 3
+    for e in epochs[:n_blind]:
+        e.sat_ok[3:] = False
+    p = G.GraphParams(lever_arm_body_m=tuple(truth.lever_arm_body_m), imu_earth_rotation=False)
+    sol = G.solve_graph(epochs, imu, p, "float-rtk-ins", solver, init=None)
+    assert sol.stats["unsolved_start_epochs"] == n_blind
+    assert np.all(np.isnan(sol.pos_ecef_m[:n_blind])) and np.all(sol.quality[:n_blind] == 0)
+    err = np.linalg.norm(syn.enu_errors(sol, truth)[n_blind:, :2], axis=1)
+    assert np.all(np.isfinite(err)) and np.median(err) < 0.1
+
+
+def test_no_epoch_with_a_fix_is_a_clear_error():
+    epochs, imu, truth = syn.generate(duration_s=5, seed=3)
+    for e in epochs:
+        e.sat_ok[3:] = False
+    p = G.GraphParams(lever_arm_body_m=tuple(truth.lever_arm_body_m), imu_earth_rotation=False)
+    with pytest.raises(G.NoInitialFix, match="no epoch of the"):
+        G.solve_graph(epochs, imu, p, "float-rtk-ins", "isam2", init=None)

@@ -129,6 +129,10 @@ def G_KEY(k: int) -> int:  # noqa: N802
     return gtsam.symbol("G", int(k) + 8)
 
 
+class NoInitialFix(ValueError):
+    """The first epoch of a run has neither an initial solution nor 4 usable code measurements."""
+
+
 @dataclass(frozen=True)
 class GraphParams:
     """Everything the graph needs (paper defaults where the paper gives them).
@@ -362,6 +366,8 @@ class GraphBuilder:
         self.differential = mode != "standalone"
         self.init = init
         self.slip_source = slip_source or LliSlipSource()
+        # the GNSS factors' kernel with its width ([fde] robust_k; the factor builders default to 1.345)
+        self._robust = None if params.robust is None else (params.robust, float(params.robust_k))
         self.n_code_suspects = 0     # code rows whose sigma the reflection screen inflated
         self.providers = list(providers or [])
         self.origin = None if origin_ecef_m is None else np.asarray(origin_ecef_m, float)
@@ -762,7 +768,7 @@ class GraphBuilder:
         meas, sig, sel = self._code_measurements(e, ok, use_base)
         sel = sel & (np.asarray(e.systems) != "R")
         if sel.sum() < 5:
-            raise ValueError(f"epoch at {e.t_gps_s}: no initial solution and fewer than 4 usable code measurements")
+            raise NoInitialFix(f"epoch at {e.t_gps_s}: no initial solution and fewer than 4 usable code measurements")
         x, _ = _code_fix(np.asarray(e.sat_pos_ecef_m)[sel], meas[sel], x_guess, 1.0 / sig[sel] ** 2)
         return x
 
@@ -896,7 +902,7 @@ class GraphBuilder:
                     self.constant_keys.add(corr)
                 corr = self.current_key(corr)
             f = fg.code_factor(self.geom, keys.x, keys.c, float(meas[j]), e.sat_pos_ecef_m[j], rx0, float(sig[j]),
-                               corr, p.robust, sagnac=sag[j])
+                               corr, self._robust, sagnac=sag[j])
             rows.append(GnssRow("code", e.sats[j], str(e.bands[j]), f))
 
     def _glonass_code_key(self, k: int, values, factors) -> int:
@@ -940,7 +946,7 @@ class GraphBuilder:
             f = fg.doppler_factor(self.geom, keys.x, keys.v, o_key, keys.d, float(e.doppler_hz[j]),
                                   float(e.wavelength_m[j]), e.sat_pos_ecef_m[j], e.sat_vel_ecef_mps[j],
                                   float(e.sat_clk_drift_sps[j]), rx0, vel_ecef0, omega_b, 1.0,
-                                  p.noise.doppler_sigma_mps * math.sqrt(vf[j]), p.robust, sagnac_rate=sag_rate[j])
+                                  p.noise.doppler_sigma_mps * math.sqrt(vf[j]), self._robust, sagnac_rate=sag_rate[j])
             rows.append(GnssRow("doppler", e.sats[j], str(e.bands[j]), f))
 
     def _add_phase(self, e, ok, keys, rx0, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma):
@@ -990,7 +996,7 @@ class GraphBuilder:
             if g[0] == "R":
                 j = members[0]
                 f = fg.sd_phase_factor(self.geom, keys.x, keys.c, amb[j], float(sd_m[j] + rho_b[j]), sat[j], rx0,
-                                       math.sqrt(var_sd[j]), p.robust)
+                                       math.sqrt(var_sd[j]), self._robust)
                 rows.append(GnssRow("phase", e.sats[j], str(bands[j]), f))
                 continue
             ref_sat = self.refs.get(g)
@@ -1003,7 +1009,7 @@ class GraphBuilder:
                     continue
                 f = fg.dd_phase_factor(self.geom, keys.x, amb[ref], amb[j],
                                        (ph_r[ref], ph_b[ref], ph_r[j], ph_b[j]), (sat[ref], sat[j], bsat[ref], bsat[j]),
-                                       base, rx0, float(lam[j]), math.sqrt(var_sd[ref] + var_sd[j]), p.robust,
+                                       base, rx0, float(lam[j]), math.sqrt(var_sd[ref] + var_sd[j]), self._robust,
                                        sagnac=(sag_r[ref], sag_b[ref], sag_r[j], sag_b[j]))
                 rows.append(GnssRow("phase", e.sats[j], str(bands[j]), f))
         self._forget_broken_arcs(decisions, used)
@@ -1457,12 +1463,20 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             row["forward_pass"] = True
         return row
 
+    skipped_start = 0
     try:
         for i, e in enumerate(epochs):
             t0 = time.perf_counter()
             c0 = time.process_time()
             builder.fde_prev_cov = None     # set by this epoch's FDE only (never a stale one: shared stop keys)
-            inc = builder.build_epoch(i, e, state)
+            try:
+                inc = builder.build_epoch(i, e, state)
+            except NoInitialFix:
+                if builder.prev_keys is not None:
+                    raise
+                # the graph starts at the first epoch that can be positioned; earlier ones stay unsolved (NaN)
+                skipped_start += 1
+                continue
             c1 = time.process_time()
             rej = _fde_filter(inc, online, builder, params) if params.fde else []
             c2 = time.process_time()
@@ -1527,8 +1541,14 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         except Exception:   # pragma: no cover - the original error is the one to report
             pass
         raise
+    if builder.prev_keys is None and n:
+        raise NoInitialFix(f"no epoch of the {n} could be positioned: none has an initial solution or 4 usable "
+                           "code measurements (check the masks and the initialiser)")
+    if skipped_start:
+        log.warning("the first %d epoch(s) have no initial solution and fewer than 4 usable code measurements: "
+                    "left unsolved, the graph starts at %.1f", skipped_start, float(epochs[skipped_start].t_gps_s))
     stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "solver_fallbacks": online.fallbacks,
-             "timing_s": cpu}
+             "timing_s": cpu, "unsolved_start_epochs": skipped_start}
     if builder.n_code_suspects:
         stats["nlos_code_deweighted"] = builder.n_code_suspects   # code rows of reflection suspects
     if full_graph is not None:
@@ -1581,15 +1601,16 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         if on_epoch is not None and getattr(on_epoch, "wants_ambiguities", False):
             stats["batch_ambiguities"] = {k: result.atDouble(k) for k in result.keys()
                                           if chr(gtsam.Symbol(k).chr()) == "N"}
-        for i, keys in enumerate(epoch_keys):
+        for keys in epoch_keys:
             st = _state_from_values(result, keys, builder)
-            _write_row(sol, i, None, st, builder, None, std=False, keys=keys)
+            _write_row(sol, keys.index, None, st, builder, None, std=False, keys=keys)
         sol.epoch_latency_s = None
     else:
         sol.epoch_latency_s = latency
     sol.n_sats = n_sats
     q = QUALITY[mode]
     sol.quality = np.where(has_gnss, q, 6 if builder.use_imu else q).astype(int)
+    sol.quality[:skipped_start] = 0     # unsolved start (NaN rows, not written to the solution files)
     if fix_hook is not None:
         sol.quality[np.asarray(fix_hook.fixed_online, bool) & has_gnss] = 1
         stats["ambiguity_fixing"] = fix_hook.report()
