@@ -690,7 +690,7 @@ class NhcSolveInfo:
 
 
 def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, slots: NhcSlots,
-                      lm_params: gtsam.LevenbergMarquardtParams | None = None, max_rounds: int = 6,
+                      lm_params: gtsam.LevenbergMarquardtParams | None = None, max_rounds: int = 10,
                       tol: float = 1.0e-4, ordering: gtsam.Ordering | None = None,
                       remember_damping: bool = True) -> tuple[gtsam.Values, NhcSolveInfo]:
     """Outer loop: solve, re-linearise the NHC containers at the solution, until the states settle.
@@ -706,7 +706,8 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
         initial: initial values.
         slots: the NHC containers (re-linearised at ``initial`` first).
         lm_params: Levenberg-Marquardt parameters of round 1 and of fall-backs (default GTSAM's).
-        max_rounds: upper bound on rounds.
+        max_rounds: upper bound on rounds (a converged run stops earlier; with weak code, e.g. reflection
+            suspects de-weighted, the rounds contract by only ~2x each: the bundled demo needs 7).
         tol: stop when no pose/velocity tangent component changed by more than this in a round
             (metres, metres/second and radians alike).
         ordering: elimination ordering of every solve (LM and Gauss-Newton; e.g.

@@ -1583,13 +1583,20 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             stats["lm_initial_error"] = e0
             stats["lm_final_error"] = float(full_graph.error(result))
             stats["batch_converged"] = bool(ninfo.converged)
+            stats["nhc_last_change"] = float(ninfo.max_change_m[-1]) if ninfo.max_change_m else None
         else:
             result, info = batch_optimize(full_graph, full_values, params.batch_max_iterations)
             stats["lm_iterations"] = info.iterations
             stats["batch_converged"] = bool(info.iterations < params.batch_max_iterations)
             stats["lm_initial_error"] = info.initial_error
             stats["lm_final_error"] = info.final_error
-        if not stats["batch_converged"]:
+        lm_limited = nhc and any(it >= params.batch_max_iterations for it in ninfo.lm_iterations)
+        if not stats["batch_converged"] and nhc and not lm_limited:
+            # the NHC re-linearisation rounds ran out with every LM converged: say by how much the states still
+            # moved (the demo: 0.11 mm in the last of 6 rounds against the 0.1 mm tolerance)
+            log.warning("batch: the NHC re-linearisation stopped after %d rounds with the states still moving by "
+                        "%.2g (m, m/s, rad; tolerance 1e-4)", stats["nhc_rounds"], stats["nhc_last_change"])
+        elif not stats["batch_converged"]:
             # an unconverged smoother looks like a converged one in the output: say so (seen on a simulated
             # urban canyon: 6 NHC rounds of 50 LM iterations each, p95 4.7 m against 7.1 m converged)
             log.warning("batch: the smoother stopped before converging (%d LM iterations in all, limit %d a "
