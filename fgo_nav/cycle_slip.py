@@ -295,21 +295,13 @@ class CycleSlipParams:
         if not 0.0 < lo <= hi:
             raise ConfigError(f"expected 0 < low <= high, got {self.repair_variance_bounds}", section="cycle_slip",
                               key="repair_variance_bounds")
-        if self.nlos_cn0_drop_db is not None and not self.nlos_cn0_drop_db > 0.0:
-            raise ConfigError(f"must be > 0 (or absent), got {self.nlos_cn0_drop_db}", section="cycle_slip",
-                              key="nlos_cn0_drop_db")
-        if self.nlos_envelope_drop_db is not None and not self.nlos_envelope_drop_db > 0.0:
-            raise ConfigError(f"must be > 0 (or absent), got {self.nlos_envelope_drop_db}", section="cycle_slip",
-                              key="nlos_envelope_drop_db")
-        if self.nlos_base_drop_db is not None and not self.nlos_base_drop_db > 0.0:
-            raise ConfigError(f"must be > 0 (or absent), got {self.nlos_base_drop_db}", section="cycle_slip",
-                              key="nlos_base_drop_db")
+        for key in ("nlos_cn0_drop_db", "nlos_envelope_drop_db", "nlos_base_drop_db", "nlos_steady_cn0_db"):
+            value = getattr(self, key)
+            if value is not None and not value > 0.0:
+                raise ConfigError(f"must be > 0 (or absent), got {value}", section="cycle_slip", key=key)
         if self.cn0_ref_decay_dbps < 0:
             raise ConfigError(f"must be >= 0, got {self.cn0_ref_decay_dbps}", section="cycle_slip",
                               key="cn0_ref_decay_dbps")
-        if self.nlos_steady_cn0_db is not None and not self.nlos_steady_cn0_db > 0.0:
-            raise ConfigError(f"must be > 0 (or absent), got {self.nlos_steady_cn0_db}", section="cycle_slip",
-                              key="nlos_steady_cn0_db")
         if self.nlos_steady_witnesses < 1:
             raise ConfigError(f"must be >= 1, got {self.nlos_steady_witnesses}", section="cycle_slip",
                               key="nlos_steady_witnesses")

@@ -477,32 +477,6 @@ def _states(nav: NavData, sats: list[str], t_ref: np.ndarray, dt: np.ndarray, t_
     return out
 
 
-def _broadcast_clock_s(nav: NavData, sats: Sequence[str], t_rx: float, dt_sv: np.ndarray) -> np.ndarray:
-    """Clock polynomial without relativity at satellite-clock time ``t_rx + dt_sv``, ephemeris selected
-    at ``t_rx`` (RTKLIB ``eph2clk``/``geph2clk``, including their two fixed-point iterations).
-
-    The scalar reference form: :func:`transmit_states_from_code_many` evaluates the same expressions
-    elementwise over all channels (kept to check it against)."""
-    out = np.full(len(sats), np.nan)
-    for i, sat in enumerate(sats):
-        if not math.isfinite(dt_sv[i]):
-            continue
-        rec = select_ephemeris(nav, sat, t_rx)
-        if rec is None:
-            continue
-        if isinstance(rec, GlonassEphemeris):
-            ts = tt = (t_rx - rec.toe_gps_s) + dt_sv[i]
-            for _ in range(2):
-                tt = ts - (-rec.tau_n_s + rec.gamma_n * tt)
-            out[i] = -rec.tau_n_s + rec.gamma_n * tt
-        else:
-            ts = tt = (t_rx - rec.toc_gps_s) + dt_sv[i]
-            for _ in range(2):
-                tt = ts - (rec.af0 + rec.af1 * tt + rec.af2 * tt * tt)
-            out[i] = rec.af0 + rec.af1 * tt + rec.af2 * tt * tt
-    return out
-
-
 def transmit_states_from_code(nav: NavData, sats: Sequence[str], t_rx_gps_s: float,
                               code_m: np.ndarray) -> tuple[SatStates, np.ndarray]:
     """Satellite states at the transmit time implied by the pseudoranges (RTKLIB ``satposs``).
