@@ -11,7 +11,8 @@ the process) separately:
 * write_results: metrics (``evaluate``), plots, the rest (solution files);
 * run_other: what ``run`` does outside those (the row-by-row writer of the forward pass, ...).
 
-The wrappers replace module attributes, so they time the code path the pipeline really takes. The figures of
+The wrappers replace module attributes, so they time the code path the pipeline really takes. For the batch
+solver the NHC outer-loop rounds and LM iterations of each run are printed too (``stats["nhc_rounds"]``). The figures of
 the repetitions are reduced to medians (per stage). Usage::
 
     python3 benchmarks/bench_end_to_end.py [--campaign /tmp/lead/os1h] [--config config_gej.toml] [--repeat 3]
@@ -99,6 +100,10 @@ def _child(a) -> dict:
             if name == "solve.estimator" and hasattr(res, "stats"):
                 extra["timing_s"] = dict(res.stats.get("timing_s", {}) or {})
                 extra["n_epochs"] = len(res.t_gps_s)
+                # the batch's NHC outer loop: rounds and LM iterations (GN steps count 1)
+                for k in ("nhc_rounds", "lm_iterations", "batch_converged"):
+                    if k in res.stats:
+                        extra[k] = res.stats[k]
             if name == "load_campaign":
                 extra["load_s"] = dict(res.load_s)
                 extra["n_rover_epochs"] = len(res.epochs)
@@ -272,6 +277,9 @@ def main(argv=None) -> None:
             f"{k} {statistics.median(t.get(k, 0.0) for t in timing):.2f}" for k in keys
             if isinstance(timing[0][k], (int, float))))
     r0 = runs[0]
+    if "nhc_rounds" in r0:
+        print("batch NHC rounds per run: " + ", ".join(str(r.get("nhc_rounds")) for r in runs)
+              + "; LM iterations: " + ", ".join(str(r.get("lm_iterations")) for r in runs))
     print(f"epochs {r0.get('n_rover_epochs')}, mean channels/epoch {r0.get('mean_channels', 0):.1f}; "
           f"horizontal error p50 {r0.get('h_p50_m')}, p95 {r0.get('h_p95_m')} m; machine load after: {_load_avg()}")
     if a.profile:

@@ -692,7 +692,7 @@ class NhcSolveInfo:
 def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, slots: NhcSlots,
                       lm_params: gtsam.LevenbergMarquardtParams | None = None, max_rounds: int = 10,
                       tol: float = 1.0e-4, ordering: gtsam.Ordering | None = None,
-                      remember_damping: bool = True) -> tuple[gtsam.Values, NhcSolveInfo]:
+                      remember_damping: bool = True, qr_step: bool = True) -> tuple[gtsam.Values, NhcSolveInfo]:
     """Outer loop: solve, re-linearise the NHC containers at the solution, until the states settle.
 
     Round 1 is a full Levenberg-Marquardt solve; later rounds start at a converged point of a nearly identical
@@ -717,15 +717,23 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
             one, i.e. the system had to be damped to factorise, a later round skips the undamped Gauss-Newton step
             and its LM starts at that damping (LM resumed rather than restarted) instead of failing through the
             smaller lambdas again. Otherwise nothing changes.
+        qr_step: with ``remember_damping``, take that skipped undamped step with QR instead (no Cholesky pivot
+            check, the cause of the damping); the resumed LM runs only when that step does not lower the error. Without it the
+            later rounds were single LM iterations at lambda ~0.1, damped steps that contracted by only ~2x a
+            round (the bundled demo: 7 rounds, 0.45 m, 1.2 mm, 0.67, 0.37, 0.20, 0.11, 0.057 mm); the QR
+            Gauss-Newton step contracts quadratically (demo: 3 rounds, to a lower error).
 
     Returns:
         (solution, info); ``info.lm_iterations`` holds LM iterations (round 1, fall-backs) or 1 per GN step.
     """
     params = lm_params or gtsam.LevenbergMarquardtParams()
     gn_params = gtsam.GaussNewtonParams()
+    gn_qr_params = gtsam.GaussNewtonParams()
+    gn_qr_params.setLinearSolverType("MULTIFRONTAL_QR")
     if ordering is not None:
         params.setOrdering(ordering)
         gn_params.setOrdering(ordering)
+        gn_qr_params.setOrdering(ordering)
     info = NhcSolveInfo()
     keys = list(slots.x_keys) + list(slots.v_keys)
     current = initial
@@ -735,11 +743,13 @@ def optimize_with_nhc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, 
         relinearize_nhc(slots, current)
         new = None
         # an LM that ended above its initial damping had its smaller lambdas rejected at (nearly) this point:
-        # the undamped Gauss-Newton step is rejected too (at 1 h it cost a linearisation and a failed
-        # elimination, ~0.7 s): straight to the LM fall-back
-        if r > 0 and (lam_resume is None or lam_resume <= lam0):
+        # a Cholesky Gauss-Newton step is rejected too (at 1 h it cost a linearisation and a failed
+        # elimination, ~0.7 s): the step is taken with QR (``qr_step``) or skipped for the LM fall-back
+        damped = lam_resume is not None and lam_resume > lam0
+        if r > 0 and (not damped or qr_step):
             try:
-                gn = gtsam.GaussNewtonOptimizer(graph, current, gn_params)
+                # after a damped LM the undamped step is taken with QR: Cholesky would reject it (see above)
+                gn = gtsam.GaussNewtonOptimizer(graph, current, gn_qr_params if damped else gn_params)
                 # the optimiser evaluates the error before and after its step anyway (a full-graph error costs
                 # ~0.1 s at 1 h)
                 e_current = gn.error()
@@ -1237,12 +1247,18 @@ class VehicleConstraintProvider:
                                  gyro_noise_density=self.gyro_noise_density, params=self.params, nhc=False,
                                  zupt=self.zupt, zaru=self.zaru and gm is not None).factors
 
-    def nhc_slots(self, graph: gtsam.NonlinearFactorGraph) -> NhcSlots:
-        """The NHC containers of ``graph`` (a batch graph holding this provider's factors) as :class:`NhcSlots`."""
+    def nhc_slots(self, graph: gtsam.NonlinearFactorGraph, candidates=None) -> NhcSlots:
+        """The NHC containers of ``graph`` (a batch graph holding this provider's factors) as :class:`NhcSlots`.
+
+        Args:
+            graph: the batch graph.
+            candidates: increasing factor indices that can hold a container (e.g. the non-GNSS factors of each
+                epoch); default every factor. Each index costs a wrapper call (199k factors at 1 h: ~0.4 s).
+        """
         slots = NhcSlots(graph, np.asarray(self.params.vehicle_R_body, float).T, self.params.nhc_lever_arm_body_m,
                          self._gravity_seen)
         spec = {((s[0], s[1]) if len(s) < 7 else (s[0], s[1], s[5])): s for s in self.nhc_specs}
-        for idx in range(graph.size()):
+        for idx in (range(graph.size()) if candidates is None else candidates):
             f = graph.at(idx)
             if isinstance(f, gtsam.LinearContainerFactor):
                 ks = tuple(f.keys())

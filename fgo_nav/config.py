@@ -418,6 +418,9 @@ class ConstraintsConfig:
     immobility_doppler_speed_mps: float = _fld(0.2, positive=True, unit="m/s")
 
 
+GRAPH_REPAIR_KEYS = ("graph_repair", "graph_repair_delay_s")
+
+
 @dataclass(frozen=True)
 class CycleSlipConfig:
     """``[cycle_slip]``: cycle-slip detection and repair (CS-DR, paper section 4.4).
@@ -460,6 +463,18 @@ class CycleSlipConfig:
             one-epoch interval whose C/N0 changed by at most this [dB] (inside one reflection) may be
             integer-fixed when the other such channels on its side of the street (at least this many; 3 while
             moving) show that the reflection geometry did not change by half a cycle for it.
+        base_offset_min_el_deg, base_offset_min_cn0_dbhz (0: off): the screen's usual rover-base C/N0
+            difference is the median over channels at or above this elevation [deg] and C/N0 [dB-Hz] only
+            (e.g. the ``[gnss]`` masks, 10 and 35). Off by default: on the simulated urban canyon it helped
+            the batch (seeds 0-2 p95 4.94/1.64/4.89 -> 4.65/1.40/4.35 m) but not the online start.
+
+    Graph-level repair (the factor graph, not the detector; :mod:`fgo_nav.estimators.slip_fixing`; method
+    ``csdr``, modes ``float-rtk``/``float-rtk-ins``):
+        graph_repair: resolve the detector's float ties (and new arcs of a channel still tracked) to integers
+            from the solver's joint marginal of the two ambiguity variables, with LAMBDA validation; accepted
+            integers become tight ties. Batch: after the float solve; isam2/fixed-lag: online.
+        graph_repair_delay_s: online: the first test this long after the slip [s] (fixed-lag: keep it below
+            ``[solver] lag_s``, the old variable leaves the window).
     """
 
     method: str = _fld("csdr", choices=("csdr", "lli-only", "reset"))
@@ -499,6 +514,10 @@ class CycleSlipConfig:
     suspect_in_s: bool = _fld(False)
     nlos_steady_cn0_db: float = _fld(1.0, minimum=0.0, unit="dB")
     nlos_steady_witnesses: int = _fld(2, minimum=1)
+    base_offset_min_el_deg: float = _fld(0.0, minimum=0.0, unit="deg")
+    base_offset_min_cn0_dbhz: float = _fld(0.0, minimum=0.0, unit="dB-Hz")
+    graph_repair: bool = _fld(False)
+    graph_repair_delay_s: float = _fld(5.0, positive=True, unit="s")
 
     def to_params(self, path=None):
         """The detector's :class:`fgo_nav.cycle_slip.CycleSlipParams` (``0`` -> off where allowed).
@@ -509,8 +528,10 @@ class CycleSlipConfig:
         from .cycle_slip import CycleSlipParams
 
         kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for key in GRAPH_REPAIR_KEYS:     # the estimators' graph-level repair, not the detector's
+            kw.pop(key)
         for key in ("pfa_step2_recover", "max_cn0_jump_db", "nlos_cn0_drop_db", "nlos_envelope_drop_db",
-                    "nlos_base_drop_db", "nlos_steady_cn0_db"):
+                    "nlos_base_drop_db", "nlos_steady_cn0_db", "base_offset_min_el_deg", "base_offset_min_cn0_dbhz"):
             if kw[key] == 0.0:
                 kw[key] = None
         kw["repair_variance_bounds"] = tuple(kw["repair_variance_bounds"])
@@ -529,8 +550,15 @@ class FdeConfig:
         enabled: run global and local tests.
         pfa_global: false-alarm probability of the global chi-square test; paper 0.2.
         pfa_local: of the local (w-test) identification; paper 0.03.
-        robust_kernel: ``none``, ``huber`` or ``cauchy`` (graph solvers, in addition or instead).
+        robust_kernel: ``none``, ``huber`` or ``cauchy`` on the graph solvers' GNSS factors, in addition to the
+            FDE (which tests the Gaussian rows: a kernel-linearised row would reach it shrunk, a 20-sigma
+            residual as 1.34 with Cauchy).
         robust_k: kernel parameter (in sigmas).
+        robust_kernel_batch: the batch solver's kernel: ``same`` (that of ``robust_kernel``), ``none``,
+            ``huber`` or ``cauchy``. A kernel set here puts EVERY GNSS row into the batch's smoother under the
+            kernel, the forward pass's FDE rejections too (its forward pass runs Gaussian): the kernel then
+            down-weights at the converged state, where the innovation test only had the prediction. The
+            online solvers keep ``robust_kernel``.
         max_rejections: most measurements removed per epoch.
     """
 
@@ -539,6 +567,7 @@ class FdeConfig:
     pfa_local: float = _fld(0.03, positive=True)
     robust_kernel: str = _fld("none", choices=("none", "huber", "cauchy"))
     robust_k: float = _fld(1.345, positive=True)
+    robust_kernel_batch: str = _fld("same", choices=("same", "none", "huber", "cauchy"))
     max_rejections: int = _fld(10, minimum=0)
 
 

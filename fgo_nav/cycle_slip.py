@@ -222,6 +222,11 @@ class CycleSlipParams:
             24-42 % with no wrong integer on a slipped channel. None: off (every suspected jump float).
         nlos_steady_witnesses: standing, at least this many other steady channels without a jump; moving, at
             least max(this, 3) on the same side of the street (the geometry change has two unknowns).
+        base_offset_min_el_deg, base_offset_min_cn0_dbhz: the usual rover-base C/N0 difference of
+            ``nlos_base_drop_db`` is the median over channels at or above this elevation [deg] and rover C/N0
+            [dB-Hz] (the estimators' masks), when at least 4 are; else over all. None: no restriction. Below-mask channels in a canyon are mostly reflections: at the start of the
+            simulated urban canyon (seed 0) the median over all 24 tracked channels was 10.4 dB, where direct
+            signals differ by ~1 dB.
     """
 
     method: str = "csdr"
@@ -261,6 +266,8 @@ class CycleSlipParams:
     suspect_in_s: bool = False
     nlos_steady_cn0_db: float | None = 1.0
     nlos_steady_witnesses: int = 2
+    base_offset_min_el_deg: float | None = None
+    base_offset_min_cn0_dbhz: float | None = None
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -608,7 +615,10 @@ class CycleSlipDetector:
         p = self.params
         for row, thr in enumerate((p.nlos_cn0_drop_db, p.nlos_envelope_drop_db, p.nlos_base_drop_db)):
             if thr is not None:
-                sus |= np.nan_to_num(dfc[row], nan=-np.inf) > thr - margin_db
+                lim = thr - margin_db
+                # NaN (no reference) compares False, as nan_to_num's -inf did; +-inf compare as nan_to_num's
+                # +-max float against a finite limit (np.nan_to_num costs ~9 us a call)
+                sus |= (dfc[row] > lim) if -1e300 < lim < 1e300 else (np.nan_to_num(dfc[row], nan=-np.inf) > lim)
         return sus
 
     def variance_factor(self, receiver: str = "rover") -> float:
@@ -740,6 +750,14 @@ class CycleSlipDetector:
             # the usual difference of direct signals: the median over the channels not already suspected
             # (reflections only make the difference larger; in a canyon they may be most channels)
             ref_ok = ok & ~sus
+            if p.base_offset_min_cn0_dbhz is not None or p.base_offset_min_el_deg is not None:
+                strong = ref_ok.copy()
+                if p.base_offset_min_cn0_dbhz is not None:
+                    strong &= np.asarray(epoch.cn0_dbhz, float) >= p.base_offset_min_cn0_dbhz
+                if p.base_offset_min_el_deg is not None:
+                    strong &= np.asarray(epoch.el_rad, float) >= math.radians(p.base_offset_min_el_deg)
+                if strong.sum() >= 4:
+                    ref_ok = strong
             if ref_ok.sum() >= 4:
                 q = _median(d[ref_ok])
                 # a leaky minimum: unrecognised reflections only raise the median, so the lowest recent value

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +41,8 @@ class Campaign:
     imu: ImuData | None = None
     reference: Trajectory | None = None
     load_s: dict = field(default_factory=dict)
+    # the graph's initialiser started in a forked child by load_campaign(prefetch_init=True) (solve takes it)
+    init_future: object = field(default=None, repr=False, compare=False)
 
 
 def spp_params(cfg: Config):
@@ -51,8 +54,13 @@ def spp_params(cfg: Config):
                      t_elev_deg=g.elevation_weight_threshold_deg)
 
 
-def load_campaign(cfg: Config, need_base: bool = True, need_imu: bool = False) -> Campaign:
-    """Read the campaign's files and pair rover and base epochs."""
+def load_campaign(cfg: Config, need_base: bool = True, need_imu: bool = False, prefetch_init: bool = False) -> Campaign:
+    """Read the campaign's files and pair rover and base epochs.
+
+    ``prefetch_init``: start the factor graph's initialiser (:func:`graph_initialiser`) in a forked child once
+    the epochs are paired, so that it runs on the second core while the IMU and reference files are read;
+    :func:`solve` takes its result (the same values: :class:`fgo_nav.forked.ForkedCall`).
+    """
     from .io.rinex_nav import read_rinex_nav
     from .io.rinex_obs import read_rinex_obs
 
@@ -80,6 +88,11 @@ def load_campaign(cfg: Config, need_base: bool = True, need_imu: bool = False) -
     pp = PairingParams(systems=tuple(cfg.gnss.systems), max_base_age_s=cfg.gnss.max_base_age_s)
     epochs = build_epochs(rover, nav, base, base_pos, pp)
     t["pairing_s"] = time.perf_counter() - t1
+    init_future = None
+    if prefetch_init:
+        from .forked import ForkedCall
+
+        init_future = ForkedCall(graph_initialiser, cfg, epochs)
     imu = None
     if inp.imu is not None and need_imu:
         from .io.imu import load_imu
@@ -92,7 +105,30 @@ def load_campaign(cfg: Config, need_base: bool = True, need_imu: bool = False) -
     from .io.reference import load_reference
 
     ref = load_reference(cfg, t_ref_gps_s=epochs[0].t_gps_s)
-    return Campaign(cfg, rover, nav, base, epochs, imu, ref, t)
+    return Campaign(cfg, rover, nav, base, epochs, imu, ref, t, init_future=init_future)
+
+
+def graph_initialiser(cfg: Config, epochs: list[GnssEpoch]) -> Solution:
+    """The factor graph's initial trajectory: DGNSS (``[solver] initializer = "dgnss"`` and a base) or standalone."""
+    from .estimators import spp
+
+    sp = spp_params(cfg)
+    if cfg.solver.initializer == "dgnss" and any(g.has_base for g in epochs):
+        return spp.solve_dgnss(epochs, sp)
+    return spp.solve_standalone(epochs, sp)
+
+
+def _take_initialiser(camp: Campaign, cfg: Config) -> Solution:
+    """:func:`graph_initialiser` of the campaign, from the child load_campaign started when there is one."""
+    fut = getattr(camp, "init_future", None)
+    if fut is not None:
+        camp.init_future = None
+        if fut.args[0] is cfg and fut.args[1] is camp.epochs:
+            init = fut.result()
+            camp.load_s["initialiser_child_cpu_s"] = fut.child_cpu_s
+            return init
+        fut.cancel()
+    return graph_initialiser(cfg, camp.epochs)
 
 
 def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
@@ -117,22 +153,36 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
         from .estimators import ekf
 
         return ekf.solve_campaign(camp, mode, on_epoch=on_epoch)
-    init = spp.solve_dgnss(camp.epochs, sp) if (cfg.solver.initializer == "dgnss" and any(
-        g.has_base for g in camp.epochs)) else spp.solve_standalone(camp.epochs, sp)
-    params = graph_params(cfg)
+    init = _take_initialiser(camp, cfg)
+    params = solver_graph_params(cfg, solver)
     from .estimators import graph
 
     source = slip_source(cfg, mode) if mode in ("float-rtk", "float-rtk-ins", "fixed-rtk", "fixed-rtk-ins") else None
+    if source is not None:
+        from .slip_prefetch import prefetching
+
+        # the detector's navigation-independent half (C/N0 screen, base side, code position) runs ahead in a
+        # forked worker on the second core; same decisions bit for bit (fgo_nav/slip_prefetch.py)
+        source = prefetching(source, camp.epochs)
+    prefetch = getattr(getattr(source, "__self__", None), "prefetch_stats", None)
     recorder = _SlipRecorder(source) if source is not None else None
     hook = None
     if mode in ("fixed-rtk", "fixed-rtk-ins"):
         from .estimators.graph_fixing import GraphFixHook, fixer_params_from_config
 
         hook = GraphFixHook(fixer_params_from_config(cfg.ambiguity), keep_phase_factors=solver == "batch")
-    sol = graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init, slip_source=recorder,
-                            on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode, init), fix_hook=hook)
+    try:
+        sol = graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init, slip_source=recorder,
+                                on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode, init),
+                                fix_hook=hook, slip_repair=slip_repair_params(cfg) if recorder is not None else None)
+    finally:
+        if prefetch is not None:
+            source.__self__.close()
+    if prefetch is not None:
+        sol.stats["slip_prefetch"] = prefetch()
     if recorder is not None:
         sol.stats.update(recorder.report(cfg))
+        _score_graph_repairs(cfg, recorder, sol)
     if hook is not None:
         sol.stats["ambiguity_fixing"].update(_integer_truth_check(cfg, hook))
     return sol
@@ -195,6 +245,29 @@ class _SlipRecorder:
         return out
 
 
+def slip_repair_params(cfg: Config):
+    """Graph-level slip repair (:class:`fgo_nav.estimators.slip_fixing.SlipFixParams`) from ``[cycle_slip]``
+    ``graph_repair*`` (None: off; only with the ``csdr`` detector)."""
+    cs = cfg.cycle_slip
+    if not getattr(cs, "graph_repair", False) or cs.method != "csdr":
+        return None
+    from .estimators.slip_fixing import SlipFixParams
+
+    return SlipFixParams(delay_s=float(cs.graph_repair_delay_s))
+
+
+def _score_graph_repairs(cfg: Config, recorder, sol: Solution) -> None:
+    """Simulations: the graph-level repairs scored against events.csv, with the detector's own repairs."""
+    block = sol.stats.get("graph_slip_repair")
+    if block is None or cfg.inputs.events is None or not recorder.log:
+        return
+    from .slip_report import evaluate_graph_repairs
+
+    rep = evaluate_graph_repairs(recorder.log, block["repairs"], cfg.inputs.events, base_times=recorder.base_times)
+    rep.pop("details")
+    block["score"] = rep
+
+
 def graph_params(cfg: Config):
     """The factor graph's parameters from the configuration sections (one place for the mapping)."""
     from factors.gnss import GnssNoise
@@ -225,6 +298,15 @@ def graph_params(cfg: Config):
         fde_max_reject=fde.max_rejections, nlos_code_sigma_factor=g.nlos_code_sigma_factor,
         nlos_code_margin_db=g.nlos_code_margin_db,
         batch_max_iterations=sv.max_iterations)
+
+
+def solver_graph_params(cfg: Config, solver: str):
+    """:func:`graph_params` with the solver's own robust kernel (``[fde] robust_kernel_batch`` for ``batch``)."""
+    params = graph_params(cfg)
+    k = getattr(cfg.fde, "robust_kernel_batch", "same")
+    if solver == "batch" and k != "same":
+        params = dataclasses.replace(params, robust=None if k == "none" else k, batch_kernel_all_rows=k != "none")
+    return params
 
 
 def slip_source(cfg: Config, mode: str):
@@ -382,7 +464,8 @@ def run(cfg: Config, out_dir: Path, mode: str | None = None, solver: str | None 
     mode = mode or cfg.solver.mode
     solver = solver or cfg.solver.kind
     camp = load_campaign(cfg, need_base=mode in MODES_WITH_BASE or cfg.inputs.base_obs is not None,
-                         need_imu=mode in MODES_WITH_IMU or mode in ("standalone", "dgnss"))
+                         need_imu=mode in MODES_WITH_IMU or mode in ("standalone", "dgnss"),
+                         prefetch_init=solver in ("batch", "isam2", "fixed-lag") and mode not in ("standalone", "dgnss"))
     out = Path(out_dir)
     writer = None
     on_epoch = None

@@ -26,6 +26,9 @@ QUALITY_NAMES = {1: "fix", 2: "float", 3: "SBAS", 4: "DGNSS", 5: "single", 6: "d
 QUALITY_COLOURS = {1: "tab:green", 2: "tab:orange", 3: "tab:purple", 4: "tab:blue", 5: "tab:red", 6: "tab:gray",
                    0: "black"}
 _DPI = 120
+# points of a reference line on the trajectory plots: a 100 Hz reference of a 1-h drive has 360k rows (0.3 s of
+# the 1.2 s of plot_solution went to converting and drawing them); 20k points are still > 20 a pixel at 120 dpi
+MAX_LINE_POINTS = 20000
 
 
 def _rel_time(t: np.ndarray, t0: float) -> np.ndarray:
@@ -34,6 +37,16 @@ def _rel_time(t: np.ndarray, t0: float) -> np.ndarray:
 
 def _finite_rows(traj) -> np.ndarray:
     return np.flatnonzero(np.isfinite(traj.t_gps_s) & np.all(np.isfinite(traj.pos_ecef_m), axis=1))
+
+
+def _thin(rows: np.ndarray, max_points: int = MAX_LINE_POINTS) -> np.ndarray:
+    """Every k-th of ``rows`` (and the last) so that at most about ``max_points`` remain (line plots only)."""
+    rows = np.asarray(rows)
+    if len(rows) <= max_points:
+        return rows
+    step = -(-len(rows) // max_points)
+    out = rows[::step]
+    return out if out[-1] == rows[-1] else np.append(out, rows[-1])
 
 
 def _save(fig, path: Path) -> Path:
@@ -116,7 +129,7 @@ def plot_solution(out_dir, sol: Solution | Trajectory, ref: Trajectory | None = 
     origin = ref.pos_ecef_m[_finite_rows(ref)[0]] if ref is not None else sol.pos_ecef_m[rows[0]]
     fig, ax = plt.subplots(figsize=(7.5, 7))
     if ref is not None:
-        r_enu = ecef_to_enu(ref.pos_ecef_m[_finite_rows(ref)], origin)
+        r_enu = ecef_to_enu(ref.pos_ecef_m[_thin(_finite_rows(ref))], origin)
         ax.plot(r_enu[:, 0], r_enu[:, 1], "-", color="0.6", lw=1.5, label="reference", zorder=1)
     s_enu = ecef_to_enu(sol.pos_ecef_m[rows], origin)
     if m is not None and len(m.t_gps_s):
@@ -229,7 +242,7 @@ def plot_comparison(out_dir, sols: dict, ref: Trajectory | None, max_dt_s: float
     if ref is not None:
         rr = _finite_rows(ref)
         origin = ref.pos_ecef_m[rr[0]]
-        r_enu = ecef_to_enu(ref.pos_ecef_m[rr], origin)
+        r_enu = ecef_to_enu(ref.pos_ecef_m[_thin(rr)], origin)
         ax.plot(r_enu[:, 0], r_enu[:, 1], "-", color="0.6", lw=2.0, label="reference")
     for k, (lab, s) in enumerate(sols.items()):
         rows = _finite_rows(s)

@@ -328,3 +328,97 @@ def run_on_simulation(campaign_dir, *, aided: bool = True, pred_sigma_m: float =
                                    if los_clean > 0 else math.nan)
     rep["ms_per_epoch_median"] = float(np.median(wall) * 1e3) if wall else math.nan
     return rep, det.stats
+
+
+def evaluate_graph_repairs(decisions_log, repairs: Iterable, events_csv_path, *, base_times: list | None = None,
+                           max_gap_s: float = 5.0, time_tol_s: float = 1e-3) -> dict:
+    """Score the graph-level slip repairs (:mod:`fgo_nav.estimators.slip_fixing`) with the detector's own.
+
+    A repair ties the channel's ambiguity variable used last at ``t_before_s`` to the one first used at
+    ``t_gps_s`` by an integer; its truth is the single-difference ambiguity change over ``(t_before_s,
+    t_gps_s]`` (rover slips and re-acquisitions minus the base's, from ``events.csv``).
+
+    Args:
+        decisions_log, events_csv_path, base_times, max_gap_s, time_tol_s: as :func:`evaluate_against_events`.
+        repairs: the records of ``Solution.stats["graph_slip_repair"]["repairs"]`` (``t_gps_s``,
+            ``t_before_s``, ``sat``, ``band``, ``integer``, ``accepted``).
+
+    Returns:
+        ``graph_tested``, ``graph_accepted``, ``graph_exact``, ``graph_wrong`` (accepted with an integer other
+        than the truth, over every pair, slipped or not), ``graph_wrong_nlos`` (of those, on a channel received
+        by reflection in the interval), ``graph_rejected_integer_right`` (tested, refused, nearest integer
+        right); on the detected slips of epochs with >= 5 slip-free satellites (the denominator of
+        ``ge5_repaired_exact``): ``ge5_detected``, ``ge5_detector_exact``/``_wrong`` (the detector's own),
+        ``ge5_graph_exact``/``_wrong`` (slips the detector left float, covered by an accepted repair),
+        ``ge5_combined_exact``/``_wrong`` and their rates; ``details``: per repair its ``truth``.
+    """
+    log = sorted(decisions_log.items()) if isinstance(decisions_log, Mapping) else list(decisions_log)
+    details: list = []
+    rep = evaluate_against_events(log, events_csv_path, base_times=base_times, max_gap_s=max_gap_s,
+                                  time_tol_s=time_tol_s, details=details)
+    events = read_events(events_csv_path)
+    change = {"rover": defaultdict(list), "base": defaultdict(list)}
+    nlos = defaultdict(list)
+    for ev in events:
+        if ev["type"] in ("slip", "loss_of_lock") and ev["receiver"] in change:
+            t_ev = ev["t_start"] if ev["type"] == "slip" else ev["t_end"]
+            change[ev["receiver"]][(ev["sat"], ev["band"])].append((t_ev, ev["size"]))
+        elif ev["type"] == "nlos" and ev["receiver"] == "rover":
+            nlos[ev["sat"]].append((ev["t_start"], ev["t_end"]))
+
+    def _truth(key, t0, t1):
+        s = 0
+        for rx, sgn in (("rover", 1), ("base", -1)):
+            s += sgn * sum(sz for t, sz in change[rx].get(key, ()) if t0 + time_tol_s < t <= t1 + time_tol_s)
+        return s
+
+    out = dict(graph_tested=0, graph_accepted=0, graph_exact=0, graph_wrong=0, graph_wrong_nlos=0,
+               graph_rejected_integer_right=0)
+    accepted: dict = defaultdict(list)
+    rdet = []
+    for r in repairs:
+        key = (str(r["sat"]), str(r["band"]))
+        t0, t1 = float(r["t_before_s"]), float(r["t_gps_s"])
+        truth = _truth(key, t0, t1)
+        integer = r.get("integer", math.nan)
+        tested = integer is not None and math.isfinite(float(integer))
+        refl = any(a <= t1 + time_tol_s and b >= t0 - time_tol_s for a, b in nlos.get(key[0], ()))
+        rdet.append({**r, "truth": truth, "nlos": refl})
+        if not tested:
+            continue
+        out["graph_tested"] += 1
+        right = int(round(float(integer))) == truth
+        if r.get("accepted"):
+            out["graph_accepted"] += 1
+            out["graph_exact"] += right
+            out["graph_wrong"] += not right
+            out["graph_wrong_nlos"] += (not right) and refl
+            accepted[key].append((t0, t1, right))
+        else:
+            out["graph_rejected_integer_right"] += right
+    g = dict(ge5_detected=0, ge5_detector_exact=0, ge5_detector_wrong=0, ge5_graph_exact=0, ge5_graph_wrong=0)
+    for d in details:
+        plain = d["action"] == ARC_CONTINUE and d["slip"] == 0.0
+        if d["truth"] == 0 or plain or d["n_clean"] < 5:
+            continue
+        g["ge5_detected"] += 1
+        if d["action"] == ARC_CONTINUE:
+            exact = d["slip"] == d["truth"]
+            g["ge5_detector_exact"] += exact
+            g["ge5_detector_wrong"] += not exact
+            continue
+        cover = [right for t0, t1, right in accepted.get(tuple(d["key"]), ())
+                 if t0 + time_tol_s < float(d["t"]) <= t1 + time_tol_s]
+        if cover:
+            g["ge5_graph_exact"] += all(cover)
+            g["ge5_graph_wrong"] += not all(cover)
+    out.update(g)
+    out["ge5_combined_exact"] = g["ge5_detector_exact"] + g["ge5_graph_exact"]
+    out["ge5_combined_wrong"] = g["ge5_detector_wrong"] + g["ge5_graph_wrong"]
+    n = g["ge5_detected"]
+    out["ge5_detector_exact_rate"] = g["ge5_detector_exact"] / n if n else math.nan
+    out["ge5_combined_exact_rate"] = out["ge5_combined_exact"] / n if n else math.nan
+    out["ge5_combined_wrong_rate"] = out["ge5_combined_wrong"] / n if n else math.nan
+    out["ge5_repaired_exact"] = rep["ge5_repaired_exact"]
+    out["details"] = rdet
+    return out

@@ -235,7 +235,7 @@ def test_fallback_lm_resumes_with_the_damping_lm_ended_at(monkeypatch):
         gn_calls.clear()
         prm = gtsam.LevenbergMarquardtParams()
         prm.setlambdaInitial(1e-9)
-        out, info = fv.optimize_with_nhc(g, v, slots, prm, remember_damping=remember)
+        out, info = fv.optimize_with_nhc(g, v, slots, prm, remember_damping=remember, qr_step=False)
         assert info.rounds == 2 and len(starts) == 2
         assert prm.getlambdaInitial() == 1e-9            # the caller's parameters are left as they were
         results[remember] = (out, list(starts))

@@ -71,6 +71,7 @@ from fgo_nav.gnss.constants import C_MPS
 from fgo_nav.immobility import ImmobilityParams, detect_stationary, stops_report
 from fgo_nav.records import GnssEpoch, ImuData, MotionPrediction, Solution
 from fgo_nav.estimators import ins
+from fgo_nav.estimators.fde import plain_gaussian
 from fgo_nav.estimators.graph import (MODES, O_KEY, QUALITY, EpochState, GraphBuilder, GraphParams, LliSlipSource,
                                       IMU_REQUIRED)
 
@@ -699,10 +700,20 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
         used_rows = list(range(len(rows)))
         if rows:
             H, r = flt.linear_system(keys, [row.factor for row in rows])
+            # the innovation test and the clock-jump check see the rows without the robust kernel (as the
+            # graph's FDE, fde.plain_gaussian): a kernel would shrink the very residuals they test
+            h_t, r_t = (flt.linear_system(keys, [plain_gaussian(row.factor) for row in rows]) if params.robust
+                        else (H, r))
             if not first:
-                r = _clock_jump_check(flt, inc, rows, H, r, counts)
+                r_chk = _clock_jump_check(flt, inc, rows, h_t, r_t, counts)
+                if r_chk is not r_t and params.robust:
+                    # the clock state was restarted: the kernel's weights depend on the residuals
+                    H, r = flt.linear_system(keys, [row.factor for row in rows])
+                elif not params.robust:
+                    r = r_chk
+                r_t = r_chk
             if params.fde and not first:
-                rej = innovation_test(H, r, flt.P, params.fde_pfa_global, params.fde_pfa_local,
+                rej = innovation_test(h_t, r_t, flt.P, params.fde_pfa_global, params.fde_pfa_local,
                                       min_keep=params.fde_min_keep)
                 for j in rej:
                     rejected[rows[j].kind] += 1

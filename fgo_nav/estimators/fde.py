@@ -88,6 +88,21 @@ def _innovation_cov(a: np.ndarray, p: np.ndarray) -> np.ndarray:
     return 0.5 * (c_full + c_full.T)
 
 
+def plain_gaussian(factor):
+    """The factor with its robust kernel removed (the same factor when it has none).
+
+    The innovation test needs the Gaussian whitened rows: GTSAM linearises a ``noiseModel.Robust`` factor with
+    the kernel's re-weighting applied, so a 20-sigma code residual reaches the test as 5.2 (Huber, k 1.345) or
+    1.34 (Cauchy): the test would see kernel-shrunk innovations and almost never fire (measured on the urban
+    canyon: 0-2 rejections per 600-s run with Cauchy instead of 300-500). The kernel belongs to the accepted
+    factors in the graph, not to the test that decides which ones are accepted.
+    """
+    model = factor.noiseModel()
+    if isinstance(model, gtsam.noiseModel.Robust):
+        return factor.cloneWithNewNoiseModel(model.noise())
+    return factor
+
+
 def innovation_test(a: np.ndarray, r: np.ndarray, p: np.ndarray, pfa_global: float = 0.2, pfa_local: float = 0.03,
                     min_keep: int = 0, max_reject: int | None = None) -> list[int]:
     """Global/local innovation tests with iterative exclusion of the largest local statistic.

@@ -75,6 +75,7 @@ import numpy as np
 
 from factors import gnss as fg
 from factors import motion as fm
+from fgo_nav.cycle_slip import _median     # np.median's value bit for bit, ~10x faster (test_detector_speed)
 from fgo_nav.errors import ConfigError
 from fgo_nav.gnss.geodesy import ecef_to_geodetic
 from fgo_nav.frames import ecef_R_enu, ecef_T_nav_pose, nav_R_body_to_rpy, rpy_to_nav_R_body
@@ -176,12 +177,17 @@ class GraphParams:
             reject more rows than this, the prediction (not the measurements) is taken to be at fault and the
             epoch is re-tested with its state covariance inflated, at most this many rows then rejected
             ([fde] max_rejections; None: off).
-        robust: None, "huber" or "cauchy" on the GNSS factors; robust_k: kernel parameter (whitened units).
+        robust: None, "huber" or "cauchy" on the GNSS factors; robust_k: kernel parameter (whitened units). The
+            FDE tests the rows without the kernel (``fde.plain_gaussian``); the accepted rows keep it.
         nlos_code_sigma_factor: code sigma multiplier of the channels the slip detector's C/N0 reflection screen
             suspects of NLOS reception ([gnss] nlos_code_sigma_factor; 1: off). Modes without phase run no
             detector and are unaffected. nlos_code_margin_db: for this, the screen's thresholds lowered by this
             much ([gnss] nlos_code_margin_db).
         batch_max_iterations: LM iterations.
+        batch_kernel_all_rows: batch with a ``robust`` kernel only: the forward pass (FDE, initial values) runs
+            on Gaussian rows and the smoother gets EVERY GNSS row under the kernel, the forward FDE's rejections
+            included: the kernel then down-weights at the converged state, where the innovation test had only
+            the prediction (simulated urban canyon: see ``[fde] robust_kernel_batch``).
         batch_ordering: elimination ordering of the batch solve with vehicle constraints: ``"metis"`` (computed in
             a child process, COLAMD when that fails: ``fgo_nav.estimators.ordering``; 1.6x faster LM at 1 h) or
             ``"colamd"``.
@@ -241,6 +247,7 @@ class GraphParams:
     nlos_code_sigma_factor: float = 1.0
     nlos_code_margin_db: float = 0.0
     batch_max_iterations: int = 100
+    batch_kernel_all_rows: bool = False
     batch_ordering: str = "metis"
     isam2_rekey_s: float | None = 30.0
 
@@ -335,16 +342,21 @@ def _code_fix(sat_pos: np.ndarray, meas: np.ndarray, x0: np.ndarray, w: np.ndarr
     """Tiny Gauss-Newton position + clock fix [m] (initialisation only)."""
     x = np.array(x0, float)
     clk = 0.0
+    # the design matrix's clock column and the weights do not change between iterations; the norms are
+    # numpy's own formulas (np.linalg.norm: sqrt of the summed squares; sqrt(x.x) for one vector)
+    h = np.empty((len(sat_pos), 4))
+    h[:, 3] = 1.0
+    sw = np.sqrt(w)
     for _ in range(n_iter):
         los = sat_pos - x
-        rho = np.linalg.norm(los, axis=1)
-        h = np.hstack([-los / rho[:, None], np.ones((len(rho), 1))])
+        rho = np.sqrt(np.add.reduce(los * los, axis=1))
+        h[:, :3] = -los / rho[:, None]
         r = meas - (rho + clk)
-        sw = np.sqrt(w)
         dx, *_ = np.linalg.lstsq(h * sw[:, None], r * sw, rcond=None)
         x += dx[:3]
         clk += dx[3]
-        if np.linalg.norm(dx[:3]) < 1e-4:
+        d3 = dx[:3]
+        if math.sqrt(d3.dot(d3)) < 1e-4:
             break
     return x, clk
 
@@ -397,6 +409,7 @@ class GraphBuilder:
         else:
             self._init_t = None
         self.geom = None
+        self._vf_memo = None            # (epoch, rover, base variance factors) of the epoch being built
 
     # -------------------------------------------------------------------------------------------
     def _setup_origin(self, epoch: GnssEpoch, x0: np.ndarray) -> None:
@@ -445,7 +458,9 @@ class GraphBuilder:
     def _mask(self, e: GnssEpoch) -> np.ndarray:
         p = self.p
         ok = np.asarray(e.sat_ok, bool).copy()
-        ok &= np.isin(np.asarray(e.systems), list(p.systems))
+        # set membership, not np.isin (~6 us an epoch): the same flags for str system letters
+        wanted = set(p.systems)
+        ok &= np.fromiter((s in wanted for s in np.asarray(e.systems).tolist()), bool, len(ok))
         ok &= np.asarray(e.el_rad) >= np.deg2rad(p.elevation_mask_deg)
         cn0 = np.asarray(e.cn0_dbhz, float)
         ok &= ~(np.isfinite(cn0) & (cn0 < p.cn0_mask_dbhz))
@@ -487,6 +502,7 @@ class GraphBuilder:
         """Build the increment of epoch ``i`` given the current estimate of the previous epoch."""
         p = self.p
         t = float(e.t_gps_s)
+        self._vf_memo = None
         j_init = self._init_row(t)
         ok = self._mask(e)
         if self.differential and e.has_base:
@@ -535,6 +551,8 @@ class GraphBuilder:
         pred_vel = None
         pred_bias = None
         pim = None
+        # the motion model's antenna position when the 30-m reset below moved the initial value away from it
+        rx_motion = None
         imu_factor_index = None
         if pose_mode:
             if first:
@@ -589,6 +607,7 @@ class GraphBuilder:
                 if init_pos is not None:
                     ant = self._antenna_ecef(pred_pose)
                     if np.linalg.norm(ant - init_pos) > p.init_reset_m:
+                        rx_motion = ant
                         pred_pose = gtsam.Pose3(pred_pose.rotation(), pred_pose.translation() +
                                                 self.R_en.T @ (init_pos - ant))
             if not shared_stop:
@@ -598,7 +617,7 @@ class GraphBuilder:
             ts[keys.x] = ts[keys.v] = ts[keys.b] = t
             rx0 = self._antenna_ecef(pred_pose)
             omega_b = self._gyro_at(t) - pred_bias.gyroscope()
-            vel_ecef0 = self.R_en @ (pred_vel + pred_pose.rotation().matrix() @ np.cross(omega_b, self.lever))
+            vel_ecef0 = self.R_en @ (pred_vel + pred_pose.rotation().matrix() @ _cross3(omega_b, self.lever))
         else:
             omega_b = np.zeros(3)
             if first:
@@ -626,6 +645,7 @@ class GraphBuilder:
                                          (keys.x, keys.v, keys.a), dt, q, lp))
                 proc["ca"] = (phi, q)
                 if init_pos is not None and np.linalg.norm(pos0 - init_pos) > p.init_reset_m:
+                    rx_motion = pos0
                     pos0 = init_pos
             values.insert(keys.x, np.asarray(pos0, float))
             values.insert(keys.v, np.asarray(vel0, float))
@@ -644,7 +664,11 @@ class GraphBuilder:
         if self.use_phase and use_base:
             prediction = None
             if self.prev_state is not None and not first:
-                prediction = MotionPrediction(rx0 - self.prev_state.pos_ecef_m, self._prediction_cov(proc))
+                # the motion model's displacement, not the jump to a reset initial value: that one carries the
+                # initialiser's error (a canyon DGNSS fix 30 m off) with the motion covariance (cm), and the slip
+                # detector anchored S on it (urban seed 0 at 169 s: 2 wrong integers on direct signals)
+                x_pred = rx0 if rx_motion is None else rx_motion
+                prediction = MotionPrediction(x_pred - self.prev_state.pos_ecef_m, self._prediction_cov(proc))
             decisions = self.slip_source(e, prediction) or {}
         code_sig = self._suspect_code_sigma(e, code_sig)
         clock_kind = "rx" if self.standalone_now else "sd"
@@ -653,7 +677,7 @@ class GraphBuilder:
         clk0 = None
         rx_fix = rx0
         if code_sel.any():
-            clk0 = float(np.median(code_meas[code_sel] - rho_rov[code_sel])) / C_MPS
+            clk0 = _median(code_meas[code_sel] - rho_rov[code_sel]) / C_MPS
             # a code-only fix of this epoch centres the weak clock and ambiguity priors (centring them on the
             # prediction would bias the estimate by the prediction error times the prior weight)
             fix_sel = code_sel & (np.asarray(e.systems) != "R")
@@ -806,19 +830,33 @@ class GraphBuilder:
             sgn = -1.0 if phase else 1.0
             d = (sgn * np.asarray(e.iono_m, float) + np.asarray(e.tropo_m, float)) - \
                 (sgn * np.asarray(b_io, float) + np.asarray(b_tr, float))
-            return np.nan_to_num(d)
+            return d if np.isfinite(d).all() else np.nan_to_num(d)
         if getattr(self, "_h_cache", None) is None or self._h_cache[0] is not e.base_pos_ecef_m:
             h_b = float(ecef_to_geodetic(np.asarray(e.base_pos_ecef_m, float))[2])
             h_r = float(ecef_to_geodetic(self.origin)[2])
             self._h_cache = (e.base_pos_ecef_m, h_b - h_r)
         dh = self._h_cache[1]
-        return np.nan_to_num(np.asarray(e.tropo_m, float)) * (1.0 - math.exp(-dh / 8400.0))
+        tr = np.asarray(e.tropo_m, float)
+        return (tr if np.isfinite(tr).all() else np.nan_to_num(tr)) * (1.0 - math.exp(-dh / 8400.0))
+
+    def _variance_factors(self, e: GnssEpoch, base: bool = True):
+        """Rover and (``base``) base variance factors of the epoch being built, computed once an epoch."""
+        m = getattr(self, "_vf_memo", None)
+        if m is None or m[0] is not e:
+            p = self.p
+            m = self._vf_memo = [e, fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg,
+                                                       p.noise.cn0_ref_dbhz), None]
+        if base and m[2] is None:
+            p = self.p
+            m[2] = fg.variance_factor(e.el_rad, e.base_cn0_dbhz if e.base_cn0_dbhz is not None else e.cn0_dbhz,
+                                      p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        return m[1], m[2]
 
     def _code_measurements(self, e: GnssEpoch, ok: np.ndarray, use_base: bool):
         """Code 'measured' values as the factors take them (rho + c clock form) and their sigmas."""
         p = self.p
         n = e.n
-        vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        vf, _ = self._variance_factors(e, base=False)
         code = np.asarray(e.code_m, float)
         fallback = self.differential and not use_base and self.standalone_now
         if self.differential and not fallback:
@@ -829,8 +867,7 @@ class GraphBuilder:
             bclk = np.zeros(n) if e.base_sat_clk_s is None else np.asarray(e.base_sat_clk_s, float)
             meas = (code + C_MPS * e.sat_clk_s) - (np.asarray(e.base_code_m, float) + C_MPS * bclk) + rho_b \
                 - self._sd_atmo(e)
-            vfb = fg.variance_factor(e.el_rad, e.base_cn0_dbhz if e.base_cn0_dbhz is not None else e.cn0_dbhz,
-                                     p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+            _, vfb = self._variance_factors(e)
             sig = p.noise.code_sigma_m * np.sqrt(vf + vfb)
         else:
             meas = code + C_MPS * np.asarray(e.sat_clk_s, float) - np.nan_to_num(e.iono_m) - np.nan_to_num(e.tropo_m)
@@ -938,7 +975,7 @@ class GraphBuilder:
     def _add_doppler(self, e, ok, keys, rx0, vel_ecef0, omega_b, rows):
         p = self.p
         sel = ok & np.isfinite(e.doppler_hz)
-        vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        vf, _ = self._variance_factors(e, base=False)
         o_key = self.current_key(O_KEY)
         sag_rate = fg.sagnac_rate_mps(np.asarray(e.sat_pos_ecef_m, float), np.asarray(e.sat_vel_ecef_mps, float),
                                       np.asarray(rx0, float), np.asarray(vel_ecef0, float))
@@ -968,9 +1005,7 @@ class GraphBuilder:
         sag_r = fg.sagnac_m(sat, np.asarray(rx0, float))
         sag_b = fg.sagnac_m(bsat, base)
         sd_m = ph_r - ph_b
-        vf = fg.variance_factor(e.el_rad, e.cn0_dbhz, p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
-        vfb = fg.variance_factor(e.el_rad, e.base_cn0_dbhz if e.base_cn0_dbhz is not None else e.cn0_dbhz,
-                                 p.noise.elev_threshold_deg, p.noise.cn0_ref_dbhz)
+        vf, vfb = self._variance_factors(e)
         var_sd = p.noise.phase_sigma_m ** 2 * (vf + vfb)
         systems = np.asarray(e.systems)
         bands = np.asarray(e.bands)
@@ -1100,6 +1135,11 @@ class GraphBuilder:
 
 
 
+def _cross3(a, b) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, written out (the same products and differences; np.cross costs ~15 us)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _skew(u) -> np.ndarray:
     return np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
 
@@ -1201,8 +1241,11 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     # the rows as one graph: one native call gives their keys here and their whitened Jacobian below (per-row
     # linearize/jacobian/keys calls and the Python loops over them cost ~0.5 ms an epoch)
     rows_graph = gtsam.NonlinearFactorGraph()
+    # with [fde] robust_kernel the test still sees the Gaussian rows (a kernel-linearised row is re-weighted:
+    # Cauchy caps every whitened innovation at k, and the test could never fire); the graph gets the kernel
+    plain = fde_mod.plain_gaussian if params.robust else None
     for row in inc.gnss:
-        rows_graph.add(row.factor)
+        rows_graph.add(row.factor if plain is None else plain(row.factor))
     row_keys = list(rows_graph.keyVector())
     row_key_set = set(row_keys)
     existing = [k for k in row_keys if not vals.exists(k)]
@@ -1349,7 +1392,7 @@ def _diffuse_epoch_state(pm: np.ndarray, idx: dict, keys: EpochKeys) -> np.ndarr
 
 def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParams, mode: str, solver: str,
                 init: Solution | None = None, slip_source=None, on_epoch=None, providers=None,
-                fix_hook=None) -> Solution:
+                fix_hook=None, slip_repair=None) -> Solution:
     """Factor-graph estimation of a campaign.
 
     Args:
@@ -1368,6 +1411,9 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         fix_hook: integer ambiguity resolution of the modes ``fixed-rtk``/``fixed-rtk-ins``
             (:class:`fgo_nav.estimators.graph_fixing.GraphFixHook`; a default one when None). Fixed epochs get
             quality 1; ``stats["ambiguity_fixing"]`` (and ``stats["batch_fixing"]`` for batch) report it.
+        slip_repair: :class:`fgo_nav.estimators.slip_fixing.SlipFixParams` to resolve the detector's float ties
+            (and new arcs) from the solver's marginals (float phase modes only; ``stats["graph_slip_repair"]``);
+            None: off.
 
     Returns:
         :class:`fgo_nav.records.Solution` with one row per epoch. ``std_enu_m`` comes from the marginal of
@@ -1389,6 +1435,11 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             fix_hook = graph_fixing.GraphFixHook(keep_phase_factors=solver == "batch")
     else:
         fix_hook = None
+    slip_hook = None
+    if slip_repair is not None and fix_hook is None and mode in PHASE_MODES:
+        from fgo_nav.estimators.slip_fixing import SlipFixHook
+
+        slip_hook = SlipFixHook(slip_repair, online=solver != "batch")
     builder = GraphBuilder(params, graph_fixing.FIXED_MODES.get(mode, mode), imu, init, slip_source, providers)
     if solver == "isam2":
         # the output is causal (the newest state, always in the re-eliminated top of the Bayes tree): do not
@@ -1415,8 +1466,10 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
     rejected = {"code": 0, "phase": 0, "doppler": 0}
     fde_list = []
     full_graph = gtsam.NonlinearFactorGraph() if solver == "batch" else None
+    kernel_all_rows = full_graph is not None and bool(params.robust) and params.batch_kernel_all_rows
     full_values = gtsam.Values() if solver == "batch" else None
     epoch_keys: list[EpochKeys] = []
+    nhc_candidates: list[int] = []      # batch: factor indices that can hold an NHC container
     n_sats = np.zeros(n, int)
     has_gnss = np.zeros(n, bool)
     state = None
@@ -1477,6 +1530,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                 # the graph starts at the first epoch that can be positioned; earlier ones stay unsolved (NaN)
                 skipped_start += 1
                 continue
+            if slip_hook is not None:
+                slip_hook.after_build(builder, inc, e)
             c1 = time.process_time()
             rej = _fde_filter(inc, online, builder, params) if params.fde else []
             c2 = time.process_time()
@@ -1496,7 +1551,7 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                     rejected[row.kind] += 1
                     fde_list.append({"t_gps_s": inc.t_gps_s, "sat": row.sat, "band": row.band, "kind": row.kind})
                     continue
-                g.add(row.factor)
+                g.add(fde_mod.plain_gaussian(row.factor) if kernel_all_rows else row.factor)
                 if row.kind != "doppler":
                     used_sats.add(row.sat)
             # new keys touched only by rejected rows must not enter without a factor: they always have a prior
@@ -1505,6 +1560,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             cpu["update"] += c3 - c2b
             if fix_hook is not None:
                 fix_hook.after_update(i, e, inc, online, builder, rej_set)
+            if slip_hook is not None:
+                slip_hook.after_update(i, inc.t_gps_s, online)
             state = _read_state(online, inc.keys, builder)
             builder.prev_state = state
             n_sats[i] = len(used_sats)
@@ -1514,7 +1571,15 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             cpu["read"] += time.process_time() - c3
             if full_graph is not None:
                 epoch_keys.append(inc.keys)   # batch only (rows rewritten after LM): online runs keep no per-epoch keys
-                full_graph.push_back(g)
+                # where this epoch's non-GNSS factors (the only possible NHC containers) land in the batch graph
+                nhc_candidates.extend(range(full_graph.size(), full_graph.size() + inc.factors.size()))
+                if kernel_all_rows:
+                    # the forward pass ran Gaussian; the smoother gets every row under the kernel
+                    full_graph.push_back(inc.factors)
+                    for row in inc.gnss:
+                        full_graph.add(row.factor)
+                else:
+                    full_graph.push_back(g)
                 full_values.insert(_forward_values(online, inc, state))
             else:
                 # the NHC specs (with their IMU samples, ~3 KB an epoch) serve the batch's LM only: an online run
@@ -1549,6 +1614,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                     "left unsolved, the graph starts at %.1f", skipped_start, float(epochs[skipped_start].t_gps_s))
     stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "solver_fallbacks": online.fallbacks,
              "timing_s": cpu, "unsolved_start_epochs": skipped_start}
+    if slip_hook is not None:
+        slip_hook.finish()
     if builder.n_code_suspects:
         stats["nlos_code_deweighted"] = builder.n_code_suspects   # code rows of reflection suspects
     if full_graph is not None:
@@ -1567,17 +1634,32 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             lm.setMaxIterations(int(params.batch_max_iterations))
             lm.iterationHook = lm_signal_hook   # Ctrl-C is raised between LM iterations, not after LM
             lm.setOrderingType("COLAMD")
+            # lambda shrinks by max(1/3, 1 - (2 rho - 1)^3) after a success instead of a fixed 10x: fewer
+            # rejected (Cholesky-failing) small lambdas after each accepted step (CPU of the LM, same inputs:
+            # 1 h 6.9 -> 6.5 s, urban 600 s 2.06 -> 1.71 and 1.60 -> 1.36 s; final errors lower, positions
+            # within 1e-7 m)
+            lm.setUseFixedLambdaFactor(False)
             ordering = None
+            job = None
             if params.batch_ordering == "metis":
-                from fgo_nav.estimators.ordering import guarded_metis_ordering
+                from fgo_nav.estimators.ordering import start_metis_ordering
 
-                ordering, child_cpu_s = guarded_metis_ordering(full_graph)
+                # the child orders the graph while this process finds the NHC slots and evaluates the initial
+                # error (neither changes the graph)
+                job = start_metis_ordering(full_graph)
+            try:
+                slots = nhc[0].nhc_slots(full_graph, nhc_candidates)
+                e0 = float(full_graph.error(full_values))
+            except BaseException:
+                if job is not None:
+                    job.cancel()
+                raise
+            if job is not None:
+                ordering, child_cpu_s = job.result()
                 # the child's CPU time is not in this process's process_time
                 cpu["ordering_child"] = child_cpu_s
             stats["batch_ordering"] = "metis" if ordering is not None else "colamd"
-            e0 = float(full_graph.error(full_values))
-            result, ninfo = optimize_with_nhc(full_graph, full_values, nhc[0].nhc_slots(full_graph), lm,
-                                              ordering=ordering)
+            result, ninfo = optimize_with_nhc(full_graph, full_values, slots, lm, ordering=ordering)
             stats["lm_iterations"] = int(sum(ninfo.lm_iterations))
             stats["nhc_rounds"] = len(ninfo.lm_iterations)
             stats["lm_initial_error"] = e0
@@ -1603,6 +1685,10 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                         "solve); raise [solver] max_iterations", stats["lm_iterations"],
                         int(params.batch_max_iterations))
         cpu["lm"] = time.process_time() - c_lm
+        if slip_hook is not None:
+            c_sr = time.process_time()
+            result, _ = slip_hook.after_batch(full_graph, result, params.batch_max_iterations)
+            cpu["slip_repair"] = time.process_time() - c_sr
         if fix_hook is not None:
             result, stats["batch_fixing"] = fix_hook.after_batch(full_graph, result, params.batch_max_iterations)
         if on_epoch is not None and getattr(on_epoch, "wants_ambiguities", False):
@@ -1634,6 +1720,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         stats["detected_stops"] = stops_report(sol.t_gps_s, [any(v.get(float(tt), False) for v in verdicts)
                                                              for tt in sol.t_gps_s])
     sol.runtime_s = time.perf_counter() - t_start
+    if slip_hook is not None:
+        stats["graph_slip_repair"] = slip_hook.report()
     sol.stats = stats
     return sol
 

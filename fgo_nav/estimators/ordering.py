@@ -51,19 +51,105 @@ def guarded_metis_ordering(graph: gtsam.NonlinearFactorGraph, timeout_s: float =
         small, ``fork`` is not available, or the child failed in any way; and the child's CPU time [s] (it
         is not in the parent's ``time.process_time``).
     """
+    return start_metis_ordering(graph, timeout_s, min_factors).result()
+
+
+class MetisJob:
+    """A METIS ordering being computed in a forked child (:func:`start_metis_ordering`); :meth:`result` waits.
+
+    The parent is free in between: the batch driver builds its NHC slots and evaluates the initial error while
+    the child orders the graph (on the 2-core machine that hides the child's ~0.5 s at 1 h). The graph must not
+    change before :meth:`result` (its keys are checked against the child's ordering).
+    """
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, pid: int | None = None, rfd: int | None = None,
+                 t0: float = 0.0, timeout_s: float = 120.0):
+        self.graph = graph
+        self._pid, self._rfd, self._t0, self._timeout_s = pid, rfd, t0, float(timeout_s)
+        self._result: tuple[gtsam.Ordering | None, float] | None = None if pid is not None else (None, 0.0)
+
+    def result(self) -> tuple[gtsam.Ordering | None, float]:
+        """(ordering or None, child CPU seconds), as :func:`guarded_metis_ordering` returns them."""
+        if self._result is None:
+            self._result = self._collect()
+        return self._result
+
+    def cancel(self) -> None:
+        """Kill and reap a child whose result is no longer wanted (the caller failed in between)."""
+        if self._result is None:
+            try:
+                os.kill(self._pid, signal.SIGKILL)
+            except OSError:
+                pass
+            os.close(self._rfd)
+            os.waitpid(self._pid, 0)
+            self._result = (None, 0.0)
+
+    def _collect(self) -> tuple[gtsam.Ordering | None, float]:
+        pid, rfd, t0 = self._pid, self._rfd, self._t0
+        chunks = []
+        ok = True
+        deadline = t0 + self._timeout_s
+        try:
+            while True:
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    ok = False
+                    break
+                ready, _, _ = select.select([rfd], [], [], left)
+                if not ready:
+                    ok = False
+                    break
+                b = os.read(rfd, 1 << 20)
+                if not b:
+                    break
+                chunks.append(b)
+        finally:
+            os.close(rfd)
+            if not ok:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except OSError:
+                    pass
+            _, status, usage = os.wait4(pid, 0)
+        child_cpu_s = float(usage.ru_utime + usage.ru_stime)
+        if not ok or not os.WIFEXITED(status) or os.WEXITSTATUS(status) != 0:
+            log.info("METIS ordering failed in its child process (%s); using COLAMD",
+                     "timeout" if not ok else f"wait status {status}")
+            return None, child_cpu_s
+        data = b"".join(chunks)
+        n = struct.unpack("<Q", data[:8])[0] if len(data) >= 8 else -1
+        if n < 0 or len(data) != 8 + 8 * n:
+            return None, child_cpu_s
+        keys = np.frombuffer(data[8:], dtype="<u8").astype(np.uint64)
+        if not np.array_equal(np.sort(keys), _graph_keys(self.graph)):
+            log.warning("METIS ordering is not a permutation of the graph's keys; using COLAMD")
+            return None, child_cpu_s
+        order = gtsam.Ordering()
+        for k in keys.tolist():
+            order.push_back(int(k))
+        log.debug("METIS ordering of %d keys in %.2f s wall, %.2f s CPU (child process)", n,
+                  time.perf_counter() - t0, child_cpu_s)
+        return order, child_cpu_s
+
+
+def start_metis_ordering(graph: gtsam.NonlinearFactorGraph, timeout_s: float = 120.0,
+                         min_factors: int = METIS_MIN_FACTORS) -> MetisJob:
+    """Fork the child of :func:`guarded_metis_ordering` and return at once; ``.result()`` collects it (same
+    arguments and the same outcomes, including None for a small graph or no ``fork``)."""
     if graph.size() < min_factors or not hasattr(os, "fork"):
-        return None, 0.0
+        return MetisJob(graph)
     try:
         rfd, wfd = os.pipe()
     except OSError:
-        return None, 0.0
+        return MetisJob(graph)
     t0 = time.perf_counter()
     try:
         pid = os.fork()
     except OSError:
         os.close(rfd)
         os.close(wfd)
-        return None, 0.0
+        return MetisJob(graph)
     if pid == 0:  # child: compute, send the keys, leave without running any Python clean-up
         code = 1
         try:
@@ -81,47 +167,4 @@ def guarded_metis_ordering(graph: gtsam.NonlinearFactorGraph, timeout_s: float =
         finally:
             os._exit(code)
     os.close(wfd)
-    chunks = []
-    ok = True
-    deadline = t0 + timeout_s
-    try:
-        while True:
-            left = deadline - time.perf_counter()
-            if left <= 0:
-                ok = False
-                break
-            ready, _, _ = select.select([rfd], [], [], left)
-            if not ready:
-                ok = False
-                break
-            b = os.read(rfd, 1 << 20)
-            if not b:
-                break
-            chunks.append(b)
-    finally:
-        os.close(rfd)
-        if not ok:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
-        _, status, usage = os.wait4(pid, 0)
-    child_cpu_s = float(usage.ru_utime + usage.ru_stime)
-    if not ok or not os.WIFEXITED(status) or os.WEXITSTATUS(status) != 0:
-        log.info("METIS ordering failed in its child process (%s); using COLAMD",
-                    "timeout" if not ok else f"wait status {status}")
-        return None, child_cpu_s
-    data = b"".join(chunks)
-    n = struct.unpack("<Q", data[:8])[0] if len(data) >= 8 else -1
-    if n < 0 or len(data) != 8 + 8 * n:
-        return None, child_cpu_s
-    keys = np.frombuffer(data[8:], dtype="<u8").astype(np.uint64)
-    if not np.array_equal(np.sort(keys), _graph_keys(graph)):
-        log.warning("METIS ordering is not a permutation of the graph's keys; using COLAMD")
-        return None, child_cpu_s
-    order = gtsam.Ordering()
-    for k in keys.tolist():
-        order.push_back(int(k))
-    log.debug("METIS ordering of %d keys in %.2f s wall, %.2f s CPU (child process)", n,
-              time.perf_counter() - t0, child_cpu_s)
-    return order, child_cpu_s
+    return MetisJob(graph, pid, rfd, t0, timeout_s)
