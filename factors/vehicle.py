@@ -1073,6 +1073,7 @@ class VehicleConstraintProvider:
         self.share_stop_states = bool(share_stop_states)
         self._pre: dict[int, tuple] = {}    # epoch -> detection made by shares_stop_state before its keys existed
         self.n_shared = 0
+        self.n_late_dropped = 0     # late stop factors dropped: their keys older than the solver keeps
         self._prev_keys: tuple[int, int] | None = None
         self._tied: set[int] = set()
         # epoch times of the campaign when known (the pipeline sets them): IMU-rate NHC rows are then built for
@@ -1162,6 +1163,7 @@ class VehicleConstraintProvider:
         if imu is None or getattr(keys, "b", None) is None or not getattr(keys, "pose", True):
             return []
         t = float(t_gps_s)
+        max_age = float(getattr(builder, "window_age_s", np.inf))
         pre = self._pre.pop(int(i), None)
         shared = bool(pre is not None and pre[2])
         if shared:
@@ -1195,7 +1197,7 @@ class VehicleConstraintProvider:
             self.stationary[t] = True
             out = []
             for d in late:
-                out += self._late_factors(d)
+                out += self._late_factors(d, t, max_age)
             out += epoch_constraints(keys.x, keys.v, keys.b, None, None, True, gyro_mean_radps=gyro_mean,
                                      interval_s=interval, gyro_noise_density=self.gyro_noise_density,
                                      params=self.params, nhc=False, zupt=self.zupt,
@@ -1231,18 +1233,26 @@ class VehicleConstraintProvider:
         for old in [j for j in self._info if j < int(i) - 30]:
             del self._info[old]
         for d in late:   # stop epochs confirmed now: their ZUPT/ZARU on the (existing) keys of epoch d
-            out += self._late_factors(d)
+            out += self._late_factors(d, t, max_age)
         if con.nhc is not None:
             out.append(con.nhc)
             self.nhc_specs.append(con.nhc_spec)
         return out
 
-    def _late_factors(self, d: int) -> list:
-        """ZUPT/ZARU of stop epoch ``d`` confirmed late (creep test at the arrival end), on its existing keys."""
+    def _late_factors(self, d: int, t_now: float | None = None, max_age_s: float = np.inf) -> list:
+        """ZUPT/ZARU of stop epoch ``d`` confirmed late (creep test at the arrival end), on its existing keys.
+
+        The epoch is flagged stationary either way; its factors are dropped when it is older than
+        ``max_age_s`` at ``t_now`` (the builder's ``window_age_s``: a fixed-lag window shorter than the
+        confirmation delay has already marginalised its keys, and a factor on them fails the update).
+        """
         if d not in self._info:
             return []
         xk, vk, bk, gm, iv = self._info[d]
         self.stationary[self._edge.t[d]] = True
+        if t_now is not None and t_now - float(self._edge.t[d]) > max_age_s:
+            self.n_late_dropped += 1
+            return []
         return epoch_constraints(xk, vk, bk, None, None, True, gyro_mean_radps=gm, interval_s=iv,
                                  gyro_noise_density=self.gyro_noise_density, params=self.params, nhc=False,
                                  zupt=self.zupt, zaru=self.zaru and gm is not None).factors

@@ -1456,6 +1456,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         online = FixedLagSolver(lag, isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None,
                                                   find_unused_factor_slots=fix_hook is None))
     builder.max_key_age_s = online.max_key_age_s
+    # keys older than this may be marginalised already (fixed-lag windows only): late factors must skip them
+    builder.window_age_s = online.max_key_age_s if isinstance(online, FixedLagSolver) else math.inf
     if solver == "isam2" and fix_hook is None and params.isam2_rekey_s:
         # full history: keep every variable's factor list short (GraphBuilder._rekey_constants)
         builder.rekey_s = float(params.isam2_rekey_s)
