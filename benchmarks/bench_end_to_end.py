@@ -9,7 +9,9 @@ the process) separately:
 * solve: the initialiser (``spp.solve_dgnss``/``solve_standalone``), the estimator (``graph.solve_graph`` with its
   ``stats["timing_s"]`` CPU split, or the EKF), the events.csv scoring of the slip decisions, the rest;
 * write_results: metrics (``evaluate``), plots, the rest (solution files);
-* run_other: what ``run`` does outside those (the row-by-row writer of the forward pass, ...).
+* run_other: what ``run`` does outside those (the row-by-row writer of the forward pass, ...);
+* the CPU of the child processes (``os.times``: the slip-detector prefetch worker, the forked initialiser, the
+  METIS ordering), printed apart: they run on the second core.
 
 The wrappers replace module attributes, so they time the code path the pipeline really takes. For the batch
 solver the NHC outer-loop rounds and LM iterations of each run are printed too (``stats["nhc_rounds"]``). The figures of
@@ -148,6 +150,10 @@ def _child(a) -> dict:
         else:
             res = job()
         add("run", time.perf_counter() - w0, time.process_time() - c0)
+        # CPU of the reaped child processes (slip-detector prefetch, forked initialiser, METIS ordering): on the
+        # second core, not in the process_time column
+        ct = os.times()
+        extra["children_cpu_s"] = ct.children_user + ct.children_system
         h = (getattr(res, "metrics", None) or {}).get("horizontal_error_m", {})
         extra["h_p50_m"] = h.get("p50")
         extra["h_p95_m"] = h.get("p95")
@@ -276,6 +282,10 @@ def main(argv=None) -> None:
         print("solve_graph stats['timing_s'] (CPU, medians): " + ", ".join(
             f"{k} {statistics.median(t.get(k, 0.0) for t in timing):.2f}" for k in keys
             if isinstance(timing[0][k], (int, float))))
+    kids = [r["children_cpu_s"] for r in runs if r.get("children_cpu_s") is not None]
+    if kids:
+        print(f"child processes (slip-detector prefetch, forked initialiser, METIS), CPU median "
+              f"{statistics.median(kids):.2f} s: on the second core, not in the CPU column")
     r0 = runs[0]
     if "nhc_rounds" in r0:
         print("batch NHC rounds per run: " + ", ".join(str(r.get("nhc_rounds")) for r in runs)
