@@ -25,7 +25,9 @@ ENABLED = True
 TIMEOUT_S = 600.0
 
 
-def _reap(state: dict, kill: bool) -> None:
+def reap_child(state: dict, kill: bool) -> None:
+    """Close ``state["rfd"]``, wait for ``state["pid"]`` (SIGKILL first when ``kill`` and it still runs), record
+    its exit status and CPU time in ``state`` (idempotent; also used by :mod:`fgo_nav.slip_prefetch`)."""
     rfd, pid = state.get("rfd"), state.get("pid")
     state["rfd"] = state["pid"] = None
     if rfd is not None:
@@ -88,7 +90,7 @@ class ForkedCall:
                 os._exit(code)
         os.close(wfd)
         self._st.update(rfd=rfd, pid=pid)
-        weakref.finalize(self, _reap, self._st, True)
+        weakref.finalize(self, reap_child, self._st, True)
 
     @property
     def child_cpu_s(self) -> float:
@@ -97,7 +99,7 @@ class ForkedCall:
     def cancel(self) -> None:
         """Stop the child (its result is not wanted)."""
         self._done = True
-        _reap(self._st, True)
+        reap_child(self._st, True)
 
     def result(self):
         """The child's value, or ``fn(*args)`` computed here when the child gave none."""
@@ -113,7 +115,7 @@ class ForkedCall:
                     if not select.select([rfd], [], [], TIMEOUT_S)[0]:
                         log.warning("forked call: no answer from the child in %.0f s; computing here", TIMEOUT_S)
                         parts = []
-                        _reap(self._st, True)
+                        reap_child(self._st, True)
                         break
                     b = os.read(rfd, 1 << 22)
                     if not b:
@@ -122,7 +124,7 @@ class ForkedCall:
                 blob = b"".join(parts)
             except OSError:
                 blob = None
-        _reap(self._st, False)
+        reap_child(self._st, False)
         st = self._st.get("status")
         if blob and st is not None and os.WIFEXITED(st) and os.WEXITSTATUS(st) == 0:
             try:

@@ -37,6 +37,7 @@ import weakref
 import numpy as np
 
 from .cycle_slip import CycleSlipDetector, _Side
+from .forked import reap_child
 
 log = logging.getLogger(__name__)
 
@@ -157,23 +158,7 @@ def _worker(expected, params, wfd: int) -> None:
 
 def _reap(state: dict) -> None:
     """Close the pipe, stop the worker if it still runs, collect its CPU time (idempotent)."""
-    rfd, pid = state.get("rfd"), state.get("pid")
-    state["rfd"] = state["pid"] = None
-    if rfd is not None:
-        try:
-            os.close(rfd)
-        except OSError:
-            pass
-    if pid is None:
-        return
-    try:
-        got, status, usage = os.wait4(pid, os.WNOHANG)
-        if got == 0:
-            os.kill(pid, signal.SIGKILL)
-            got, status, usage = os.wait4(pid, 0)
-        state["child_cpu_s"] = float(usage.ru_utime + usage.ru_stime)
-    except (ChildProcessError, OSError):
-        pass
+    reap_child(state, kill=True)
 
 
 class PrefetchDetector(CycleSlipDetector):
