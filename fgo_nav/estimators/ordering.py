@@ -19,12 +19,13 @@ import faulthandler
 import logging
 import os
 import select
-import signal
 import struct
 import time
 
 import gtsam
 import numpy as np
+
+from fgo_nav.forked import reap_child
 
 log = logging.getLogger(__name__)
 
@@ -77,12 +78,7 @@ class MetisJob:
     def cancel(self) -> None:
         """Kill and reap a child whose result is no longer wanted (the caller failed in between)."""
         if self._result is None:
-            try:
-                os.kill(self._pid, signal.SIGKILL)
-            except OSError:
-                pass
-            os.close(self._rfd)
-            os.waitpid(self._pid, 0)
+            reap_child({"rfd": self._rfd, "pid": self._pid}, kill=True)
             self._result = (None, 0.0)
 
     def _collect(self) -> tuple[gtsam.Ordering | None, float]:
@@ -105,15 +101,11 @@ class MetisJob:
                     break
                 chunks.append(b)
         finally:
-            os.close(rfd)
-            if not ok:
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except OSError:
-                    pass
-            _, status, usage = os.wait4(pid, 0)
-        child_cpu_s = float(usage.ru_utime + usage.ru_stime)
-        if not ok or not os.WIFEXITED(status) or os.WEXITSTATUS(status) != 0:
+            state = {"rfd": rfd, "pid": pid}
+            reap_child(state, kill=not ok)
+        child_cpu_s = state.get("child_cpu_s", 0.0)
+        status = state.get("status")
+        if not ok or status is None or not os.WIFEXITED(status) or os.WEXITSTATUS(status) != 0:
             log.info("METIS ordering failed in its child process (%s); using COLAMD",
                      "timeout" if not ok else f"wait status {status}")
             return None, child_cpu_s
