@@ -38,6 +38,9 @@ from fgo_nav.errors import ConfigError
 
 from fuzz_util import DATA_DIR, CaseFile, FuzzStats, cases_per_reader, check_error, make_case, run_guarded
 
+# A reader that warns (overflow, invalid value) on hostile input is as wrong as one that crashes.
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
 CI_CASES = 10_000
 SEED_NAME = "config.toml"
 INPUT_SEEDS = ("obs_v3_ucr.obs", "obs_v2_walk.obs", "nav_v3_ucr.nav", "nav_v2_walk.nav", "imu_fgo.csv",

@@ -34,6 +34,9 @@ from fgo_nav.io.reference import read_reference
 from fuzz_util import (DATA_DIR, HOSTILE_NUMBERS, Case, CaseFile, FuzzStats, all_finite_or_nan, cases_per_reader,
                        check_error, line_near_change, make_case, run_guarded)
 
+# A reader that warns (overflow, invalid value) on hostile input is as wrong as one that crashes.
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
 CI_CASES = 10_000
 T_REF_UCR = 2113 * 604800.0 + 5784.0          # UCR data: GPS week 2113 (2020-07-12)
 T_REF_HK = 2108 * 604800.0 + 270149.0         # UrbanNav TST: GPS week 2108 (2020-06-03)

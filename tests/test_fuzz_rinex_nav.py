@@ -30,6 +30,9 @@ from fgo_nav.io.rinex_nav import read_rinex_nav
 from fuzz_util import (DATA_DIR, Case, CaseFile, FuzzStats, HOSTILE_NUMBERS, cases_per_reader, check_error,
                        make_case, run_guarded)
 
+# A reader that warns (overflow, invalid value) on hostile input is as wrong as one that crashes.
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
 SEEDS = ("nav_v3_ucr.nav", "nav_v3_hk_glo.nav", "nav_v2_walk.nav")
 CI_CASES = 10_000
 WEEK_S = 604800.0

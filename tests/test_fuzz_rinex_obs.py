@@ -32,6 +32,9 @@ from fgo_nav.io.rinex_obs import read_rinex_obs
 from fuzz_util import (DATA_DIR, Case, CaseFile, FuzzStats, all_finite_or_nan, cases_per_reader, check_error,
                        make_case, run_guarded)
 
+# A reader that warns (overflow, invalid value) on hostile input is as wrong as one that crashes.
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
 SEEDS = (("obs_v3_ucr.obs", ("L1",)), ("obs_v2_walk.obs", ("L1", "L2")))
 CI_CASES = 10_000
 _V2_EPOCH = re.compile(rb"^ [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d[ \d]{2}\d\.\d{7}  \d")

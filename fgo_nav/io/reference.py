@@ -453,7 +453,7 @@ def _read_csv(path: Path, lines: list[str], fmt: ReferenceFormat, preset: str, t
     if not np.all((radius >= 6.0e6) & (radius <= 7.0e6)):     # written so that NaN fails too
         i = int(np.flatnonzero(~((radius >= 6.0e6) & (radius <= 7.0e6)))[0])
         raise InputFileError(path, f"position {pos[i].tolist()} is not near the Earth's surface (ECEF radius "
-                                   f"{np.linalg.norm(pos[i]):.0f} m): wrong columns or units?", line_nos[i])
+                                   f"{radius[i]:.0f} m): wrong columns or units?", line_nos[i])
 
     def optional3(roles, scale=1.0):
         if all(r in idx for r in roles):
