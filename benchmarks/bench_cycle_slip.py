@@ -10,6 +10,8 @@ detector against events.csv with and without aiding (:func:`fgo_nav.slip_report.
 seeds (default 0,1). ``--no-screen``: the same with the C/N0 reflection screen off (the detector of two sessions
 ago); ``--no-steady``: without the integer repair inside steady reflections (the previous session's).
 ``--ucr``: decision counts of the three methods on the first 600 epochs of the real ucr drive.
+``--delayed S``: the campaigns (and ucr) with the delayed repair on (``delayed_repair_s = S``): also prints the
+delayed repairs on the >= 5 slip-free slips (exact / wrong, per class) and the combined exact rate.
 """
 
 from __future__ import annotations
@@ -30,10 +32,10 @@ from test_cycle_slip import SlipSim, random_slips  # noqa: E402
 
 
 def bench(n_sats: int = 20, n_epochs: int = 600, aiding: bool = True, p_slip: float = 0.02,
-          p_burst: float = 0.05, seed: int = 0, give_position: bool = True) -> np.ndarray:
+          p_burst: float = 0.05, seed: int = 0, give_position: bool = True, delayed_s: float = 0.0) -> np.ndarray:
     sim = SlipSim(seed, n_sats=n_sats)
     rng = np.random.default_rng(seed + 1)
-    det = CycleSlipDetector(CycleSlipParams(inertial_aiding=aiding))
+    det = CycleSlipDetector(CycleSlipParams(inertial_aiding=aiding, delayed_repair_s=delayed_s))
     z, zi = np.zeros(n_sats), np.zeros(n_sats, int)
     epochs = []
     ep = sim.observe(z, z, zi, zi)
@@ -56,12 +58,12 @@ def bench(n_sats: int = 20, n_epochs: int = 600, aiding: bool = True, p_slip: fl
     return np.array(times[1:]) * 1e3, np.array(cpu[1:]) * 1e3
 
 
-def main() -> None:
+def main(delayed_s: float = 0.0) -> None:
     for label, kw in [("20 sats, aided, slips 2%/epoch + bursts", dict(aiding=True)),
                       ("20 sats, unaided", dict(aiding=False)),
                       ("20 sats, aided, no slips", dict(aiding=True, p_slip=0.0, p_burst=0.0)),
                       ("20 sats, aided, code position fallback", dict(aiding=True, give_position=False))]:
-        ms, cpu_ms = bench(**kw)
+        ms, cpu_ms = bench(**kw, delayed_s=delayed_s)
         print(f"{label:42s} wall median {np.median(ms):.3f} ms  p95 {np.percentile(ms, 95):.3f} ms | "
               f"CPU median {np.median(cpu_ms):.3f} ms  p95 {np.percentile(cpu_ms, 95):.3f} ms")
 
@@ -71,7 +73,7 @@ def _ratio(a, b) -> str:
 
 
 def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0, screen: bool = True,
-                  steady: bool = True) -> None:
+                  steady: bool = True, delayed_s: float = 0.0) -> None:
     """Detection, false alarms (direct and reflected signals apart) and repair on simulated campaigns
     (``steady=False``: no integer repair inside a steady reflection, the previous session's detector)."""
     from fgo_nav.sim.campaign import simulate_campaign
@@ -87,6 +89,8 @@ def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0, scree
                                              nlos_base_drop_db=None, suspect_in_s=True)
                 if not steady:
                     off["nlos_steady_cn0_db"] = None
+                if delayed_s > 0.0:
+                    off["delayed_repair_s"] = delayed_s
                 r, _ = run_on_simulation(d, aided=aided, params=CycleSlipParams(inertial_aiding=aided, **off))
                 clean = r["satellite_epochs"] - r["injected"]
                 nlos_clean = r["nlos_satellite_epochs"] - r["nlos_injected"]
@@ -107,9 +111,16 @@ def sim_campaigns(out_root: Path, seeds=(0, 1), duration_s: float = 600.0, scree
                       f"direct-signal epochs on a tight chain with a wrong integer "
                       f"{_ratio(r['chain_los_wrong'], r['chain_los_epochs'])}; "
                       f"{r['ms_per_epoch_median']:.2f} ms/epoch", flush=True)
+                if delayed_s > 0.0:
+                    print(f"    delayed repair {delayed_s:g} s: >=5 slip-free exact {r['ge5_delayed_exact']} (direct "
+                          f"{r['ge5_delayed_los_exact']}, steady {r['ge5_delayed_steady_exact']}, onset/end "
+                          f"{r['ge5_delayed_transition_exact']}), wrong {r['ge5_delayed_wrong']}; combined exact "
+                          f"{_ratio(r['ge5_combined_exact'], r['ge5_detected'])}, wrong {r['ge5_combined_wrong']}; "
+                          f"all delayed repairs {r['delayed_repairs']} (exact {r['delayed_exact']}, wrong "
+                          f"{r['delayed_wrong']})", flush=True)
 
 
-def ucr_counts(n_epochs: int = 600) -> None:
+def ucr_counts(n_epochs: int = 600, delayed_s: float = 0.0) -> None:
     """New arcs, float ties and repairs per method on the first epochs of the real ucr drive."""
     import tempfile
 
@@ -126,7 +137,7 @@ def ucr_counts(n_epochs: int = 600) -> None:
         p.write_text(toml)
         epochs = load_campaign(load_config(p)).epochs[:n_epochs]
     for method in ("csdr", "lli-only", "reset"):
-        det = CycleSlipDetector(CycleSlipParams(method=method))
+        det = CycleSlipDetector(CycleSlipParams(method=method, delayed_repair_s=delayed_s))
         c = dict(all_new=0, all_float=0, usable=0, new=0, float=0, repaired_nonzero=0, lli=0)
         for ep in epochs:
             d = det.process(ep)
@@ -143,13 +154,16 @@ def ucr_counts(n_epochs: int = 600) -> None:
         print(f"ucr first {len(epochs)} epochs, {method}: all channels: {c['all_new']} new arcs, {c['all_float']} "
               f"float ties; healthy channels ({c['usable']} channel-epochs): {c['new']} new arcs, {c['float']} float, "
               f"{c['repaired_nonzero']} integer-repaired slips, {c['lli']} LLI-flagged; case b epochs "
-              f"{det.stats.get('case_b', 0)}", flush=True)
+              f"{det.stats.get('case_b', 0)}"
+              + (f"; delayed repairs {len(det.delayed_repairs)} (integers "
+                 f"{[r['integer'] for r in det.delayed_repairs]})" if delayed_s > 0.0 else ""), flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    delayed = float(sys.argv[sys.argv.index("--delayed") + 1]) if "--delayed" in sys.argv else 0.0
+    main(delayed)
     if "--ucr" in sys.argv:
-        ucr_counts()
+        ucr_counts(delayed_s=delayed)
     if "--sim" in sys.argv or "--sim-dir" in sys.argv:
         import tempfile
 
@@ -158,7 +172,8 @@ if __name__ == "__main__":
         seeds = (tuple(int(x) for x in sys.argv[sys.argv.index("--seeds") + 1].split(","))
                  if "--seeds" in sys.argv else (0, 1))
         if "--sim-dir" in sys.argv:
-            sim_campaigns(Path(sys.argv[sys.argv.index("--sim-dir") + 1]), seeds=seeds, screen=screen, steady=steady)
+            sim_campaigns(Path(sys.argv[sys.argv.index("--sim-dir") + 1]), seeds=seeds, screen=screen, steady=steady,
+                          delayed_s=delayed)
         else:
             with tempfile.TemporaryDirectory() as tmp:
-                sim_campaigns(Path(tmp), seeds=seeds, screen=screen, steady=steady)
+                sim_campaigns(Path(tmp), seeds=seeds, screen=screen, steady=steady, delayed_s=delayed)

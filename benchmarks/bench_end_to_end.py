@@ -18,7 +18,12 @@ solver the NHC outer-loop rounds and LM iterations of each run are printed too (
 the repetitions are reduced to medians (per stage). Usage::
 
     python3 benchmarks/bench_end_to_end.py [--campaign /tmp/lead/os1h] [--config config_gej.toml] [--repeat 3]
-        [--mode float-rtk-ins] [--solver batch] [--no-plots] [--profile FILE] [--json FILE]
+        [--mode float-rtk-ins] [--solver batch] [--batch-forward fixed-lag|ekf|both] [--no-plots]
+        [--profile FILE] [--json FILE]
+
+``--batch-forward`` sets ``[solver] batch_forward`` (the batch's forward pass, default the configuration's);
+``both`` alternates the two in the repetitions (fixed-lag, ekf, fixed-lag, ... : the same machine conditions
+for both sides) and prints the medians of each side.
 
 Without the campaign directory the 1-h open-sky campaign is simulated there first (seed 0) and a configuration
 restricted to G/E/J (18 satellites an epoch) is written beside it. The machine is shared: quote the CPU column,
@@ -133,8 +138,13 @@ def _child(a) -> dict:
     from fgo_nav.io import rinex_obs
     rinex_obs.read_rinex_obs = wrap_obs(rinex_obs.read_rinex_obs)
 
+    import dataclasses
+
+    # Config and its sections are frozen dataclasses: replace the section
     if a.no_plots:
-        cfg.output.plots = False
+        object.__setattr__(cfg, "output", dataclasses.replace(cfg.output, plots=False))
+    if a.batch_forward:
+        object.__setattr__(cfg, "solver", dataclasses.replace(cfg.solver, batch_forward=a.batch_forward))
     with tempfile.TemporaryDirectory(prefix="bench_e2e_") as out:
         w0, c0 = time.perf_counter(), time.process_time()
         job = (lambda: _load_and_initialise(pipeline, cfg, a.mode)) if a.load_only else (
@@ -155,8 +165,8 @@ def _child(a) -> dict:
         ct = os.times()
         extra["children_cpu_s"] = ct.children_user + ct.children_system
         h = (getattr(res, "metrics", None) or {}).get("horizontal_error_m", {})
-        extra["h_p50_m"] = h.get("p50")
-        extra["h_p95_m"] = h.get("p95")
+        for q in ("p50", "p68", "p95", "p99"):
+            extra[f"h_{q}_m"] = h.get(q)
     acc["imports"] = list(imports)
 
     def rest(parent, children):
@@ -214,7 +224,8 @@ def _ensure_campaign(campaign: Path, config_name: str) -> Path:
 def _run_child(a, cfg_path: Path, profile: str | None) -> dict:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--config", str(cfg_path)]
-    for opt, val in (("--mode", a.mode), ("--solver", a.solver), ("--profile", profile)):
+    for opt, val in (("--mode", a.mode), ("--solver", a.solver), ("--profile", profile),
+                     ("--batch-forward", a.batch_forward)):
         if val:
             cmd += [opt, val]
     for flag, on in (("--no-plots", a.no_plots), ("--load-only", a.load_only)):
@@ -241,6 +252,8 @@ def main(argv=None) -> None:
     ap.add_argument("--repeat", type=int, default=1, help="runs, each in a fresh process; medians are printed")
     ap.add_argument("--mode", default=None, help="default: the configuration's [solver] mode")
     ap.add_argument("--solver", default=None, help="default: the configuration's [solver] kind")
+    ap.add_argument("--batch-forward", default=None, choices=("fixed-lag", "ekf", "both"),
+                    help="[solver] batch_forward (default: the configuration's); both: alternate the two")
     ap.add_argument("--no-plots", action="store_true", help="skip the plots even if the configuration asks")
     ap.add_argument("--load-only", action="store_true",
                     help="only load_campaign and the initialiser (no estimator, nothing written)")
@@ -256,16 +269,36 @@ def main(argv=None) -> None:
     if not cfg_path.is_absolute() and not cfg_path.exists():
         cfg_path = a.campaign / cfg_path
     cfg_path = cfg_path.resolve()
-    print(f"config {cfg_path}; mode {a.mode or '(config)'}, solver {a.solver or '(config)'}; "
-          f"{a.repeat} run(s), each in a fresh process; machine load before: {_load_avg()}", flush=True)
-    runs = []
+    print(f"config {cfg_path}; mode {a.mode or '(config)'}, solver {a.solver or '(config)'}, batch forward "
+          f"{a.batch_forward or '(config)'}; {a.repeat} run(s), each in a fresh process; machine load before: "
+          f"{_load_avg()}", flush=True)
+    sides = ["fixed-lag", "ekf"] if a.batch_forward == "both" else [a.batch_forward]
+    by_side: dict = {sd: [] for sd in sides}
     for i in range(a.repeat):
-        r = _run_child(a, cfg_path, a.profile if i == 0 else None)
-        runs.append(r)
-        st = r["stages"]
-        print(f"  run {i + 1}: total wall {st['run'][0] + st['imports'][0]:.2f} s, CPU "
-              f"{st['run'][1] + st['imports'][1]:.2f} s (load {st['load_campaign'][1]:.2f}, solve "
-              f"{st.get('solve', [0.0, 0.0])[1]:.2f} CPU s)", flush=True)
+        for sd in sides:
+            r = _run_child(argparse.Namespace(**{**vars(a), "batch_forward": sd}), cfg_path,
+                           a.profile if i == 0 and sd == sides[0] else None)
+            by_side[sd].append(r)
+            st = r["stages"]
+            print(f"  run {i + 1}{' (' + sd + ')' if len(sides) > 1 else ''}: total wall "
+                  f"{st['run'][0] + st['imports'][0]:.2f} s, CPU {st['run'][1] + st['imports'][1]:.2f} s (load "
+                  f"{st['load_campaign'][1]:.2f}, solve {st.get('solve', [0.0, 0.0])[1]:.2f} CPU s)", flush=True)
+    meds = {}
+    for sd in sides:
+        if len(sides) > 1:
+            print(f"\n=== batch forward {sd}")
+        meds[sd] = _report(by_side[sd])
+    if a.profile:
+        print(f"profile of run 1 in {a.profile}")
+    if a.json:
+        out = {"config": str(cfg_path), "runs": by_side[sides[0]], "medians": meds[sides[0]]}
+        if len(sides) > 1:
+            out = {"config": str(cfg_path), "sides": {sd: {"runs": by_side[sd], "medians": meds[sd]} for sd in sides}}
+        Path(a.json).write_text(json.dumps(out, indent=1))
+
+
+def _report(runs: list) -> dict:
+    """Print the medians of ``runs`` (one configuration); returns them."""
     names = [n for n in ORDER if any(n in r["stages"] for r in runs)]
     names += sorted({n for r in runs for n in r["stages"]} - set(names))
     med = {n: [statistics.median(r["stages"][n][k] for r in runs if n in r["stages"]) for k in (0, 1)]
@@ -291,11 +324,9 @@ def main(argv=None) -> None:
         print("batch NHC rounds per run: " + ", ".join(str(r.get("nhc_rounds")) for r in runs)
               + "; LM iterations: " + ", ".join(str(r.get("lm_iterations")) for r in runs))
     print(f"epochs {r0.get('n_rover_epochs')}, mean channels/epoch {r0.get('mean_channels', 0):.1f}; "
-          f"horizontal error p50 {r0.get('h_p50_m')}, p95 {r0.get('h_p95_m')} m; machine load after: {_load_avg()}")
-    if a.profile:
-        print(f"profile of run 1 in {a.profile}")
-    if a.json:
-        Path(a.json).write_text(json.dumps({"config": str(cfg_path), "runs": runs, "medians": med}, indent=1))
+          f"horizontal error (run 1) p50 {r0.get('h_p50_m')}, p68 {r0.get('h_p68_m')}, p95 {r0.get('h_p95_m')}, p99 "
+          f"{r0.get('h_p99_m')} m; machine load after: {_load_avg()}")
+    return med
 
 
 if __name__ == "__main__":

@@ -178,6 +178,11 @@ class GnssConfig:
         frequencies: bands used (L1, L2, L5).
         elevation_mask_deg: paper: 10 deg.
         cn0_mask_dbhz: paper: 35 dB-Hz.
+        phase_cn0_mask_dbhz: C/N0 mask of the carrier phase alone in the estimators with phase [dB-Hz]; code and
+            Doppler keep ``cn0_mask_dbhz``. None (default): ``cn0_mask_dbhz``. A steady reflection's phase
+            carries a constant excess path that its float ambiguity absorbs (the cycle-slip detector breaks or
+            ties the arc where it changes), and in a street canyon most reflected channels sit at 25-33 dB-Hz.
+            The phase keeps the C/N0-elevation weighting (28 dB-Hz: 7.1 x ``phase_sigma_m``).
         elevation_weight_threshold_deg: T_elev of the elevation factor; paper: 25 deg.
         weighting: ``cn0-elevation`` (default), ``elevation``, ``cn0`` or ``none``.
         cn0_ref_dbhz: C/N0 at and above which the sigma applies unscaled [dB-Hz].
@@ -215,6 +220,7 @@ class GnssConfig:
     frequencies: tuple[str, ...] = _fld(("L1",), choices=("L1", "L2", "L5"))
     elevation_mask_deg: float = _fld(10.0, minimum=-90.0, unit="deg")
     cn0_mask_dbhz: float = _fld(35.0, minimum=0.0, unit="dB-Hz")
+    phase_cn0_mask_dbhz: float | None = _fld(None, minimum=0.0, unit="dB-Hz")
     elevation_weight_threshold_deg: float = _fld(25.0, minimum=0.0, unit="deg")
     weighting: str = _fld("cn0-elevation", choices=("cn0-elevation", "elevation", "cn0", "none"))
     cn0_ref_dbhz: float = _fld(45.0, minimum=0.0, unit="dB-Hz")
@@ -467,6 +473,10 @@ class CycleSlipConfig:
             difference is the median over channels at or above this elevation [deg] and C/N0 [dB-Hz] only
             (e.g. the ``[gnss]`` masks, 10 and 35). Off by default: on the simulated urban canyon it helped
             the batch (seeds 0-2 p95 4.94/1.64/4.89 -> 4.65/1.40/4.35 m) but not the online start.
+        delayed_repair_s (0: off, the default): keep a steady-reflection slip the detector left float pending
+            this long [s] and decide its integer from the window of steady intervals around it (the
+            detector's per-epoch decisions are unchanged; the repairs are reported by the detector and
+            ``fgo_nav.slip_report``, not yet used by the estimators).
 
     Graph-level repair (the factor graph, not the detector; :mod:`fgo_nav.estimators.slip_fixing`; method
     ``csdr``, modes ``float-rtk``/``float-rtk-ins``):
@@ -516,6 +526,7 @@ class CycleSlipConfig:
     nlos_steady_witnesses: int = _fld(2, minimum=1)
     base_offset_min_el_deg: float = _fld(0.0, minimum=0.0, unit="deg")
     base_offset_min_cn0_dbhz: float = _fld(0.0, minimum=0.0, unit="dB-Hz")
+    delayed_repair_s: float = _fld(0.0, minimum=0.0, unit="s")
     graph_repair: bool = _fld(False)
     graph_repair_delay_s: float = _fld(5.0, positive=True, unit="s")
 
@@ -632,6 +643,9 @@ class SolverConfig:
         relinearize_skip: iSAM2 relinearizeSkip.
         relinearize_threshold: iSAM2 relinearizeThreshold.
         initializer: first guess of the positions: ``dgnss`` (needs the base) or ``standalone``.
+        batch_forward: the batch solver's forward pass (innovation test, slip-detector aiding, initial values
+            of the smoother): ``fixed-lag`` (a fixed-lag smoother over the graph's stream) or ``ekf`` (the
+            tightly coupled EKF over the same stream; float modes only). See ``GraphParams.batch_forward``.
     """
 
     mode: str = _fld("float-rtk-ins", choices=MODES)
@@ -641,6 +655,7 @@ class SolverConfig:
     relinearize_skip: int = _fld(1, minimum=1)
     relinearize_threshold: float = _fld(0.01, positive=True)
     initializer: str = _fld("dgnss", choices=("dgnss", "standalone"))
+    batch_forward: str = _fld("fixed-lag", choices=("fixed-lag", "ekf"))
 
 
 @dataclass(frozen=True)

@@ -93,6 +93,13 @@ change its excess path by less than half a cycle; that predicted change is taken
 variance added) before the usual integer tests. Onsets and ends (a C/N0 step or a change of the suspicion)
 stay float: their jump is the slip plus the whole excess path, metres.
 
+Delayed repair (``delayed_repair_s``, off by default): a steady-reflection slip that the single-epoch tests
+leave float (its float too imprecise for the 0.999 success rate, or the witness rule unable to vouch) is kept
+pending and decided later from the window of its channel's steady intervals before and after it, with the
+covariance of those interval floats across epochs (consecutive intervals share a phase) and the witness rule
+re-run with windowed jumps (``CycleSlipDetector._delayed_decide``). The per-epoch decisions are unchanged; the
+repairs are reported in ``CycleSlipDetector.delayed_repairs`` (the estimators do not use them yet).
+
 Noise model: sigma of a phase = ``phase_sigma_m`` x 10^(-(C/N0 - 45)/20) (``weighting="cn0"``), of a
 Doppler likewise; half-cycle flagged channels are allowed half-integer slips. Known limits: a reflection
 that the C/N0 does not reveal (a loss of < 6 dB at a satellite seen only by reflection) can still get an
@@ -129,6 +136,7 @@ METHODS = ("csdr", "lli-only", "reset")
 _ENV_J = np.arange(19)
 _ENV_SLOPE = np.where(_ENV_J[None, :] >= _ENV_J[:, None], -2.0 * (_ENV_J[None, :] - _ENV_J[:, None]), -np.inf)
 _CONT, _FLOAT, _NEW = 0, 1, 2
+_DR_KEY_SPACE = 1 << 16      # channel ids of the delayed repair's noise-source codes
 _ACTION = (ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW)
 
 
@@ -227,6 +235,14 @@ class CycleSlipParams:
             [dB-Hz] (the estimators' masks), when at least 4 are; else over all. None: no restriction. Below-mask channels in a canyon are mostly reflections: at the start of the
             simulated urban canyon (seed 0) the median over all 24 tracked channels was 10.4 dB, where direct
             signals differ by ~1 dB.
+        delayed_repair_s: multi-epoch (delayed) repair of a steady-reflection slip left float [s]: the slip is
+            kept pending for this long and decided from the window of its channel's steady intervals before
+            and after it (see :meth:`CycleSlipDetector._delayed_decide`); the decisions returned by
+            :meth:`CycleSlipDetector.process` are unchanged, the repairs are reported in
+            :attr:`CycleSlipDetector.delayed_repairs`. On the simulated urban canyon (seeds 0-4, aided, 10 s)
+            it repaired 13/6/3/4/11 more of the detected slips (>= 5 slip-free) exactly, with no wrong integer
+            in any campaign (suburban seeds 0-2: none); every one on a reflected channel at 25-33 dB-Hz, below
+            the estimators' 35 dB-Hz mask. 0: off.
     """
 
     method: str = "csdr"
@@ -268,6 +284,7 @@ class CycleSlipParams:
     nlos_steady_witnesses: int = 2
     base_offset_min_el_deg: float | None = None
     base_offset_min_cn0_dbhz: float | None = None
+    delayed_repair_s: float = 0.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -312,6 +329,9 @@ class CycleSlipParams:
         if self.nlos_steady_witnesses < 1:
             raise ConfigError(f"must be >= 1, got {self.nlos_steady_witnesses}", section="cycle_slip",
                               key="nlos_steady_witnesses")
+        if not self.delayed_repair_s >= 0.0:
+            raise ConfigError(f"must be >= 0, got {self.delayed_repair_s}", section="cycle_slip",
+                              key="delayed_repair_s")
         if self.repair_variance_window < 0 or self.nonint_hold_s < 0:
             raise ConfigError("repair_variance_window and nonint_hold_s must be >= 0", section="cycle_slip")
 
@@ -550,7 +570,15 @@ class CycleSlipDetector:
         params: the :class:`CycleSlipParams`.
         stats: running counters: ``epochs``, ``epochs_with_slips``, ``slip_free_sats_per_epoch`` (list),
             ``sat_epochs`` / ``sat_slip_free`` (per satellite), ``case_a``, ``case_b``, ``aided_epochs``,
-            ``repair_attempted`` / ``repair_accepted`` (channels), ``base_slips_detected``.
+            ``repair_attempted`` / ``repair_accepted`` (channels), ``base_slips_detected``; with
+            ``delayed_repair_s``: ``delayed_pending``, ``delayed_fixed``, ``delayed_rejected`` (of which
+            ``delayed_no_witness``: the windowed witness rule did not vouch), ``delayed_cancelled``.
+        delayed_repairs: the delayed repairs decided so far (``delayed_repair_s``), one dict each: ``key``
+            (sat, band), ``sat``, ``band``, ``t_gps_s`` and ``epoch_index`` of the slip's epoch, ``integer``
+            (the single-difference slip: the rover's integer minus the base's slip of that epoch, the value a
+            late tie between the two arcs takes), ``rover_integer``, ``float_cyc`` and ``sigma_cyc`` (window
+            estimate), ``single_float_cyc`` and ``single_sigma_cyc`` (the epoch's own), ``t_decided_gps_s``,
+            ``n_before`` / ``n_after`` (window intervals). :meth:`pop_delayed_repairs` returns the new ones.
     """
 
     def __init__(self, params: CycleSlipParams | None = None):
@@ -581,6 +609,18 @@ class CycleSlipDetector:
         pp = self.params
         self._screen = any(v is not None for v in (pp.nlos_cn0_drop_db, pp.nlos_envelope_drop_db,
                                                    pp.nlos_base_drop_db))
+        # delayed repair (``delayed_repair_s``): per channel the contiguous good steady intervals, the pending
+        # slips, this epoch's interval records and new pendings, and the repairs decided so far
+        self._dr_hist: dict[tuple[str, str], list] = {}
+        self._dr_pending: list[dict] = []
+        self._dr_epoch: dict = {}
+        self._dr_epoch_geo: dict | None = None
+        self._dr_buf: dict[tuple[str, str], dict] = {}      # key -> {epoch idx: record}, every steady interval
+        self._dr_geo: dict[int, dict] = {}                  # epoch idx -> witness-rule inputs (pending slips)
+        self._dr_ids: dict[tuple[str, str], int] = {}
+        self._dr_new: list[dict] = []
+        self.delayed_repairs: list[dict] = []
+        self._dr_unread = 0
 
     # ------------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -593,6 +633,18 @@ class CycleSlipDetector:
         self._base_chain = _Chain()
         self._dx_last = None
         self._turn_last = (-2, math.inf)
+        if self._dr_pending:
+            self.stats["delayed_cancelled"] = self.stats.get("delayed_cancelled", 0) + len(self._dr_pending)
+        self._dr_hist.clear()
+        self._dr_buf.clear()
+        self._dr_geo.clear()
+        self._dr_pending = []
+
+    def pop_delayed_repairs(self) -> list[dict]:
+        """The delayed repairs decided since the last call (see :attr:`delayed_repairs` for their fields)."""
+        new = self.delayed_repairs[self._dr_unread:]
+        self._dr_unread = len(self.delayed_repairs)
+        return new
 
     @property
     def reflection_suspects(self) -> np.ndarray:
@@ -683,12 +735,19 @@ class CycleSlipDetector:
 
         x_now = self._rover_position(epoch, rover_pos_ecef_m)
         self._suspect = self._reflection_suspects(epoch, keys, t)
+        dr_on = p.delayed_repair_s > 0.0 and p.method == "csdr" and p.integer_repair
+        if dr_on:
+            self._dr_epoch = {}
+            self._dr_epoch_geo = None
+            self._dr_new = []
         rover = self._process_rover(epoch, k, t, phase, lli, lam, prediction, x_now)
         if has_base:
             base = self._process_base(epoch, k, lam)
         else:
             base = None
         decisions = self._combine(keys, out_mask, rover, base)
+        if dr_on:
+            self._delayed_step(k, t, keys, decisions, base)
         self._update_state(epoch, k, t, phase, lam, x_now, has_base, lli)
         self._update_stats(keys, decisions)
         self._t_prev = t
@@ -1022,6 +1081,10 @@ class CycleSlipDetector:
                 side.var[ch] = p.tight_sigma2_cyc2
                 side.detected[ch] = False
                 side.repaired[ch] = False
+            if n_pass == 0 and steady.any() and p.delayed_repair_s > 0.0:
+                self._delayed_record(k, t, keys, L, est, steady[est], ok_st, d_st, v_st, a_e, q_fix, h, in_s,
+                                     c_theta, var_phi, lam_l, forced, lli_half[L], side, y_phi,
+                                     self.variance_factor("rover") / vf_det, e[est], theta[:3], x_lin, turning)
         else:
             self.stats["case_b"] += 1
             in_s[:] = False
@@ -1167,6 +1230,422 @@ class CycleSlipDetector:
                     corr[i], corr_var[i] = d_i, v_i
         self.stats["steady_reflection_fixable"] = self.stats.get("steady_reflection_fixable", 0) + int(out.sum())
         return out, corr, corr_var
+
+    # ------------------------------------------------------------------------------------------------
+    # delayed (multi-epoch) repair of steady-reflection slips
+    def _delayed_record(self, k, t, keys, L, est, steady_e, ok_st, d_st, v_st, a_e, q_fix, h, in_s, c_theta,
+                        var_phi, lam_l, forced, half, side: _Side, y_phi, vfr: float, e_est, dx, x_lin,
+                        turning: bool) -> None:
+        """This epoch's interval record of each steady candidate, for :meth:`_delayed_step`.
+
+        A record holds what the window estimate needs to rebuild the covariance of the candidate's interval
+        floats across epochs: its float ``a`` (the witnesses' predicted excess-path change taken off), its own
+        single-epoch phase variance, the sensitivities ``b_s = h_i C_theta h_s^T / var_s`` of its float to
+        each S phase (the S phase of epoch k enters theta of the intervals ending and starting at k with
+        opposite signs), the part of ``h_i C_theta h_i^T`` that the prediction rows carry (their errors may
+        be correlated across epochs in any way) and the witnesses' correction variance.
+        """
+        S = _flatnz(in_s)
+        if S.size == 0:
+            return
+        sig2_s = 0.5 * var_phi[S]
+        # theta from the S phases alone where they determine it (with a redundancy): its errors are then the
+        # S phases' only, whose correlation across epochs is known; the prediction's is not
+        hs = h[S] / var_phi[S, None]
+        c_s = None
+        if S.size >= 5:
+            n_s = hs.T @ h[S]
+            if _cond2(n_s) < 1e10:
+                c_s = np.linalg.inv(n_s)
+        if c_s is not None:
+            theta_s = c_s @ (hs.T @ y_phi[S])
+            g = c_s @ hs.T
+        else:
+            g = c_theta @ hs.T                  # (4, nS)
+        skeys = {keys[L[j]]: n_ for n_, j in enumerate(S.tolist())}
+        sid = np.array([self._dr_id(keys[L[j]]) for j in S.tolist()], np.int64)
+        ok_all = ok_st if ok_st is not None else np.zeros(est.size, bool)
+        # an interval the witness rule cannot vouch for (too few witnesses, a turn) may still be quiet: no other
+        # steady channel shows a precise non-integer jump (the wall steps move every channel of a side at once)
+        sd_e = np.sqrt(np.diag(q_fix))
+        tol_e = self._t1 * sd_e
+        jump_e = (np.abs(a_e) > tol_e) | (np.abs(a_e) >= 0.5)
+        slip_like_e = jump_e & (tol_e < 0.5) & (np.abs(a_e - np.round(a_e)) <= tol_e) & (np.round(a_e) != 0.0)
+        pc_e = steady_e & jump_e & ~slip_like_e & (tol_e < 0.5)
+        n_pc = int(np.count_nonzero(pc_e))
+        up = x_lin / _vnorm(x_lin)
+        dxh = np.asarray(dx, float) - (np.asarray(dx, float) @ up) * up
+        calm = _vnorm(dxh) < 0.2 or not turning
+        # the inputs of the witness rule at this epoch, for a re-run with windowed jumps (_delayed_decide)
+        sel = _flatnz(steady_e)
+        self._dr_epoch_geo = dict(keys=[keys[L[int(est[j])]] for j in sel.tolist()], e=e_est[sel],
+                                  lam=lam_l[est[sel]], dx=np.array(dx, float), x=np.array(x_lin, float),
+                                  turning=turning)
+        for jj in _flatnz(steady_e).tolist():
+            i = int(est[jj])
+            b = h[i] @ g
+            sd1 = math.sqrt(q_fix[jj, jj])
+            if c_s is not None:
+                p_part = 0.0
+                a0 = float((y_phi[i] - h[i] @ theta_s) / lam_l[i])
+            else:
+                s_part = float(b**2 @ var_phi[S])
+                p_part = max(float(h[i] @ c_theta @ h[i]) - s_part, 0.0)
+                a0 = float(a_e[jj])
+            a1 = a0 - float(d_st[jj])
+            # a half-cycle channel is never good nor repaired here (its grid is half a cycle)
+            hf = bool(half[i])
+            self._dr_epoch[keys[L[i]]] = dict(
+                src=None, key=keys[L[i]], oid=self._dr_id(keys[L[i]]), sid=sid, k=k, t=t, a=a1, a_raw=a0,
+                sd1=sd1, q0=float(q_fix[jj, jj] - v_st[jj]), lam=float(lam_l[i]),
+                own=0.5 * float(var_phi[i]) * vfr, b=b, skeys=skeys, sig2s=sig2_s, vfr=vfr, p=p_part,
+                v=float(v_st[jj]), ok=bool(ok_all[jj]) and not hf, quiet=calm and n_pc == int(pc_e[jj]) and not hf,
+                half=hf, lli=bool(forced[i]), jump=max(abs(a1), abs(a0)) > min(self._t1 * sd1, 0.5),
+                act=int(side.action[L[i]]), chan=int(L[i]))
+
+    def _dr_id(self, key) -> int:
+        """A small integer per channel key (noise-source codes of :meth:`_delayed_loadings`)."""
+        i = self._dr_ids.get(key)
+        if i is None:
+            i = self._dr_ids[key] = len(self._dr_ids) % _DR_KEY_SPACE
+        return i
+
+    def _delayed_step(self, k: int, t: float, keys, decisions: dict, base: _Side | None) -> None:
+        """Extend or cancel the pending slips with this epoch's records, decide the due ones, open new ones.
+
+        A pending slip is a jump of a steady candidate (suspected at both ends of a one-epoch interval, same
+        C/N0; S confirmed from unsuspected channels) that the detector left float, with the base side
+        slip-free or integer-repaired. Its window is the channel's run of *good* intervals around it, at
+        most ``delayed_repair_s`` on each side: steady, no loss-of-lock or half-cycle flag, no jump of its
+        own, and either the witness rule of :meth:`_steady_reflection` passing or, where that rule cannot
+        vouch (too few witnesses, a turn), *quiet*: not turning, and no other steady channel with a precise
+        non-integer jump (a wall step moves every channel of a side at once). Any other interval (a
+        reflection onset or end, a C/N0 step, a path change, another slip, a case-b or unconfirmed epoch, a
+        gap) ends the window before it: nothing of that interval enters the estimate; the slip is decided on
+        the window so far (cancelled when it holds no other interval) and the channel's history restarts.
+        """
+        p = self.params
+        st = self.stats
+        recs = self._dr_epoch
+        keep = []
+        for pd in self._dr_pending:
+            r = recs.get(pd["key"])
+            if r is None or not (r["ok"] or r["quiet"]) or r["jump"] or r["lli"]:
+                # a reflection onset or end, a C/N0 step, a jump of its own (path change or another slip), a
+                # loss-of-lock flag, an unconfirmed epoch, or the witness rule unable to vouch for the interval:
+                # the window ends before it (nothing of it enters the estimate) and is decided as it is, when
+                # it has at least one interval besides the slip's; else the pending slip is cancelled
+                if pd["after"] or pd["before"]:
+                    self._delayed_decide(pd, t)
+                    continue
+                st["delayed_cancelled"] = st.get("delayed_cancelled", 0) + 1
+                continue
+            pd["after"].append(r)
+            if t - pd["t"] >= p.delayed_repair_s - 1e-6:
+                self._delayed_decide(pd, t)
+            else:
+                keep.append(pd)
+        for key, r in recs.items():
+            hist = self._dr_hist.get(key)
+            if (r["ok"] or r["quiet"]) and not r["jump"] and not r["lli"]:
+                if hist is None:
+                    hist = self._dr_hist[key] = []
+                hist.append(r)
+                while hist and t - hist[0]["t"] >= p.delayed_repair_s - 1e-6:
+                    hist.pop(0)
+                continue
+            d = decisions.get(key)
+            i = r["chan"]
+            # the witness rule at the slip is re-run at the decision with windowed jumps, so a slip the
+            # single-epoch rule could not vouch for is kept pending too
+            if (r["jump"] and not r["half"] and r["act"] == _FLOAT and d is not None
+                    and d.action == ARC_CONTINUE_FLOAT and self._dr_epoch_geo is not None
+                    and (base is None or int(base.action[i]) == _CONT)):
+                keep.append(dict(key=key, k=k, t=t, rec=r, before=list(hist or ()), after=[],
+                                 base_slip=0.0 if base is None else float(base.slip[i])))
+                self._dr_geo[k] = self._dr_epoch_geo
+                st["delayed_pending"] = st.get("delayed_pending", 0) + 1
+            # after a jump the levels are consistent again among themselves: a fresh history; after any
+            # other bad interval, none
+            if r["ok"] or r["quiet"]:
+                self._dr_hist[key] = []
+            else:
+                self._dr_hist.pop(key, None)
+        for key in [kk for kk in self._dr_hist if kk not in recs]:
+            del self._dr_hist[key]
+        self._dr_pending = keep
+        # every steady interval of the last 2 D (+1) epochs, the witnesses' windows at a decision
+        horizon = 2.0 * p.delayed_repair_s + 1.0
+        for key, r in recs.items():
+            self._dr_buf.setdefault(key, {})[k] = r
+        for key in list(self._dr_buf):
+            buf = self._dr_buf[key]
+            while buf:
+                k0 = next(iter(buf))
+                if t - buf[k0]["t"] <= horizon:
+                    break
+                del buf[k0]
+            if not buf:
+                del self._dr_buf[key]
+        live = {pd["k"] for pd in keep}
+        for kg in [kg for kg in self._dr_geo if kg not in live]:
+            del self._dr_geo[kg]
+
+    def _delayed_decide(self, pd: dict, t_now: float) -> None:
+        """Integer decision of a pending slip from its window (the detector's validation standards).
+
+        The interval floats ``a_j`` of one channel (cycles; the slip in interval ``k``, zero mean elsewhere
+        when nothing changed) are correlated: consecutive intervals share the channel's own phase at their
+        common epoch (covariance ``-sigma_i^2``) and, through the displacement/clock estimates, the S phases
+        of that epoch (``-sum_s b_s(j) b_s(j+1) sigma_s^2``); together these terms are exact for the model
+        (a difference operator on white phase noise, so the matrix is positive semi-definite), scaled by the
+        a-posteriori variance factor as the single-epoch repair is. Two parts have an unknown correlation
+        across epochs: the inertial prediction rows' share of theta and the witnesses' excess-path
+        correction. The estimate is the best linear one given the others, ``s = a_k - Sigma_kr Sigma_rr^-1
+        a_r`` (the level after the slip minus the level before, in effect). theta is recomputed from the S
+        phases alone where at least 5 determine it, so the prediction share is zero; where it is not, the
+        design covariance treats the prediction share as independent across epochs and the standard
+        deviation is bounded for ANY correlation of it: ``sd = sqrt(w^T Sigma w) + sum_j |w_j| sd_pred_j``
+        (triangle inequality).
+
+        The excess path may change at the slip (a wall step, a turn): the witness rule of
+        :meth:`_steady_reflection` is re-run at the slip epoch with every steady channel's jump there
+        estimated from its own window (:meth:`_delayed_witnesses`), and its predicted change is taken off the
+        estimate with its variance added (as the single-epoch rule does); elsewhere the window takes no
+        correction, and the residual tests check that it is flat.
+
+        Accepted when, as for the single-epoch repair: the integer is nonzero, ``sd <=
+        repair_max_sigma_cyc``, the success rate ``2 Phi(0.5 / sd) - 1 >= repair_min_success_rate``, the
+        estimate and the single-epoch float each pass the per-value residual test at ``repair_value_pfa``
+        against the integer, and the other intervals (zero mean) and the whole window with the integer taken
+        off pass chi-square tests at ``repair_pfa``.
+        """
+        p = self.params
+        st = self.stats
+        recs = pd["before"] + [pd["rec"]] + pd["after"]
+        n = len(recs)
+        kk = len(pd["before"])
+        k_end = recs[-1]["k"]
+        a = np.array([r["a_raw"] for r in recs])
+        sk = self._delayed_cov(recs)
+        sd_p = np.sqrt([r["p"] for r in recs]) / recs[0]["lam"]
+        got = self._delayed_window(a, sk, kk, sd_p)
+        if got is None:
+            st["delayed_rejected"] = st.get("delayed_rejected", 0) + 1
+            return
+        w, s_raw, sd_raw = got
+        # tests that the witnesses' correction cannot help (it only adds variance and leaves the other
+        # intervals alone) first: most pending jumps are path changes or too imprecise, and the windowed
+        # witness rule is the costly part
+        rest = np.array([j for j in range(n) if j != kk], int)
+        sdes0 = sk + np.diag(sd_p**2)
+        try:
+            chi_rest = (float(a[rest] @ np.linalg.solve(sdes0[np.ix_(rest, rest)], a[rest])) if rest.size
+                        else 0.0)
+        except np.linalg.LinAlgError:
+            chi_rest = math.inf
+        if not self._delayed_precheck(sd_raw, chi_rest, int(rest.size)):
+            st["delayed_rejected"] = st.get("delayed_rejected", 0) + 1
+            return
+        # the witness rule at the slip, re-run with every steady channel's jump there estimated from its own
+        # window (ending where the candidate's does): the precision the windows give also serves the
+        # path-change tests of the witnesses and the geometry fit
+        rule = self._delayed_witnesses(pd, w, recs, k_end)
+        if rule is None:
+            st["delayed_rejected"] = st.get("delayed_rejected", 0) + 1
+            st["delayed_no_witness"] = st.get("delayed_no_witness", 0) + 1
+            return
+        d_i, v_i = rule
+        s_hat = s_raw - d_i
+        sd = math.sqrt(sd_raw**2 + v_i)
+        z = float(np.round(s_hat))
+        a_c = a.copy()
+        a_c[kk] -= d_i
+        sdes = sdes0
+        sdes[kk, kk] += v_i
+        try:
+            r_full = a_c.copy()
+            r_full[kk] -= z
+            chi_full = float(r_full @ np.linalg.solve(sdes, r_full))
+        except np.linalg.LinAlgError:
+            st["delayed_rejected"] = st.get("delayed_rejected", 0) + 1
+            return
+        sd1 = math.sqrt(pd["rec"]["q0"] + v_i)
+        ok = self._delayed_tests_ok(s_hat, sd, z, float(a_c[kk]), sd1, chi_rest, int(rest.size), chi_full, n)
+        self._delayed_accept(pd, ok, t_now, s_hat, sd, z, a_c, kk, n, sd1, chi_rest, chi_full)
+
+    def _delayed_window(self, a, sk, kk: int, sd_p):
+        """Best linear estimate of interval ``kk`` of one channel's window given the others: ``(w, s, sd)`` with
+        the weights, the estimate and its standard deviation (bounded for any correlation of the prediction
+        share ``sd_p``), or None when singular."""
+        n = a.size
+        sdes = sk + np.diag(sd_p**2)
+        rest = np.array([j for j in range(n) if j != kk], int)
+        w = np.zeros(n)
+        w[kk] = 1.0
+        try:
+            if rest.size:
+                w[rest] = -np.linalg.solve(sdes[np.ix_(rest, rest)], sdes[rest, kk])
+        except np.linalg.LinAlgError:
+            return None
+        sd = math.sqrt(max(float(w @ sk @ w), 0.0)) + float(np.abs(w) @ sd_p)
+        return w, float(w @ a), sd
+
+    def _delayed_witnesses(self, pd: dict, w_cand, recs_cand, k_end: int):
+        """The witness rule (:meth:`_steady_reflection`) at the slip epoch with windowed jumps.
+
+        Each steady channel of that epoch gets the estimate of its jump there from its own run of intervals
+        without another jump or loss-of-lock flag (at most ``delayed_repair_s`` before, up to the candidate's
+        last interval after); their joint covariance comes from the shared noise sources (each channel's own
+        phases, the S phases through theta). Returns ``(change, change_var)`` predicted for the candidate, or
+        None when the rule does not vouch for it."""
+        p = self.params
+        geo = self._dr_geo.get(pd["k"])
+        if geo is None:
+            return None
+        k = pd["k"]
+        groups, kks = [], []
+        for key in geo["keys"]:
+            if key == pd["key"]:
+                recs, kk_c = recs_cand, None
+            else:
+                buf = self._dr_buf.get(key, {})
+                r_k = buf.get(k)
+                if r_k is None:
+                    return None
+                before, j = [], k - 1
+                while (j in buf and not buf[j]["jump"] and not buf[j]["lli"] and buf[j]["p"] == 0.0
+                       and r_k["t"] - buf[j]["t"] < p.delayed_repair_s - 1e-6):
+                    before.append(buf[j])
+                    j -= 1
+                after, j = [], k + 1
+                while j <= k_end and j in buf and not buf[j]["jump"] and not buf[j]["lli"] and buf[j]["p"] == 0.0:
+                    after.append(buf[j])
+                    j += 1
+                recs, kk_c = before[::-1] + [r_k] + after, len(before)
+            groups.append(recs)
+            kks.append(kk_c)
+        # one set of noise sources for all the windows: each window's own covariance is its block
+        lmat, var = self._delayed_loadings(groups)
+        lv = lmat * np.sqrt(var)[None, :]
+        m = np.zeros((len(groups), lmat.shape[0]))
+        vals = []
+        row = 0
+        for g_i, (recs, kk_c) in enumerate(zip(groups, kks)):
+            nr = len(recs)
+            if kk_c is None:
+                w = w_cand
+            else:
+                blk = lv[row:row + nr]
+                got = self._delayed_window(np.array([r["a_raw"] for r in recs]), blk @ blk.T, kk_c,
+                                           np.sqrt([r["p"] for r in recs]) / recs[0]["lam"])
+                if got is None:
+                    return None
+                w = got[0]
+            m[g_i, row:row + nr] = w
+            vals.append(float(w @ np.array([r["a_raw"] for r in recs])))
+            row += nr
+        ml = m @ lmat
+        q = (ml * var[None, :]) @ ml.T
+        row = 0
+        sd_p = np.zeros(len(groups))
+        for g_i, recs in enumerate(groups):
+            sd_p[g_i] = float(np.abs(m[g_i, row:row + len(recs)]) @ (np.sqrt([r["p"] for r in recs]) / recs[0]["lam"]))
+            row += len(recs)
+        q = q + np.diag(sd_p**2 + 2.0 * sd_p * np.sqrt(np.diag(q)))      # (sd + sd_p)^2 on the diagonal
+        i_c = geo["keys"].index(pd["key"])
+        saved = self.stats.get("steady_reflection_fixable", 0)
+        ok, corr, corr_var = self._steady_reflection(np.ones(len(groups), bool), np.array(vals), q, geo["e"],
+                                                     geo["lam"], geo["dx"], geo["x"], geo["turning"])
+        self.stats["steady_reflection_fixable"] = saved
+        if not ok[i_c]:
+            return None
+        return float(corr[i_c]), float(corr_var[i_c])
+
+    def _delayed_precheck(self, sd_raw: float, chi_rest: float, n_rest: int) -> bool:
+        """The part of :meth:`_delayed_tests_ok` that the witnesses' correction cannot change: precision and
+        success rate before the correction's variance is added, the other intervals flat."""
+        p = self.params
+        return (0.0 < sd_raw <= p.repair_max_sigma_cyc
+                and 2.0 * float(_ndtr(0.5 / sd_raw)) - 1.0 >= p.repair_min_success_rate
+                and (n_rest == 0 or chi_rest <= _chi2_thr(n_rest, p.repair_pfa)))
+
+    def _delayed_tests_ok(self, s_hat, sd, z, a_k, sd1, chi_rest, n_rest: int, chi_full, n: int) -> bool:
+        """The validation of a window estimate (:meth:`_delayed_decide`): precision, success rate, per-value
+        tests of the estimate and of the single-epoch float, residual tests of the window at ``repair_pfa``."""
+        p = self.params
+        thr_v = _chi2_thr(1, p.repair_value_pfa)
+        return (z != 0.0 and 0.0 < sd <= p.repair_max_sigma_cyc
+                and 2.0 * float(_ndtr(0.5 / sd)) - 1.0 >= p.repair_min_success_rate
+                and (s_hat - z) ** 2 / sd**2 <= thr_v
+                and (a_k - z) ** 2 / sd1**2 <= thr_v
+                and (n_rest == 0 or chi_rest <= _chi2_thr(n_rest, p.repair_pfa))
+                and chi_full <= _chi2_thr(n, p.repair_pfa))
+
+    def _delayed_cov(self, recs: list) -> np.ndarray:
+        """Covariance of one channel's consecutive interval floats [cycle^2] from their records (the own and
+        S-phase parts, see :meth:`_delayed_decide`)."""
+        lmat, var = self._delayed_loadings([recs])
+        return (lmat * var[None, :]) @ lmat.T
+
+    @staticmethod
+    def _delayed_loadings(groups: list):
+        """Interval floats as linear combinations of independent noise sources: ``(L, var)``.
+
+        A channel's float of the interval ending at epoch k is ``(n_own(k) - n_own(k-1))/lam - sum_s b_s(k)
+        (n_s(k) - n_s(k-1))/lam`` (its own phases, and the S phases through theta); the sources are keyed by
+        (kind, channel, epoch), so consecutive intervals and different channels share them where they share
+        a phase. Variances come from the record of the source's own epoch where one is held, else from the
+        next epoch's (the detector's own approximation, both ends at the current C/N0).
+        """
+        flat = [r for recs in groups for r in recs]
+        for r in flat:
+            if r["src"] is None:     # built when first needed: most records never enter a decision
+                r["src"] = CycleSlipDetector._delayed_sources(r["k"], r["lam"], r["oid"], r["sid"], r["b"], r["own"],
+                                                              r["sig2s"], r["vfr"])
+        code = np.concatenate([r["src"][0] for r in flat])
+        rows = np.repeat(np.arange(len(flat)), [r["src"][0].size for r in flat])
+        uniq, inv = np.unique(code, return_inverse=True)
+        lmat = np.zeros((len(flat), uniq.size))
+        np.add.at(lmat, (rows, inv), np.concatenate([r["src"][1] for r in flat]))
+        # each source's variance from a record of its own epoch where there is one
+        order = np.lexsort((~np.concatenate([r["src"][3] for r in flat]), inv))
+        inv_s = inv[order]
+        first = np.r_[True, inv_s[1:] != inv_s[:-1]]
+        var = np.concatenate([r["src"][2] for r in flat])[order][first]
+        return lmat, var
+
+    @staticmethod
+    def _delayed_sources(k: int, lam: float, oid: int, sid, b, own: float, sig2s, vfr: float):
+        """One record's noise sources for :meth:`_delayed_loadings`: (codes, coefficients, variances, whether
+        the variance is the source's own epoch's). Code: (epoch * key space + channel id) * 2 + kind (0: own
+        phase, 1: an S phase)."""
+        m_ = _DR_KEY_SPACE
+        bl = b / lam
+        v = sig2s * vfr
+        ns = sid.size
+        code = np.concatenate([[(k * m_ + oid) * 2, ((k - 1) * m_ + oid) * 2], (k * m_ + sid) * 2 + 1,
+                               ((k - 1) * m_ + sid) * 2 + 1])
+        coef = np.concatenate([[1.0 / lam, -1.0 / lam], -bl, bl])
+        var = np.concatenate([[own, own], v, v])
+        cur = np.concatenate([[True, False], np.ones(ns, bool), np.zeros(ns, bool)])
+        return code, coef, var, cur
+
+    def _delayed_accept(self, pd, ok, t_now, s_hat, sd, z, a, kk, n, sd1, chi_rest, chi_full) -> None:
+        st = self.stats
+        log.debug("delayed repair %s at %.1f: n %d/%d float %.3f sd %.3f (single %.3f sd %.3f) chi rest %.1f/%d full "
+                  "%.1f ok %s", pd["key"], pd["t"], kk, n - kk - 1, s_hat, sd, a[kk], sd1, chi_rest, n - 1, chi_full,
+                  ok)
+        if not ok:
+            st["delayed_rejected"] = st.get("delayed_rejected", 0) + 1
+            return
+        st["delayed_fixed"] = st.get("delayed_fixed", 0) + 1
+        sat, band = pd["key"]
+        self.delayed_repairs.append(dict(
+            key=pd["key"], sat=sat, band=band, t_gps_s=pd["t"], epoch_index=pd["k"],
+            integer=z - pd["base_slip"], rover_integer=z, float_cyc=s_hat, sigma_cyc=sd,
+            single_float_cyc=float(a[kk]), single_sigma_cyc=float(sd1), t_decided_gps_s=t_now,
+            n_before=kk, n_after=n - kk - 1))
 
     @staticmethod
     def _solver(h, y_phi, w_phi, pri_a, pri_y, use_prior: bool):

@@ -171,10 +171,16 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
         from .estimators.graph_fixing import GraphFixHook, fixer_params_from_config
 
         hook = GraphFixHook(fixer_params_from_config(cfg.ambiguity), keep_phase_factors=solver == "batch")
+    fwd_ekf = None
+    if solver == "batch" and params.batch_forward == "ekf":
+        from .estimators.ekf import campaign_ekf_params
+
+        fwd_ekf = campaign_ekf_params(cfg)   # the EKF forward pass is configured as the ekf solver
     try:
         sol = graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init, slip_source=recorder,
                                 on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode, init),
-                                fix_hook=hook, slip_repair=slip_repair_params(cfg) if recorder is not None else None)
+                                fix_hook=hook, slip_repair=slip_repair_params(cfg) if recorder is not None else None,
+                                forward_ekf_params=fwd_ekf)
     finally:
         if prefetch is not None:
             source.__self__.close()
@@ -286,6 +292,7 @@ def graph_params(cfg: Config):
     earth_rot = bool(cfg.simulation.get("earth_rotation", True)) if isinstance(cfg.simulation, dict) else True
     return GraphParams(
         noise=noise, elevation_mask_deg=g.elevation_mask_deg, cn0_mask_dbhz=g.cn0_mask_dbhz,
+        phase_cn0_mask_dbhz=getattr(g, "phase_cn0_mask_dbhz", None),
         systems=tuple(g.systems), clock_h=(ck.rover_h0, ck.rover_h_1, ck.rover_h_2),
         base_clock_h=(ck.base_h0, ck.base_h_1, ck.base_h_2), ca_jerk_psd_enu=tuple(cfg.motion.accel_psd_enu),
         amb_prior_sigma_cyc=cfg.ambiguity.initial_sigma_cyc,
@@ -297,7 +304,7 @@ def graph_params(cfg: Config):
         robust=None if fde.robust_kernel == "none" else fde.robust_kernel, robust_k=fde.robust_k,
         fde_max_reject=fde.max_rejections, nlos_code_sigma_factor=g.nlos_code_sigma_factor,
         nlos_code_margin_db=g.nlos_code_margin_db,
-        batch_max_iterations=sv.max_iterations)
+        batch_max_iterations=sv.max_iterations, batch_forward=getattr(sv, "batch_forward", "fixed-lag"))
 
 
 def solver_graph_params(cfg: Config, solver: str):

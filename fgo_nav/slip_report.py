@@ -82,7 +82,8 @@ def _plain(d: SlipDecision) -> bool:
 
 
 def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_times: list | None = None,
-                            max_gap_s: float = 5.0, time_tol_s: float = 1e-3, details: list | None = None) -> dict:
+                            max_gap_s: float = 5.0, time_tol_s: float = 1e-3, details: list | None = None,
+                            delayed_repairs: Iterable | None = None) -> dict:
     """Detection, false alarms and repair of cycle-slip decisions against the simulated truth.
 
     Args:
@@ -96,7 +97,16 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
         details: when a list, one dict per linked channel-epoch with a nonzero truth jump or a wrong integer
             is appended (``t``, ``t_prev``, ``key``, ``action``, ``slip``, ``truth``, ``n_clean``, ``nlos``,
             ``reflection``: ``"direct"``, ``"steady"`` (one reflected run spans both epochs), ``"onset"``,
-            ``"end"`` or ``"change"`` (reflected at both ends, different runs)), for per-slip analysis.
+            ``"end"`` or ``"change"`` (reflected at both ends, different runs), ``delayed``: the delayed
+            repair's SD integer or None), for per-slip analysis.
+        delayed_repairs: the detector's delayed repairs (:attr:`fgo_nav.cycle_slip.CycleSlipDetector.
+            delayed_repairs`: dicts with ``key``, ``t_gps_s`` of the slip epoch and the SD ``integer``), scored
+            apart from the per-epoch decisions: ``delayed_repairs`` / ``delayed_exact`` / ``delayed_wrong`` over
+            every linked channel-epoch they name (a nonzero integer on a slip-free one is wrong), and on the
+            >= 5 slip-free denominator, for detected slips the per-epoch decision did not repair exactly,
+            ``ge5_delayed_exact`` / ``ge5_delayed_wrong`` (also per class: ``ge5_delayed_{los,steady,
+            transition}_{exact,wrong}``), and the totals ``ge5_combined_exact`` / ``ge5_combined_wrong``
+            (per-epoch plus delayed) with ``ge5_combined_exact_rate`` / ``ge5_combined_wrong_rate``.
 
     Returns:
         The metrics.json ``cycle_slips`` block (``injected``, ``detected``, ``missed``, ``false_alarms``,
@@ -172,7 +182,21 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
                relocks_repaired_exact=0, relocks_new_arc=0, relocks_wrong=0, relocks_wrong_nlos=0,
                chain_los_epochs=0, chain_los_wrong=0, ge5_steady_detected=0, ge5_steady_repaired_exact=0,
                ge5_steady_repaired_wrong=0, ge5_transition_detected=0, ge5_transition_repaired_exact=0,
-               decisions={ARC_CONTINUE: 0, ARC_CONTINUE_FLOAT: 0, ARC_NEW: 0})
+               decisions={ARC_CONTINUE: 0, ARC_CONTINUE_FLOAT: 0, ARC_NEW: 0},
+               delayed_repairs=0, delayed_exact=0, delayed_wrong=0, ge5_delayed_exact=0, ge5_delayed_wrong=0,
+               ge5_delayed_los_exact=0, ge5_delayed_los_wrong=0, ge5_delayed_steady_exact=0,
+               ge5_delayed_steady_wrong=0, ge5_delayed_transition_exact=0, ge5_delayed_transition_wrong=0)
+    delayed: dict = {}
+    for rec in delayed_repairs or ():
+        delayed[(tuple(rec["key"]), round(float(rec["t_gps_s"]), 3))] = float(rec["integer"])
+
+    def _delayed(key, t, truth):
+        z = delayed.get((key, round(float(t), 3)))
+        if z is not None:
+            out["delayed_repairs"] += 1
+            out["delayed_exact"] += z == truth
+            out["delayed_wrong"] += z != truth
+        return z
     sat_n: dict[str, int] = defaultdict(int)
     sat_free: dict[str, int] = defaultdict(int)
     last_seen: dict = {}
@@ -210,6 +234,7 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
                 dn = _sum(relock_at["rover"].get(key, ()), t0, t) - _sum(relock_at["base"].get(key, ()), tb0, tb)
                 dn += _sum(jumps["rover"].get(key, ()), t0, t) - _sum(jumps["base"].get(key, ()), tb0, tb)
                 out["relocks"] += 1
+                _delayed(key, t, dn)
                 _chain(key, d, dn, t)
                 if d.action == ARC_CONTINUE and d.slip_cycles == dn:
                     out["relocks_repaired_exact"] += 1
@@ -230,10 +255,11 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
             wrong = d.action == ARC_CONTINUE and d.slip_cycles != sd and d.slip_cycles != 0.0
             out["repaired_wrong"] += wrong
             out["nlos_repaired_wrong"] += wrong and is_nlos
-            if details is not None and (sd != 0 or wrong):
+            z_del = _delayed(key, t, sd)
+            if details is not None and (sd != 0 or wrong or z_del is not None):
                 details.append({"t": t, "t_prev": prev_t, "key": key, "action": d.action, "slip": d.slip_cycles,
                                 "truth": sd, "n_clean": n_clean, "nlos": is_nlos,
-                                "reflection": _reflection(key[0], prev_t, t)})
+                                "reflection": _reflection(key[0], prev_t, t), "delayed": z_del})
             if sd != 0:
                 out["injected"] += 1
                 out["nlos_injected"] += is_nlos
@@ -249,6 +275,13 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
                     out["ge5_detected"] += 1
                     out["ge5_repaired_exact"] += exact
                     out["ge5_repaired_wrong"] += wrong
+                    if z_del is not None and not exact and not wrong:
+                        cls = ("los" if not is_nlos else
+                               "steady" if _reflection(key[0], prev_t, t) == "steady" else "transition")
+                        out["ge5_delayed_exact"] += z_del == sd
+                        out["ge5_delayed_wrong"] += z_del != sd
+                        out[f"ge5_delayed_{cls}_exact"] += z_del == sd
+                        out[f"ge5_delayed_{cls}_wrong"] += z_del != sd
                     if not is_nlos:
                         out["ge5_los_detected"] += 1
                         out["ge5_los_repaired_exact"] += exact
@@ -272,6 +305,11 @@ def evaluate_against_events(decisions_log: Iterable, events_csv_path, *, base_ti
     out["false_alarm_rate"] = out["false_alarms"] / clean if clean else math.nan
     out["ge5_exact_rate"] = out["ge5_repaired_exact"] / out["ge5_detected"] if out["ge5_detected"] else math.nan
     out["ge5_wrong_rate"] = out["ge5_repaired_wrong"] / out["ge5_detected"] if out["ge5_detected"] else math.nan
+    out["ge5_combined_exact"] = out["ge5_repaired_exact"] + out["ge5_delayed_exact"]
+    out["ge5_combined_wrong"] = out["ge5_repaired_wrong"] + out["ge5_delayed_wrong"]
+    n5 = out["ge5_detected"]
+    out["ge5_combined_exact_rate"] = out["ge5_combined_exact"] / n5 if n5 else math.nan
+    out["ge5_combined_wrong_rate"] = out["ge5_combined_wrong"] / n5 if n5 else math.nan
     out["cs_free_rate"] = {s: sat_free[s] / sat_n[s] for s in sorted(sat_n)}
     return out
 
@@ -283,12 +321,14 @@ def metrics_block(report: dict) -> dict:
 
 
 def run_on_simulation(campaign_dir, *, aided: bool = True, pred_sigma_m: float = 0.03, pos_sigma_m: float = 1.0,
-                      seed: int = 0, params=None) -> tuple[dict, dict]:
+                      seed: int = 0, params=None, details: list | None = None) -> tuple[dict, dict]:
     """Run the detector over a simulated campaign (``fgo-nav simulate`` folder) and score it.
 
     The rover position given to the detector is the truth plus ``pos_sigma_m`` noise (a navigation
     solution), and with ``aided`` the motion prediction is the true displacement plus ``pred_sigma_m``
-    noise per axis (an INS prediction of that quality, no clock prediction).
+    noise per axis (an INS prediction of that quality, no clock prediction). With ``details`` (a list), the
+    per-slip records of :func:`evaluate_against_events` are appended to it; the detector's delayed repairs
+    (``params.delayed_repair_s``) are scored with the decisions.
 
     Returns:
         ``(report, detector_stats)``: :func:`evaluate_against_events` of the decisions and the
@@ -322,7 +362,8 @@ def run_on_simulation(campaign_dir, *, aided: bool = True, pred_sigma_m: float =
         btimes.append(ep.base_t_gps_s)
         prev = x
     rep = evaluate_against_events(log, campaign_dir / "events.csv", base_times=btimes,
-                                  max_gap_s=det.params.max_gap_s)
+                                  max_gap_s=det.params.max_gap_s, details=details,
+                                  delayed_repairs=det.delayed_repairs)
     los_clean = rep["satellite_epochs"] - rep["injected"] - rep["nlos_satellite_epochs"]
     rep["los_false_alarm_rate"] = ((rep["false_alarms"] - rep["nlos_false_alarms"]) / los_clean
                                    if los_clean > 0 else math.nan)

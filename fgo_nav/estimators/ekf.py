@@ -47,8 +47,8 @@ creeps off is caught there).
 Known simplifications: the gyro-bias/scale-factor terms of the lever-arm velocity (Eq. 22, second part) are
 left out of the Doppler rows (the native ``DopplerFactorArm`` takes the body rate as a constant); the
 position-dependent terms F_rr, F_vr, F_er of the Annex are neglected (ins module). In the differential modes
-the modelled differential ionosphere (and troposphere, unless the builder's ``sd_tropo_correction`` does it)
-is applied to the rover measurements (:func:`correct_epochs`).
+the modelled differential atmosphere is removed once: by the builder's ``sd_tropo_correction`` (the default),
+or else from the rover measurements (:func:`correct_epochs`).
 """
 
 from __future__ import annotations
@@ -117,8 +117,8 @@ class EkfParams:
         constraint_pfa: ZUPT/ZARU/NHC updates whose normalised innovation fails a chi-square test at this
             false-alarm probability are skipped (a stop detector that fires while the car creeps off).
         diff_atmosphere: in the differential modes, subtract the modelled differential atmosphere from the
-            rover code and phase before the builder forms the single differences (see :func:`correct_epochs`;
-            the troposphere part only when the builder's own ``sd_tropo_correction`` is off).
+            rover code and phase before the builder forms the single differences (see :func:`correct_epochs`),
+            unless the builder's own ``sd_tropo_correction`` (ionosphere and troposphere) does it.
         keep_covariance: store the per-epoch IMU/antenna position-velocity covariance and the IMU position in
             ``Solution.stats`` (``cov_pv_enu``, ``imu_pos_ecef_m``, ``imu_vel_enu_mps``) for consistency checks.
     """
@@ -220,8 +220,8 @@ def correct_epochs(epochs: list[GnssEpoch], tropo: bool = True, iono: bool = Tru
     Epochs without base models are returned unchanged.
 
     Args:
-        tropo, iono: which parts to apply (the graph builder corrects the troposphere itself when
-            ``GraphParams.sd_tropo_correction`` is on; the filter then applies the ionosphere part only).
+        tropo, iono: which parts to apply (the filter applies both, and only when the builder's
+            ``GraphParams.sd_tropo_correction``, which removes both from the single differences, is off).
     """
     import dataclasses
 
@@ -553,6 +553,24 @@ def _sigma_of(f) -> float:
     return float(np.asarray(f.noiseModel().sigmas(), float)[0])
 
 
+def campaign_ekf_params(cfg) -> EkfParams:
+    """:class:`EkfParams` of a configuration (the ``ekf`` solver's and the batch's EKF forward pass's).
+
+    A simulated campaign whose ``[simulation] gravity_frame`` is the fixed ENU frame gets the flat Earth model
+    (the simulator's), others WGS-84; the ``[constraints]`` switches, NHC sigmas, mounting and immobility
+    settings are the graph's. The ``[constraints]`` ZUPT/ZARU sigmas are the smoother's and are not used.
+    """
+    from fgo_nav import pipeline
+
+    sim = cfg.simulation if isinstance(getattr(cfg, "simulation", None), dict) else {}
+    earth = "flat" if str(sim.get("gravity_frame", "")).startswith("fixed ENU") else "wgs84"
+    c = cfg.constraints
+    # the smoother's ZUPT/ZARU sigmas stay out (EkfParams has its own); mounting, NHC rate and the
+    # immobility settings (incl. the Doppler confirmation) are the graph's
+    vp, imm = pipeline.vehicle_constraint_params(cfg)
+    return EkfParams(earth_model=earth, zupt=c.zupt, zaru=c.zaru, nhc=c.nhc, vehicle=vp, immobility=imm)
+
+
 def solve_campaign(camp, mode: str, on_epoch=None, ekf_params: EkfParams | None = None) -> Solution:
     """The EKF on a loaded :class:`fgo_nav.pipeline.Campaign`, configured as the pipeline configures the graph.
 
@@ -572,13 +590,7 @@ def solve_campaign(camp, mode: str, on_epoch=None, ekf_params: EkfParams | None 
     init = spp.solve_dgnss(camp.epochs, sp) if (mode != "standalone" and has_base) else spp.solve_standalone(
         camp.epochs, sp)
     if ekf_params is None:
-        sim = cfg.simulation if isinstance(getattr(cfg, "simulation", None), dict) else {}
-        earth = "flat" if str(sim.get("gravity_frame", "")).startswith("fixed ENU") else "wgs84"
-        c = cfg.constraints
-        # the smoother's ZUPT/ZARU sigmas stay out (EkfParams has its own); mounting, NHC rate and the
-        # immobility settings (incl. the Doppler confirmation) are the graph's
-        vp, imm = pipeline.vehicle_constraint_params(cfg)
-        ekf_params = EkfParams(earth_model=earth, zupt=c.zupt, zaru=c.zaru, nhc=c.nhc, vehicle=vp, immobility=imm)
+        ekf_params = campaign_ekf_params(cfg)
     # the detector's decisions are recorded as on the graph path: metrics.json gets the same cycle_slips block
     source = pipeline.slip_source(cfg, mode) if mode in ("float-rtk", "float-rtk-ins") else None
     recorder = pipeline._SlipRecorder(source) if source is not None else None
@@ -625,62 +637,76 @@ def solve_ekf(epochs: list[GnssEpoch], imu: ImuData | None = None, params: Graph
         return _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ekf_params or EkfParams())
 
 
-def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams) -> Solution:
-    t_start = time.perf_counter()
-    use_imu = imu is not None and mode != "float-rtk"
-    if ep.diff_atmosphere and mode != "standalone":
-        epochs = correct_epochs(epochs, tropo=not getattr(params, "sd_tropo_correction", False))
-    if init is None and use_imu and epochs:
-        from fgo_nav.estimators import spp
+class EkfStepper:
+    """The filter one epoch at a time over a :class:`~fgo_nav.estimators.graph.GraphBuilder`'s increments.
 
-        sp = spp.SppParams(elevation_mask_deg=params.elevation_mask_deg, cn0_mask_dbhz=params.cn0_mask_dbhz)
-        diff = mode != "standalone" and any(e.has_base for e in epochs)
-        init = spp.solve_dgnss(epochs, sp) if diff else spp.solve_standalone(epochs, sp)
-    adapter = _SlipSourceAdapter(slip_source)
-    builder = GraphBuilder(params, mode, imu, init, adapter, providers=None)
-    builder.max_key_age_s = ep.amb_max_gap_s
-    flt = _Filter(params, ep, builder)
-    n = len(epochs)
-    sol = Solution.empty(n, mode, SOLVER_NAME)
-    latency = np.full(n, np.nan)
-    n_sats = np.zeros(n, int)
-    has_gnss = np.zeros(n, bool)
-    rejected = {"code": 0, "phase": 0, "doppler": 0}
-    fde_list: list[dict] = []
-    counts = {"zupt": 0, "nhc": 0, "zaru": 0, "rejected": 0, "clock_resets": 0, "ambiguity_resets": 0}
-    reject_run: dict = {}
-    cov_pv = np.full((n, 6, 6), np.nan) if ep.keep_covariance else None
-    imu_pos = np.full((n, 3), np.nan) if ep.keep_covariance else None
-    imu_vel = np.full((n, 3), np.nan) if ep.keep_covariance else None
-    t_epochs = np.array([e.t_gps_s for e in epochs], float)
-    if use_imu and ep.nhc and ep.vehicle.nhc_rate_hz:
-        flt.nhc_cache = fv.NhcRateCache(imu, ep.vehicle.nhc_rate_hz)
-        flt.nhc_cache.t_epochs = t_epochs
-    stationary = np.zeros(n, bool)
-    if use_imu and (ep.zupt or ep.zaru) and n:
-        doppler = init_speeds = None
-        if init is not None:
-            from fgo_nav.pipeline import doppler_speeds
+    The one EKF loop body: :func:`solve_ekf` drives it, and so does the batch solver's EKF forward pass
+    (``GraphParams.batch_forward = "ekf"``, :func:`fgo_nav.estimators.graph.solve_graph`), whose builder then
+    carries the graph's vehicle-constraint providers: their factors go to the smoother, the filter applies its
+    own constraints (:func:`_constraints`), with the provider's NHC container of the epoch as its NHC factor
+    when :attr:`nhc_from_builder` is set (the same IMU-rate rows, built once). Per epoch: :meth:`predict` (time update; the
+    prediction goes to the slip source through the ``adapter``), then the builder's ``build_epoch`` with
+    :attr:`prev_state`, then :meth:`update`.
 
-            # the initialiser's velocities are the window's velocity estimates (paper: every one below 0.5 m/s;
-            # the filter's own speed exists only at the epoch): without them the IMU window test alone accepted
-            # smooth cruising, and the stop runs reached far beyond the creep test's reach at their ends (6-7 %
-            # wrong stationary epochs with the Doppler confirmation off, against 0-0.5 % with them)
-            init_speeds = doppler_speeds(init, t_epochs)
-            doppler = init_speeds if ep.immobility.use_doppler else None
-        stationary = detect_stationary(imu, t_epochs, init_speeds, ep.immobility, doppler_speeds_mps=doppler)
-    still_used = np.zeros(n, bool)
-    prev_state: EpochState | None = None
-    prev_t = None
-    for i, e in enumerate(epochs):
-        t0 = time.perf_counter()
+    Args:
+        epochs: the campaign's epochs (their times feed the stop detector).
+        imu, params, mode, init, ep: as :func:`solve_ekf`.
+        builder: the graph builder whose increments the filter consumes.
+        adapter: the builder's slip source (:class:`_SlipSourceAdapter`), or None.
+    """
+
+    def __init__(self, epochs, imu, params: GraphParams, mode: str, init, ep: EkfParams, builder: GraphBuilder,
+                 adapter=None):
+        self.p, self.ep, self.imu, self.builder, self.adapter = params, ep, imu, builder, adapter
+        self.use_imu = use_imu = imu is not None and mode != "float-rtk"
+        self.flt = flt = _Filter(params, ep, builder)
+        n = len(epochs)
+        self.counts = {"zupt": 0, "nhc": 0, "zaru": 0, "rejected": 0, "clock_resets": 0, "ambiguity_resets": 0}
+        self.reject_run: dict = {}
+        self.t_epochs = t_epochs = np.array([e.t_gps_s for e in epochs], float)
+        if use_imu and ep.nhc and ep.vehicle.nhc_rate_hz:
+            flt.nhc_cache = fv.NhcRateCache(imu, ep.vehicle.nhc_rate_hz)
+            flt.nhc_cache.t_epochs = t_epochs
+        self.stationary = np.zeros(n, bool)
+        if use_imu and (ep.zupt or ep.zaru) and n:
+            doppler = init_speeds = None
+            if init is not None:
+                from fgo_nav.pipeline import doppler_speeds
+
+                # the initialiser's velocities are the window's velocity estimates (paper: every one below 0.5 m/s;
+                # the filter's own speed exists only at the epoch): without them the IMU window test alone accepted
+                # smooth cruising, and the stop runs reached far beyond the creep test's reach at their ends (6-7 %
+                # wrong stationary epochs with the Doppler confirmation off, against 0-0.5 % with them)
+                init_speeds = doppler_speeds(init, t_epochs)
+                doppler = init_speeds if ep.immobility.use_doppler else None
+            self.stationary = detect_stationary(imu, t_epochs, init_speeds, ep.immobility, doppler_speeds_mps=doppler)
+        self.still_used = np.zeros(n, bool)
+        self.prev_state: EpochState | None = None
+        self.prev_t: float | None = None
+        self.scalar_log: dict = {}
+        # the builder's vehicle-constraint provider makes the smoother's NHC container of each epoch: the
+        # filter linearises that one instead of building the same rows again (solve_graph's EKF forward pass)
+        self.nhc_from_builder = False
+
+    def predict(self, t_gps_s: float) -> None:
+        """Time update to ``t_gps_s`` (nothing before the first epoch); hands the prediction to the adapter."""
+        if self.prev_state is None:
+            return
+        pred = _predict(self.flt, self.imu, self.prev_t, float(t_gps_s), self.builder)
+        if self.adapter is not None:
+            self.adapter.prediction = pred
+            self.adapter.rover_pos_ecef_m = self.flt.antenna_ecef()
+
+    def update(self, i: int, e: GnssEpoch, inc) -> tuple[list[int], list[int]]:
+        """Measurement update with the increment of epoch ``i`` (after :meth:`predict` and ``build_epoch``).
+
+        Returns:
+            (rejected, used): indices into ``inc.gnss`` of the rows the innovation test rejected (in rejection
+            order) and of the rows the update used. Rows on a key the filter does not hold are in neither.
+        """
+        flt, params, ep, builder = self.flt, self.p, self.ep, self.builder
         t = float(e.t_gps_s)
-        first = prev_state is None
-        if not first:
-            pred = _predict(flt, imu, prev_t, t, builder)
-            adapter.prediction = pred
-            adapter.rover_pos_ecef_m = flt.antenna_ecef()
-        inc = builder.build_epoch(i, e, prev_state)
+        first = self.prev_state is None
         keys = inc.keys
         priors_d, between_d, linear, pose_priors = _factor_lists(inc.factors)
         if first:
@@ -688,16 +714,18 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
         _ambiguities(flt, inc, e, priors_d, between_d, t)
         _constants(flt, inc, keys, priors_d, linear)
         # ---------------- GNSS rows, linearised at the predicted state
-        rows = inc.gnss
+        idx_rows = list(range(len(inc.gnss)))
         needed = set()
-        for row in rows:
+        for row in inc.gnss:
             needed.update(row.factor.keys())
         for k in list(needed):
             if k not in (keys.x, keys.v, keys.b, keys.a, keys.c, keys.d) and k not in flt.extra:
                 log.warning("epoch %d: factor key %s not in the filter state; rows dropped", i, gtsam.Symbol(k))
-                rows = [r for r in rows if k not in r.factor.keys()]
+                idx_rows = [j for j in idx_rows if k not in inc.gnss[j].factor.keys()]
+        rows = [inc.gnss[j] for j in idx_rows]
         n_iter = ep.first_epoch_iterations if first else 1
         used_rows = list(range(len(rows)))
+        rej: list[int] = []
         if rows:
             H, r = flt.linear_system(keys, [row.factor for row in rows])
             # the innovation test and the clock-jump check see the rows without the robust kernel (as the
@@ -705,7 +733,7 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
             h_t, r_t = (flt.linear_system(keys, [plain_gaussian(row.factor) for row in rows]) if params.robust
                         else (H, r))
             if not first:
-                r_chk = _clock_jump_check(flt, inc, rows, h_t, r_t, counts)
+                r_chk = _clock_jump_check(flt, inc, rows, h_t, r_t, self.counts)
                 if r_chk is not r_t and params.robust:
                     # the clock state was restarted: the kernel's weights depend on the residuals
                     H, r = flt.linear_system(keys, [row.factor for row in rows])
@@ -715,9 +743,6 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
             if params.fde and not first:
                 rej = innovation_test(h_t, r_t, flt.P, params.fde_pfa_global, params.fde_pfa_local,
                                       min_keep=params.fde_min_keep)
-                for j in rej:
-                    rejected[rows[j].kind] += 1
-                    fde_list.append({"t_gps_s": t, "sat": rows[j].sat, "band": rows[j].band, "kind": rows[j].kind})
                 rej_set = set(rej)
                 used_rows = [j for j in range(len(rows)) if j not in rej_set]
             if log.isEnabledFor(logging.DEBUG):
@@ -729,18 +754,88 @@ def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams
                 flt.update(H[used_rows], r[used_rows])
             else:
                 _iterated_update(flt, keys, [rows[j] for j in used_rows], needed, n_iter)
-            _adapt_ambiguities(flt, rows, set(range(len(rows))) - set(used_rows), reject_run, counts, keys)
-        used_sats = {rows[j].sat for j in used_rows if rows[j].kind != "doppler"}
+            _adapt_ambiguities(flt, rows, set(range(len(rows))) - set(used_rows), self.reject_run, self.counts,
+                               keys)
+        # ---------------- vehicle constraints
+        if self.use_imu:
+            # the verdict _constraints acts on (IMU window test and the filter speed below the threshold)
+            self.still_used[i] = bool(self.stationary[i]) and float(np.linalg.norm(flt.ins.vel_nav_mps)) < \
+                ep.immobility.speed_threshold_mps
+            nhc = None
+            if self.nhc_from_builder:
+                xvb = (keys.x, keys.v, keys.b)
+                nhc = next((f for f in linear if tuple(f.keys()) == xvb), None)
+            _constraints(flt, keys, self.imu, t, bool(self.stationary[i]), self.counts, self.prev_t, nhc)
+        self.prev_state = flt.epoch_state(keys)
+        self.prev_t = t
+        return [idx_rows[j] for j in rej], [idx_rows[j] for j in used_rows]
+
+    def log_scalars(self) -> None:
+        """Record the current estimate of every scalar state (ambiguities, constants) in :attr:`scalar_log`
+        (key -> value in GTSAM units: the last estimate of a state the filter has since dropped stays there)."""
+        flt = self.flt
+        if flt.extra:
+            self.scalar_log.update(zip(flt.extra.keys(), flt.val[list(flt.extra.values())].tolist()))
+            if O_KEY in flt.extra:
+                self.scalar_log[O_KEY] = float(flt.val[flt.extra[O_KEY]] / C_MPS)
+
+    def antenna_std_enu_m(self) -> np.ndarray:
+        """ENU standard deviation of the antenna position [m] (the filter's covariance)."""
+        flt = self.flt
+        nc = flt.n_core
+        j = flt.antenna_jacobian()
+        cov = j @ flt.P[:nc, :nc] @ j.T
+        if not flt.use_imu:
+            r_en = flt.b.R_en
+            cov = r_en.T @ cov @ r_en
+        return np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+
+def _solve(epochs, imu, params, mode, init, slip_source, on_epoch, ep: EkfParams) -> Solution:
+    t_start = time.perf_counter()
+    use_imu = imu is not None and mode != "float-rtk"
+    # the builder's sd_tropo_correction already removes the modelled rover-base ionosphere and troposphere
+    # from the single differences (GraphBuilder._sd_atmo); correcting the rover measurements too applied the
+    # ionosphere twice
+    if ep.diff_atmosphere and mode != "standalone" and not getattr(params, "sd_tropo_correction", False):
+        epochs = correct_epochs(epochs)
+    if init is None and use_imu and epochs:
+        from fgo_nav.estimators import spp
+
+        sp = spp.SppParams(elevation_mask_deg=params.elevation_mask_deg, cn0_mask_dbhz=params.cn0_mask_dbhz)
+        diff = mode != "standalone" and any(e.has_base for e in epochs)
+        init = spp.solve_dgnss(epochs, sp) if diff else spp.solve_standalone(epochs, sp)
+    adapter = _SlipSourceAdapter(slip_source)
+    builder = GraphBuilder(params, mode, imu, init, adapter, providers=None)
+    builder.max_key_age_s = ep.amb_max_gap_s
+    stepper = EkfStepper(epochs, imu, params, mode, init, ep, builder, adapter)
+    flt = stepper.flt
+    n = len(epochs)
+    sol = Solution.empty(n, mode, SOLVER_NAME)
+    latency = np.full(n, np.nan)
+    n_sats = np.zeros(n, int)
+    has_gnss = np.zeros(n, bool)
+    rejected = {"code": 0, "phase": 0, "doppler": 0}
+    fde_list: list[dict] = []
+    counts = stepper.counts
+    cov_pv = np.full((n, 6, 6), np.nan) if ep.keep_covariance else None
+    imu_pos = np.full((n, 3), np.nan) if ep.keep_covariance else None
+    imu_vel = np.full((n, 3), np.nan) if ep.keep_covariance else None
+    t_epochs = stepper.t_epochs
+    still_used = stepper.still_used
+    for i, e in enumerate(epochs):
+        t0 = time.perf_counter()
+        t = float(e.t_gps_s)
+        stepper.predict(t)
+        inc = builder.build_epoch(i, e, stepper.prev_state)
+        rej, used = stepper.update(i, e, inc)
+        for j in rej:
+            row = inc.gnss[j]
+            rejected[row.kind] += 1
+            fde_list.append({"t_gps_s": t, "sat": row.sat, "band": row.band, "kind": row.kind})
+        used_sats = {inc.gnss[j].sat for j in used if inc.gnss[j].kind != "doppler"}
         n_sats[i] = len(used_sats)
         has_gnss[i] = len(used_sats) > 0
-        # ---------------- vehicle constraints
-        if use_imu:
-            # the verdict _constraints acts on (IMU window test and the filter speed below the threshold)
-            still_used[i] = bool(stationary[i]) and float(np.linalg.norm(flt.ins.vel_nav_mps)) < \
-                ep.immobility.speed_threshold_mps
-            _constraints(flt, keys, imu, t, bool(stationary[i]), counts, prev_t)
-        prev_state = flt.epoch_state(keys)
-        prev_t = t
         _write(sol, i, t, flt)
         if cov_pv is not None:
             _keep_cov(flt, i, cov_pv, imu_pos, imu_vel)
@@ -1072,7 +1167,14 @@ def _adapt_ambiguities(flt: _Filter, rows, rejected: set, run: dict, counts, key
             run.pop(ch)
 
 
-def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, counts, prev_t=None) -> None:
+def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, counts, prev_t=None,
+                 nhc_factor=None) -> None:
+    """ZUPT/ZARU at a stop, NHC while moving, each gated by a chi-square test on its innovation.
+
+    ``nhc_factor``: the epoch's NHC factor built elsewhere (the smoother's IMU-rate container from the graph's
+    constraint provider, same rows and sigmas as the filter's own :func:`factors.vehicle.nhc_rate_factor`,
+    linearised at the builder's prediction): used instead of building the filter's own.
+    """
     ep = flt.ep
     speed = float(np.linalg.norm(flt.ins.vel_nav_mps))
     facs = []
@@ -1093,7 +1195,9 @@ def _constraints(flt: _Filter, keys, imu: ImuData, t: float, stationary: bool, c
     elif ep.nhc and speed > ep.nhc_min_speed_mps:
         sig = fv.nhc_sigmas(speed, ep.vehicle.nhc_speed_factors, ep.vehicle.nhc_floor_mps)
         body_R_vehicle = np.asarray(ep.vehicle.vehicle_R_body, float).T
-        if ep.vehicle.nhc_rate_hz and prev_t is not None:
+        if nhc_factor is not None:
+            facs.append(nhc_factor)
+        elif ep.vehicle.nhc_rate_hz and prev_t is not None:
             # the smoother's IMU-rate NHC rows (factors.vehicle.NhcRateSamples): all functions of this epoch's
             # pose, velocity and bias, so one update holds them
             bias = np.concatenate([flt.ins.accel_bias_mps2, flt.ins.gyro_bias_radps])

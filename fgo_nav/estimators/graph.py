@@ -89,6 +89,7 @@ log = logging.getLogger(__name__)
 
 MODES = ("float-rtk", "gnss-ins", "float-rtk-ins", "standalone", "dgnss")
 SOLVERS = ("batch", "isam2", "fixed-lag")
+BATCH_FORWARDS = ("fixed-lag", "ekf")      # GraphParams.batch_forward
 IMU_REQUIRED = ("gnss-ins", "float-rtk-ins")
 PHASE_MODES = ("float-rtk", "float-rtk-ins")
 QUALITY = {"float-rtk": 2, "float-rtk-ins": 2, "gnss-ins": 4, "dgnss": 4, "standalone": 5,
@@ -142,6 +143,8 @@ class GraphParams:
         noise: GNSS sigmas and weighting (``factors.gnss.GnssNoise``).
         standalone_code_sigma_m: zenith sigma of undifferenced code (absorbs iono/tropo model errors) [m].
         elevation_mask_deg, cn0_mask_dbhz: a-priori masks (paper section 4.3: 10 deg, 35 dB-Hz).
+        phase_cn0_mask_dbhz: C/N0 mask of the carrier-phase rows alone ([gnss] phase_cn0_mask_dbhz); code and
+            Doppler keep ``cn0_mask_dbhz``. None: ``cn0_mask_dbhz`` (the same rows bit for bit).
         systems: systems used.
         use_doppler: add rover Doppler factors.
         clock_h: rover oscillator h-parameters (Table 2, TCXO); base_clock_h: base (OCXO), added to Q.
@@ -172,6 +175,19 @@ class GraphParams:
             is used as initial value instead.
         lag_s: fixed-lag smoother lag [s]; batch_forward_lag_s: lag of the forward (FDE/initialisation) pass
             of the batch solver.
+        batch_forward: the batch solver's forward pass ([solver] batch_forward), which decides the rows the
+            smoother gets (innovation test), aids the slip detector and gives the smoother its initial values:
+            ``"fixed-lag"`` (a fixed-lag smoother of ``batch_forward_lag_s`` over the builder's stream, the
+            test of :func:`_fde_filter` at its prediction) or ``"ekf"`` (the tightly coupled EKF of
+            :mod:`fgo_nav.estimators.ekf` over the same stream, :class:`~fgo_nav.estimators.ekf.EkfStepper`:
+            its accepted rows and its state estimates, ambiguities and constants included, become the smoother's
+            factors and initial values, and the slip detector gets the filter's prediction as with the ``ekf``
+            solver; float modes only). With ``"ekf"`` the builder keeps ambiguity arcs across gaps of up to the
+            filter's ``EkfParams.amb_max_gap_s`` and every late stop factor (no window marginalises keys), the
+            filter applies its own vehicle constraints (ZUPT/ZARU its own, NHC the providers' container of the
+            epoch; the graph's factors go to the smoother), its modelled
+            differential-atmosphere correction (``EkfParams.diff_atmosphere``) is not applied (the smoother's
+            measurement model stays the graph's) and the forward ``std_enu_m`` is the filter's.
         fde: innovation tests on (pfa_global, pfa_local paper 0.2/0.03); fde_min_keep: minimum rows kept.
         fde_max_reject: without an IMU (constant-acceleration model), when the test at the prediction would
             reject more rows than this, the prediction (not the measurements) is taken to be at fault and the
@@ -200,6 +216,7 @@ class GraphParams:
     standalone_code_sigma_m: float = 3.0
     elevation_mask_deg: float = 10.0
     cn0_mask_dbhz: float = 35.0
+    phase_cn0_mask_dbhz: float | None = None
     systems: tuple = ("G", "E", "C", "J", "R")
     use_doppler: bool = True
     clock_h: tuple = fm.TCXO_H
@@ -237,6 +254,7 @@ class GraphParams:
     init_reset_m: float = 30.0
     lag_s: float = 10.0
     batch_forward_lag_s: float = 5.0
+    batch_forward: str = "fixed-lag"
     fde: bool = True
     fde_pfa_global: float = 0.2
     fde_pfa_local: float = 0.03
@@ -455,15 +473,16 @@ class GraphBuilder:
         return self.R_en.T @ (self.init.pos_ecef_m[k] - self.init.pos_ecef_m[j]) / dt
 
     # -------------------------------------------------------------------------------------------
-    def _mask(self, e: GnssEpoch) -> np.ndarray:
+    def _mask(self, e: GnssEpoch, cn0_mask_dbhz: float | None = None) -> np.ndarray:
         p = self.p
+        cn0_mask_dbhz = p.cn0_mask_dbhz if cn0_mask_dbhz is None else cn0_mask_dbhz
         ok = np.asarray(e.sat_ok, bool).copy()
         # set membership, not np.isin (~6 us an epoch): the same flags for str system letters
         wanted = set(p.systems)
         ok &= np.fromiter((s in wanted for s in np.asarray(e.systems).tolist()), bool, len(ok))
         ok &= np.asarray(e.el_rad) >= np.deg2rad(p.elevation_mask_deg)
         cn0 = np.asarray(e.cn0_dbhz, float)
-        ok &= ~(np.isfinite(cn0) & (cn0 < p.cn0_mask_dbhz))
+        ok &= ~(np.isfinite(cn0) & (cn0 < cn0_mask_dbhz))
         ok &= np.all(np.isfinite(e.sat_pos_ecef_m), axis=1)
         return ok
 
@@ -507,6 +526,12 @@ class GraphBuilder:
         ok = self._mask(e)
         if self.differential and e.has_base:
             ok &= np.isfinite(e.base_code_m) | np.isfinite(e.base_phase_cyc)
+        # the phase rows' own C/N0 mask ([gnss] phase_cn0_mask_dbhz); code, Doppler and the code fixes keep ``ok``
+        ok_phase = ok
+        if p.phase_cn0_mask_dbhz is not None and p.phase_cn0_mask_dbhz != p.cn0_mask_dbhz:
+            ok_phase = self._mask(e, p.phase_cn0_mask_dbhz)
+            if self.differential and e.has_base:
+                ok_phase &= np.isfinite(e.base_code_m) | np.isfinite(e.base_phase_cyc)
         use_base = self.differential and e.has_base and e.base_pos_ecef_m is not None
         self.standalone_now = self.differential and not use_base and p.base_fallback
         self.clock_switched = False
@@ -763,7 +788,7 @@ class GraphBuilder:
                 decisions = dict(decisions)
                 for j in np.flatnonzero(np.asarray(e.systems) == "R"):
                     decisions[(e.sats[j], str(e.bands[j]))] = SlipDecision(action=ARC_NEW, detected=True)
-            self._add_phase(e, ok, keys, rx_nom, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma)
+            self._add_phase(e, ok_phase, keys, rx_nom, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma)
         for k in self.constant_keys:
             ts[k] = t
         for a in self.arcs.values():
@@ -1392,7 +1417,7 @@ def _diffuse_epoch_state(pm: np.ndarray, idx: dict, keys: EpochKeys) -> np.ndarr
 
 def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParams, mode: str, solver: str,
                 init: Solution | None = None, slip_source=None, on_epoch=None, providers=None,
-                fix_hook=None, slip_repair=None) -> Solution:
+                fix_hook=None, slip_repair=None, forward_ekf_params=None) -> Solution:
     """Factor-graph estimation of a campaign.
 
     Args:
@@ -1414,6 +1439,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         slip_repair: :class:`fgo_nav.estimators.slip_fixing.SlipFixParams` to resolve the detector's float ties
             (and new arcs) from the solver's marginals (float phase modes only; ``stats["graph_slip_repair"]``);
             None: off.
+        forward_ekf_params: :class:`fgo_nav.estimators.ekf.EkfParams` of the batch's EKF forward pass
+            (``params.batch_forward == "ekf"``; default ``EkfParams()``).
 
     Returns:
         :class:`fgo_nav.records.Solution` with one row per epoch. ``std_enu_m`` comes from the marginal of
@@ -1422,10 +1449,15 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         ``fde_rejections`` [{t_gps_s, sat, band, kind}], ``solver_fallbacks`` and, for batch,
         ``lm_iterations``/``lm_initial_error``/``lm_final_error``, ``timing_s`` (CPU seconds per stage:
         ``build``, ``fde``, ``update``, ``read`` and, for batch, ``lm`` and ``ordering_child``: CPU of the
-        METIS child process, not part of ``lm``), ``batch_ordering``. Quality 6 marks IMU-only epochs.
+        METIS child process, not part of ``lm``), ``batch_ordering``. Quality 6 marks IMU-only epochs. With the
+        EKF forward pass, ``update`` holds the filter's whole predict/test/update and ``fde`` is 0;
+        ``batch_forward`` names the forward pass, ``forward_constraints`` the filter's constraint counts.
     """
     if solver not in SOLVERS:
         raise ConfigError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}", key="solver")
+    if params.batch_forward not in BATCH_FORWARDS:
+        raise ConfigError(f"unknown batch_forward {params.batch_forward!r}; expected one of "
+                          f"{', '.join(BATCH_FORWARDS)}", key="batch_forward")
     t_start = time.perf_counter()
     from fgo_nav.estimators import graph_fixing
 
@@ -1440,8 +1472,24 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         from fgo_nav.estimators.slip_fixing import SlipFixHook
 
         slip_hook = SlipFixHook(slip_repair, online=solver != "batch")
+    ekf_mod = None
+    if solver == "batch" and params.batch_forward == "ekf":
+        if fix_hook is not None:
+            raise ConfigError(f"batch_forward ekf: not supported in mode {mode} (integer fixing runs in the "
+                              "fixed-lag forward pass)", key="batch_forward")
+        from fgo_nav.estimators import ekf as ekf_mod
+
+        # the slip detector gets the filter's prediction and rover position (as with the ekf solver)
+        slip_source = ekf_mod._SlipSourceAdapter(slip_source)
     builder = GraphBuilder(params, graph_fixing.FIXED_MODES.get(mode, mode), imu, init, slip_source, providers)
-    if solver == "isam2":
+    ekf_fwd = None
+    if ekf_mod is not None:
+        ekf_fwd = ekf_mod.EkfStepper(epochs, imu, params, builder.mode, init,
+                                     forward_ekf_params or ekf_mod.EkfParams(), builder, slip_source)
+        ekf_fwd.nhc_from_builder = True     # the providers' NHC containers (built for the smoother anyway)
+    if ekf_fwd is not None:
+        online = None
+    elif solver == "isam2":
         # the output is causal (the newest state, always in the re-eliminated top of the Bayes tree): do not
         # back-substitute into the untouched past (wildfire), it cost O(campaign) an epoch (4-7 ms after
         # 10 min) and doubled the memory growth, for the same outputs (bench_graph.py)
@@ -1455,7 +1503,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         # grew through the campaign (10 s lag: 5.2 ms median and 7.5 ms after 20 min, against a flat 3.6 ms)
         online = FixedLagSolver(lag, isam2_params(wildfire=ONLINE_WILDFIRE if fix_hook is None else None,
                                                   find_unused_factor_slots=fix_hook is None))
-    builder.max_key_age_s = online.max_key_age_s
+    # the EKF forward pass: arcs continue across the filter's gap, nothing is marginalised (late stop factors kept)
+    builder.max_key_age_s = online.max_key_age_s if online is not None else ekf_fwd.ep.amb_max_gap_s
     # keys older than this may be marginalised already (fixed-lag windows only): late factors must skip them
     builder.window_age_s = online.max_key_age_s if isinstance(online, FixedLagSolver) else math.inf
     if solver == "isam2" and fix_hook is None and params.isam2_rekey_s:
@@ -1481,7 +1530,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
     # computes anyway (the solver has not moved in between): its row is finished, and handed to on_epoch, then
     # (0.25 ms an epoch less). Not with integer fixing or an ambiguity-reading callback (they read the solver and
     # the builder's arcs as of epoch i).
-    defer_std = solver == "batch" and fix_hook is None and not getattr(on_epoch, "wants_ambiguities", False)
+    defer_std = solver == "batch" and fix_hook is None and ekf_fwd is None and \
+        not getattr(on_epoch, "wants_ambiguities", False)
     pending = None      # (epoch index, keys) of the row waiting for its std
 
     def finish_pending(deliver: bool = True) -> int | None:
@@ -1519,11 +1569,21 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         return row
 
     skipped_start = 0
+    blas = None
+    if ekf_fwd is not None:
+        # the filter's small dense matrices: single-threaded OpenBLAS (ekf._SingleThreadBlas)
+        blas = ekf_mod._SingleThreadBlas()
+        blas.__enter__()
     try:
         for i, e in enumerate(epochs):
             t0 = time.perf_counter()
             c0 = time.process_time()
             builder.fde_prev_cov = None     # set by this epoch's FDE only (never a stale one: shared stop keys)
+            if ekf_fwd is not None:
+                ekf_fwd.predict(float(e.t_gps_s))     # time update; the slip source gets its prediction
+                c0b = time.process_time()
+                cpu["update"] += c0b - c0
+                c0 = c0b
             try:
                 inc = builder.build_epoch(i, e, state)
             except NoInitialFix:
@@ -1535,11 +1595,18 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             if slip_hook is not None:
                 slip_hook.after_build(builder, inc, e)
             c1 = time.process_time()
-            rej = _fde_filter(inc, online, builder, params) if params.fde else []
+            cpu["build"] += c1 - c0
+            if ekf_fwd is not None:
+                # the filter's innovation test and measurement update (its CPU counts as "update")
+                rej, _ = ekf_fwd.update(i, e, inc)
+                c1b = time.process_time()
+                cpu["update"] += c1b - c1
+                c1 = c1b
+            else:
+                rej = _fde_filter(inc, online, builder, params) if params.fde else []
             c2 = time.process_time()
             done = finish_pending(deliver=False)
             c2b = time.process_time()
-            cpu["build"] += c1 - c0
             cpu["fde"] += c2 - c1
             cpu["read"] += c2b - c2
             if done is not None and on_epoch is not None:
@@ -1557,18 +1624,22 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                 if row.kind != "doppler":
                     used_sats.add(row.sat)
             # new keys touched only by rejected rows must not enter without a factor: they always have a prior
-            online.update(g, inc.values, inc.timestamps)
+            if online is not None:
+                online.update(g, inc.values, inc.timestamps)
             c3 = time.process_time()
             cpu["update"] += c3 - c2b
             if fix_hook is not None:
                 fix_hook.after_update(i, e, inc, online, builder, rej_set)
             if slip_hook is not None:
                 slip_hook.after_update(i, inc.t_gps_s, online)
-            state = _read_state(online, inc.keys, builder)
+            state = _read_state(online, inc.keys, builder) if ekf_fwd is None else ekf_fwd.prev_state
             builder.prev_state = state
             n_sats[i] = len(used_sats)
             has_gnss[i] = len(used_sats) > 0
             _write_row(sol, i, inc, state, builder, online, std=not defer_std)
+            if ekf_fwd is not None:
+                sol.std_enu_m[i] = ekf_fwd.antenna_std_enu_m()
+                ekf_fwd.log_scalars()
             latency[i] = time.perf_counter() - t0
             cpu["read"] += time.process_time() - c3
             if full_graph is not None:
@@ -1608,14 +1679,22 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         except Exception:   # pragma: no cover - the original error is the one to report
             pass
         raise
+    finally:
+        if blas is not None:
+            blas.__exit__(None, None, None)
     if builder.prev_keys is None and n:
         raise NoInitialFix(f"no epoch of the {n} could be positioned: none has an initial solution or 4 usable "
                            "code measurements (check the masks and the initialiser)")
     if skipped_start:
         log.warning("the first %d epoch(s) have no initial solution and fewer than 4 usable code measurements: "
                     "left unsolved, the graph starts at %.1f", skipped_start, float(epochs[skipped_start].t_gps_s))
-    stats = {"outliers_rejected": rejected, "fde_rejections": fde_list, "solver_fallbacks": online.fallbacks,
+    stats = {"outliers_rejected": rejected, "fde_rejections": fde_list,
+             "solver_fallbacks": online.fallbacks if online is not None else 0,
              "timing_s": cpu, "unsolved_start_epochs": skipped_start}
+    if solver == "batch":
+        stats["batch_forward"] = params.batch_forward
+    if ekf_fwd is not None:
+        stats["forward_constraints"] = dict(ekf_fwd.counts)
     if slip_hook is not None:
         slip_hook.finish()
     if builder.n_code_suspects:
@@ -1623,9 +1702,15 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
     if full_graph is not None:
         c_lm = time.process_time()
         # refresh the ambiguity/constant initial values from the forward pass where still available
-        for k in list(builder.constant_keys) + [a.key for a in builder.arcs.values()]:
-            if online.has(k):
-                full_values.update(k, online.estimate(k, "double"))
+        if ekf_fwd is not None:
+            # the filter's last estimate of every scalar it held (arcs ended long ago included)
+            for k, v in ekf_fwd.scalar_log.items():
+                if full_values.exists(k):
+                    full_values.update(k, v)
+        else:
+            for k in list(builder.constant_keys) + [a.key for a in builder.arcs.values()]:
+                if online.has(k):
+                    full_values.update(k, online.estimate(k, "double"))
         nhc = [p for p in builder.providers if hasattr(p, "nhc_slots") and getattr(p, "nhc_specs", None)]
         if nhc:
             # NHC rides in linear containers (no Python factor in the LM inner loop): solve, re-linearise the

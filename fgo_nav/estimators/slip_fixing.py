@@ -13,8 +13,8 @@ better than the detector did: every later phase of the arc adds to it.
   differences (clusters of pairs close in time; an iSAM2 with QR on the campaign graph, as the batch re-fix of
   :mod:`fgo_nav.estimators.graph_fixing`), LAMBDA with the validation of :func:`fgo_nav.ambiguity.resolve`
   (ratio, bootstrapped success rate, cost bound, partial resolution), two guards of this module (standard
-  deviation and distance to the integer), then tight ties (the paper's slip-free 1e-8 cycle^2) and a
-  re-solve; a round whose re-solve raises the graph's cost beyond the chi-square bound of the number of new
+  deviation and distance to the integer), then ties (the paper's slip-free 1e-8 cycle^2 plus the variance of
+  the unmodelled atmosphere's change between the two arcs, :func:`tie_drift_var_m2`) and a re-solve; a round whose re-solve raises the graph's cost beyond the chi-square bound of the number of new
   ties is dropped. Up to ``rounds`` rounds (a fixed pair sharpens its neighbours).
 * **online** (:meth:`SlipFixHook.after_update`, ``isam2`` and ``fixed-lag``): ``delay_s`` after the slip,
   then every ``retry_s`` until ``max_wait_s``, the same test on the online solver's estimate and joint
@@ -73,6 +73,16 @@ class SlipFixParams:
         max_cluster: batch: most pairs in one joint resolution.
         rounds: batch: resolve/re-solve rounds.
         batch_cost_alpha: batch: significance of the cost check of a round's re-solve.
+        atmo_mm_per_km: level of the unmodelled differential atmosphere of one single difference per km of
+            baseline at the zenith [mm/km] (times 1/sin(el)); 0 ties exactly (``TIGHT_SIGMA_CYC``).
+        atmo_tau_s: its correlation time [s] (first-order Gauss-Markov).
+
+    Tie variance (:func:`tie_drift_var_m2`): each arc's float ambiguity absorbs the mean of the slowly
+    varying phase error over the arc (residual differential ionosphere/troposphere over the baseline), so two
+    arcs of one channel differ in metres by ``lambda * integer`` plus the change of that error between the
+    arcs' means. A tie tighter than that forces the change into the position (measured on the simulated
+    suburban s1: 63 exact ties moved the whole run by 3.5 cm east and 3.3 cm up; without the simulator's
+    residual atmosphere the same ties helped). The tie and the integer test therefore carry that variance.
     """
 
     delay_s: float = 5.0
@@ -93,6 +103,8 @@ class SlipFixParams:
     max_cluster: int = 12
     rounds: int = 2
     batch_cost_alpha: float = 1e-3
+    atmo_mm_per_km: float = 1.1
+    atmo_tau_s: float = 600.0
 
     def ar_params(self) -> ArParams:
         return ArParams(ratio_nominal=self.ratio, min_success_rate=self.min_success_rate, min_fix=1,
@@ -110,6 +122,8 @@ class PendingTie:
         kind: ``"float"`` (float tie of the detector) or ``"new"`` (new arc).
         suspect: the reflection screen suspected the channel at ``t_gps_s``.
         next_check_s: online: time of the next test [s].
+        wavelength_m: carrier wavelength [m]; mapping, mapping_ref: 1/sin(elevation) of the satellite and of
+            its DD reference at ``t_gps_s``; baseline_km: rover-base distance at ``t_gps_s`` [km].
     """
 
     t_gps_s: float
@@ -122,6 +136,66 @@ class PendingTie:
     suspect: bool = False
     next_check_s: float = 0.0
     record: dict = field(default_factory=dict)
+    wavelength_m: float = math.nan
+    mapping: float = 1.0
+    mapping_ref: float = 1.0
+    baseline_km: float = 0.0
+
+
+def tie_drift_var_m2(atmo_mm_per_km: float, tau_s: float, baseline_km: float, mapping: float,
+                     mapping_ref: float, gap_s: float, len_before_s: float, len_after_s: float) -> float:
+    """Variance of the change of the unmodelled DD phase error between two arcs of one channel [m^2].
+
+    The residual differential atmosphere of a single difference is modelled as a first-order Gauss-Markov
+    process of standard deviation ``sigma = atmo_mm_per_km * baseline_km * mapping`` [mm] and correlation time
+    ``tau``; the DD adds the reference satellite's (independent, ``mapping_ref``). A float ambiguity takes
+    the mean of the process over its arc, so the tie must allow the change of the mean between two arcs of
+    lengths ``L1``, ``L2`` separated by ``g``. For a continuous Gauss-Markov process, with ``x = L / tau``:
+    ``Var(mean over L) = 2 sigma^2 (x - 1 + exp(-x)) / x^2`` and
+    ``Cov(mean1, mean2) = sigma^2 exp(-g / tau) (1 - exp(-x1)) (1 - exp(-x2)) / (x1 x2)``;
+    the variance is ``V(L1) + V(L2) - 2 Cov`` (for short arcs about ``2 sigma^2 / tau (g + L1/3 + L2/3)``).
+
+    Args:
+        atmo_mm_per_km: zenith level per km of baseline [mm/km]; tau_s: correlation time [s].
+        baseline_km: rover-base distance [km].
+        mapping, mapping_ref: 1/sin(elevation) of the satellite and of the DD reference.
+        gap_s: time between the last epoch of the old arc and the first of the new one [s].
+        len_before_s, len_after_s: lengths of the two arcs [s].
+
+    Returns:
+        The variance [m^2] (0 when ``atmo_mm_per_km`` or the baseline is 0).
+    """
+    sig2_m2 = (1e-3 * atmo_mm_per_km * baseline_km) ** 2 * (mapping ** 2 + mapping_ref ** 2)
+    if sig2_m2 <= 0.0 or not tau_s > 0.0:
+        return 0.0
+
+    def v_mean(x):       # Var(mean over x tau) / sigma^2
+        return 1.0 - x / 3.0 + x * x / 12.0 if x < 1e-4 else 2.0 * (x + math.expm1(-x)) / (x * x)
+
+    def f(x):            # (1 - exp(-x)) / x
+        return 1.0 - x / 2.0 if x < 1e-8 else -math.expm1(-x) / x
+
+    x1 = max(len_before_s, 0.0) / tau_s
+    x2 = max(len_after_s, 0.0) / tau_s
+    cov = math.exp(-max(gap_s, 0.0) / tau_s) * f(x1) * f(x2)
+    return max(sig2_m2 * (v_mean(x1) + v_mean(x2) - 2.0 * cov), 0.0)
+
+
+def _mapping(el_rad: float) -> float:
+    return 1.0 / math.sin(max(float(el_rad), math.radians(5.0))) if math.isfinite(el_rad) else 1.0 / math.sin(
+        math.radians(5.0))
+
+
+def _rover_ecef(builder):
+    """The builder's latest rover antenna position [m] (its origin before the first state)."""
+    st = getattr(builder, "prev_state", None)
+    pose = getattr(st, "pose", None) if st is not None else None
+    if pose is not None:
+        try:
+            return np.asarray(builder._antenna_ecef(pose), float)
+        except (AttributeError, TypeError, ValueError):
+            pass
+    return getattr(builder, "origin", None)
 
 
 def _detector(slip_source):
@@ -152,6 +226,7 @@ class SlipFixHook:
         self.all_ties: list[PendingTie] = []
         self._last: dict = {}       # channel -> (key, last epoch used)
         self._suspected: dict = {}  # channel -> times [s] the reflection screen suspected it
+        self._span: dict = {}       # ambiguity key -> [first, last] epoch used [s]
         self.repairs: list[dict] = []
         self.stats = {"pairs": 0, "pairs_float": 0, "pairs_new_arc": 0, "skipped_suspect": 0, "tests": 0,
                       "accepted": 0, "expired": 0, "update_failures": 0, "rounds": 0, "rounds_rejected": 0}
@@ -172,6 +247,11 @@ class SlipFixHook:
         for ch, arc in builder.arcs.items():
             if arc.last_t != t or arc.metres:
                 continue
+            span = self._span.get(arc.key)
+            if span is None:
+                self._span[arc.key] = [t, t]
+            else:
+                span[1] = t
             prev = self._last.get(ch)
             self._last[ch] = (arc.key, t)
             if prev is None or prev[0] == arc.key:
@@ -189,13 +269,49 @@ class SlipFixHook:
                     continue
                 kind = "new"
             new_pairs.append((ch, prev, kind, arc.key))
+        if new_pairs:
+            geo = self._geometry(builder, epoch)
         for ch, prev, kind, key in new_pairs:
+            lam, m, m_ref, b_km = geo(ch)
             pt = PendingTie(t, float(prev[1]), str(ch[0]), str(ch[1]), int(prev[0]), int(key), kind,
-                            self._was_suspected(ch, float(prev[1]) - p.suspect_window_s, t), t + p.delay_s)
+                            self._was_suspected(ch, float(prev[1]) - p.suspect_window_s, t), t + p.delay_s,
+                            wavelength_m=lam, mapping=m, mapping_ref=m_ref, baseline_km=b_km)
             self.stats["pairs"] += 1
             self.stats["pairs_float" if kind == "float" else "pairs_new_arc"] += 1
             self.pending.append(pt)
             self.all_ties.append(pt)
+
+    @staticmethod
+    def _geometry(builder, epoch):
+        """Per channel of ``epoch``: (wavelength [m], mapping, mapping of its DD reference, baseline [km])."""
+        idx = {(str(s), str(b)): j for j, (s, b) in enumerate(zip(epoch.sats, epoch.bands))}
+        b_km = 0.0
+        rx = _rover_ecef(builder)
+        base = getattr(epoch, "base_pos_ecef_m", None)
+        if rx is not None and base is not None:
+            b_km = float(np.linalg.norm(np.asarray(base, float) - np.asarray(rx, float))) / 1000.0
+        refs = getattr(builder, "refs", {})
+        lam = getattr(epoch, "wavelength_m", None)
+
+        def geo(ch):
+            j = idx.get((str(ch[0]), str(ch[1])))
+            if j is None or lam is None:
+                return math.nan, 1.0, 1.0, b_km      # no geometry: an exact tie
+            jr = idx.get((str(refs.get((str(epoch.systems[j]), str(ch[1])), "")), str(ch[1])))
+            m_ref = _mapping(epoch.el_rad[jr]) if jr is not None else 1.0
+            return float(epoch.wavelength_m[j]), _mapping(epoch.el_rad[j]), m_ref, b_km
+        return geo
+
+    def drift_var_cyc2(self, pt: PendingTie) -> float:
+        """Variance of the unmodelled phase-error change between the pair's arcs [cycle^2]
+        (:func:`tie_drift_var_m2`, with the arcs' spans as far as the graph has them)."""
+        if not (pt.wavelength_m > 0.0):
+            return 0.0
+        sb = self._span.get(pt.key_before, (pt.t_before_s, pt.t_before_s))
+        sa = self._span.get(pt.key_after, (pt.t_gps_s, pt.t_gps_s))
+        v = tie_drift_var_m2(self.p.atmo_mm_per_km, self.p.atmo_tau_s, pt.baseline_km, pt.mapping, pt.mapping_ref,
+                             pt.t_gps_s - pt.t_before_s, sb[1] - sb[0], sa[1] - sa[0])
+        return v / pt.wavelength_m ** 2
 
     def _was_suspected(self, ch, t0: float, t1: float) -> bool:
         ts = self._suspected.get(ch)
@@ -235,6 +351,8 @@ class SlipFixHook:
             jmat[i, idx[pt.key_before]] = -1.0
         q = jmat @ cov @ jmat.T
         q = 0.5 * (q + q.T)
+        drift = np.array([self.drift_var_cyc2(pt) for pt in ties])
+        q = q + np.diag(drift)
         sd = np.sqrt(np.clip(np.diag(q), 0.0, None))
         self.stats["tests"] += 1
         try:
@@ -254,15 +372,18 @@ class SlipFixHook:
                 ok, reason = False, f"offset {a[i] - integer:+.3f} beyond {self.p.max_offset_cyc}"
             pt.record = {"t_gps_s": pt.t_gps_s, "t_before_s": pt.t_before_s, "sat": pt.sat, "band": pt.band,
                          "kind": pt.kind, "suspect": pt.suspect, "integer": integer, "float": float(a[i]),
-                         "sigma_cyc": float(sd[i]), "accepted": ok, "tested_at_s": float(t_s), "reason": reason}
+                         "sigma_cyc": float(sd[i]), "accepted": ok, "tested_at_s": float(t_s), "reason": reason,
+                         "tie_sigma_cyc": self._tie_sigma(pt)}
             if ok:
                 out.append((pt, integer))
         return out
 
-    @staticmethod
-    def _tie(pt: PendingTie, integer: float):
+    def _tie_sigma(self, pt: PendingTie) -> float:
+        return math.sqrt(TIGHT_SIGMA_CYC ** 2 + self.drift_var_cyc2(pt))
+
+    def _tie(self, pt: PendingTie, integer: float):
         return gtsam.BetweenFactorDouble(pt.key_before, pt.key_after, float(integer),
-                                         gtsam.noiseModel.Isotropic.Sigma(1, TIGHT_SIGMA_CYC))
+                                         gtsam.noiseModel.Isotropic.Sigma(1, self._tie_sigma(pt)))
 
     # ---------------------------------------------------------------------------------------------
     def after_update(self, i: int, t_gps_s: float, online) -> bool:
@@ -366,8 +487,11 @@ class SlipFixHook:
         self.pending = []
         todo = self._screen(todo, None)
         ties = gtsam.NonlinearFactorGraph()
+        new = gtsam.NonlinearFactorGraph()
         n_ties = 0
         cur = result
+        isam = None
+        in_isam = False     # the last round's ties are already in ``isam``
         for rnd in range(max(int(self.p.rounds), 1)):
             if not todo:
                 break
@@ -375,14 +499,20 @@ class SlipFixHook:
             g.push_back(ties)
             c0 = time.process_time()
             try:
-                isam = gtsam.ISAM2(isam2_params(qr=True, relinearize=False))
-                # the pairs' variables eliminated last: they share the root clique, whose joint marginals are
-                # read off directly (1.6 s a cluster on a 600-s suburban graph otherwise)
-                last = gtsam.KeyGroupMap()
-                for pt in todo:
-                    last.insert2(pt.key_before, 1)
-                    last.insert2(pt.key_after, 1)
-                isam.update(g, cur, [], last)
+                if isam is None:
+                    isam = gtsam.ISAM2(isam2_params(qr=True, relinearize=False))
+                    # the pairs' variables eliminated last: they share the root clique, whose joint marginals are
+                    # read off directly (1.6 s a cluster on a 600-s suburban graph otherwise)
+                    last = gtsam.KeyGroupMap()
+                    for pt in todo:
+                        last.insert2(pt.key_before, 1)
+                        last.insert2(pt.key_after, 1)
+                    isam.update(g, cur, [], last)
+                elif not in_isam:
+                    # the previous round's ties join root-clique variables: only the root is re-eliminated
+                    # (a new elimination of the campaign cost ~6 s on suburban for the same marginals; the
+                    # linearisation point stays that of the float solution, the ambiguities enter linearly)
+                    isam.update(new, gtsam.Values())
             except RuntimeError as err:
                 log.warning("batch slip repair skipped: smoothed covariance failed (%s)", str(err).splitlines()[0])
                 break
@@ -422,9 +552,20 @@ class SlipFixHook:
                 new.add(self._tie(pt, integer))
             g_new.push_back(new)
             e0 = 2.0 * float(g.error(cur))
-            res2, binfo = batch_optimize(g_new, cur, max_iterations)
+            # the re-solve: the ties enter the root clique of the elimination above, so the Gauss-Newton
+            # solution of the tied system costs a root update and a back-substitution (the float solution is
+            # the linearisation point and the ties are linear; the LM re-solve took 1-2 iterations and 2.6 s on
+            # suburban, 20 s on a 1-h open-sky campaign). The LM stays the fallback.
+            try:
+                isam.update(new, gtsam.Values())
+                res2 = isam.calculateBestEstimate()
+                in_isam = True
+            except RuntimeError as err:
+                log.debug("batch slip repair: root update failed (%s); LM re-solve", str(err).splitlines()[0])
+                isam, in_isam = None, False
+                res2, binfo = batch_optimize(g_new, cur, max_iterations)
+                self.stats["lm_iterations"] = self.stats.get("lm_iterations", 0) + binfo.iterations
             cpu["lm_s"] += time.process_time() - c1
-            self.stats["lm_iterations"] = self.stats.get("lm_iterations", 0) + binfo.iterations
             e1 = 2.0 * float(g_new.error(res2))
             ok, inc_chi2, bound = fixed_cost_consistent(e0, e1, len(acc), self.p.batch_cost_alpha)
             # a gross check of the joint re-solve against what the clusters predicted (their s1 sum): the clusters
