@@ -788,6 +788,12 @@ class GraphBuilder:
                 decisions = dict(decisions)
                 for j in np.flatnonzero(np.asarray(e.systems) == "R"):
                     decisions[(e.sats[j], str(e.bands[j]))] = SlipDecision(action=ARC_NEW, detected=True)
+            # the 30-m reset put rx0 (and the code clock taken there) on the initial solution, away from the
+            # motion model, and no code fix replaced it (rx_fix is rx0): a new arc's prior centre carries that
+            # disagreement (urban seed 0 at 531 s: a canyon DGNSS fix 1.6 km off, BeiDou priors off by 6000
+            # cycles at 20-cycle sigma dragged the batch)
+            self._amb_prior_doubt_m = float(np.linalg.norm(rx_motion - rx0)) \
+                if rx_motion is not None and rx_fix is rx0 else 0.0
             self._add_phase(e, ok_phase, keys, rx_nom, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma)
         for k in self.constant_keys:
             ts[k] = t
@@ -1052,7 +1058,8 @@ class GraphBuilder:
                 metres = g[0] == "R"
                 unit = lam[j] if metres else 1.0
                 geo0 = (sd_m[j] - (rho_r[j] - rho_b[j]) - C_MPS * clk0) / (1.0 if metres else lam[j])
-                amb[j] = self._ambiguity(ch, t, decisions.get(ch), metres, unit, geo0, values, factors, new_amb_sigma)
+                amb[j] = self._ambiguity(ch, t, decisions.get(ch), metres, unit, geo0, values, factors, new_amb_sigma,
+                                         prior_doubt_cyc=getattr(self, "_amb_prior_doubt_m", 0.0) / lam[j])
             if g[0] == "R":
                 j = members[0]
                 f = fg.sd_phase_factor(self.geom, keys.x, keys.c, amb[j], float(sd_m[j] + rho_b[j]), sat[j], rx0,
@@ -1086,7 +1093,10 @@ class GraphBuilder:
             if dec.action != ARC_CONTINUE or dec.slip_cycles != 0:
                 del self.arcs[ch]
 
-    def _ambiguity(self, ch, t, dec: SlipDecision | None, metres, unit, geo0, values, factors, new_amb_sigma) -> int:
+    def _ambiguity(self, ch, t, dec: SlipDecision | None, metres, unit, geo0, values, factors, new_amb_sigma,
+                   prior_doubt_cyc: float = 0.0) -> int:
+        """The ambiguity variable of channel ``ch`` at ``t``; ``prior_doubt_cyc`` [cycles] widens a new arc's
+        prior (added in quadrature to ``amb_prior_sigma_cyc``) when its centre ``geo0`` is known to be doubtful."""
         p = self.p
         arc = self.arcs.get(ch)
         if dec is None:
@@ -1119,7 +1129,7 @@ class GraphBuilder:
         key = N(self.n_amb)
         self.n_amb += 1
         values.insert(key, float(geo0))
-        sig = p.amb_prior_sigma_cyc * unit
+        sig = math.hypot(p.amb_prior_sigma_cyc, prior_doubt_cyc) * unit
         factors.add(gtsam.PriorFactorDouble(key, float(geo0), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
         new_amb_sigma[key] = (None, sig)
         self.arcs[ch] = _Arc(key, t, metres, t)
