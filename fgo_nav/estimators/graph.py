@@ -792,9 +792,9 @@ class GraphBuilder:
             # motion model, and no code fix replaced it (rx_fix is rx0): a new arc's prior centre carries that
             # disagreement (urban seed 0 at 531 s: a canyon DGNSS fix 1.6 km off, BeiDou priors off by 6000
             # cycles at 20-cycle sigma dragged the batch)
-            self._amb_prior_doubt_m = float(np.linalg.norm(rx_motion - rx0)) \
-                if rx_motion is not None and rx_fix is rx0 else 0.0
-            self._add_phase(e, ok_phase, keys, rx_nom, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma)
+            prior_doubt_m = float(np.linalg.norm(rx_motion - rx0)) if rx_motion is not None and rx_fix is rx0 else 0.0
+            self._add_phase(e, ok_phase, keys, rx_nom, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma,
+                            prior_doubt_m=prior_doubt_m)
         for k in self.constant_keys:
             ts[k] = t
         for a in self.arcs.values():
@@ -1017,7 +1017,8 @@ class GraphBuilder:
                                   p.noise.doppler_sigma_mps * math.sqrt(vf[j]), self._robust, sagnac_rate=sag_rate[j])
             rows.append(GnssRow("doppler", e.sats[j], str(e.bands[j]), f))
 
-    def _add_phase(self, e, ok, keys, rx0, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma):
+    def _add_phase(self, e, ok, keys, rx0, rx_fix, clk0, decisions, values, factors, rows, new_amb_sigma,
+                   prior_doubt_m: float = 0.0):
         p = self.p
         t = float(e.t_gps_s)
         lam = np.asarray(e.wavelength_m, float)
@@ -1059,7 +1060,7 @@ class GraphBuilder:
                 unit = lam[j] if metres else 1.0
                 geo0 = (sd_m[j] - (rho_r[j] - rho_b[j]) - C_MPS * clk0) / (1.0 if metres else lam[j])
                 amb[j] = self._ambiguity(ch, t, decisions.get(ch), metres, unit, geo0, values, factors, new_amb_sigma,
-                                         prior_doubt_cyc=getattr(self, "_amb_prior_doubt_m", 0.0) / lam[j])
+                                         prior_doubt_cyc=prior_doubt_m / lam[j])
             if g[0] == "R":
                 j = members[0]
                 f = fg.sd_phase_factor(self.geom, keys.x, keys.c, amb[j], float(sd_m[j] + rho_b[j]), sat[j], rx0,
