@@ -18,9 +18,12 @@ solver the NHC outer-loop rounds and LM iterations of each run are printed too (
 the repetitions are reduced to medians (per stage). Usage::
 
     python3 benchmarks/bench_end_to_end.py [--campaign /tmp/lead/os1h] [--config config_gej.toml] [--repeat 3]
-        [--mode float-rtk-ins] [--solver batch] [--batch-forward fixed-lag|ekf|both] [--no-plots]
+        [--mode float-rtk-ins] [--solver batch] [--batch-forward fixed-lag|ekf|both] [--batch-workers 1|2|both]
+        [--no-plots]
         [--profile FILE] [--json FILE]
 
+``--batch-workers`` sets ``[solver] batch_workers`` (2: the forward pass split over two processes, 1: one; ``both``
+alternates them like ``--batch-forward both``; the split's child is reported with the other child processes).
 ``--batch-forward`` sets ``[solver] batch_forward`` (the batch's forward pass, default the configuration's);
 ``both`` alternates the two in the repetitions (fixed-lag, ekf, fixed-lag, ... : the same machine conditions
 for both sides) and prints the medians of each side.
@@ -108,7 +111,7 @@ def _child(a) -> dict:
                 extra["timing_s"] = dict(res.stats.get("timing_s", {}) or {})
                 extra["n_epochs"] = len(res.t_gps_s)
                 # the batch's NHC outer loop: rounds and LM iterations (GN steps count 1)
-                for k in ("nhc_rounds", "lm_iterations", "batch_converged"):
+                for k in ("nhc_rounds", "lm_iterations", "batch_converged", "batch_split"):
                     if k in res.stats:
                         extra[k] = res.stats[k]
             if name == "load_campaign":
@@ -145,6 +148,8 @@ def _child(a) -> dict:
         object.__setattr__(cfg, "output", dataclasses.replace(cfg.output, plots=False))
     if a.batch_forward:
         object.__setattr__(cfg, "solver", dataclasses.replace(cfg.solver, batch_forward=a.batch_forward))
+    if a.batch_workers:
+        object.__setattr__(cfg, "solver", dataclasses.replace(cfg.solver, batch_workers=int(a.batch_workers)))
     with tempfile.TemporaryDirectory(prefix="bench_e2e_") as out:
         w0, c0 = time.perf_counter(), time.process_time()
         job = (lambda: _load_and_initialise(pipeline, cfg, a.mode)) if a.load_only else (
@@ -225,7 +230,7 @@ def _run_child(a, cfg_path: Path, profile: str | None) -> dict:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--config", str(cfg_path)]
     for opt, val in (("--mode", a.mode), ("--solver", a.solver), ("--profile", profile),
-                     ("--batch-forward", a.batch_forward)):
+                     ("--batch-forward", a.batch_forward), ("--batch-workers", a.batch_workers)):
         if val:
             cmd += [opt, val]
     for flag, on in (("--no-plots", a.no_plots), ("--load-only", a.load_only)):
@@ -254,6 +259,8 @@ def main(argv=None) -> None:
     ap.add_argument("--solver", default=None, help="default: the configuration's [solver] kind")
     ap.add_argument("--batch-forward", default=None, choices=("fixed-lag", "ekf", "both"),
                     help="[solver] batch_forward (default: the configuration's); both: alternate the two")
+    ap.add_argument("--batch-workers", default=None, choices=("1", "2", "both"),
+                    help="[solver] batch_workers (default: the configuration's); both: alternate the two")
     ap.add_argument("--no-plots", action="store_true", help="skip the plots even if the configuration asks")
     ap.add_argument("--load-only", action="store_true",
                     help="only load_campaign and the initialiser (no estimator, nothing written)")
@@ -272,11 +279,15 @@ def main(argv=None) -> None:
     print(f"config {cfg_path}; mode {a.mode or '(config)'}, solver {a.solver or '(config)'}, batch forward "
           f"{a.batch_forward or '(config)'}; {a.repeat} run(s), each in a fresh process; machine load before: "
           f"{_load_avg()}", flush=True)
-    sides = ["fixed-lag", "ekf"] if a.batch_forward == "both" else [a.batch_forward]
+    if a.batch_forward == "both" and a.batch_workers == "both":
+        raise SystemExit("--batch-forward both and --batch-workers both: one comparison at a time")
+    side_key = "batch_workers" if a.batch_workers == "both" else "batch_forward"
+    sides = (["fixed-lag", "ekf"] if a.batch_forward == "both" else ["1", "2"] if a.batch_workers == "both"
+             else [getattr(a, side_key)])
     by_side: dict = {sd: [] for sd in sides}
     for i in range(a.repeat):
         for sd in sides:
-            r = _run_child(argparse.Namespace(**{**vars(a), "batch_forward": sd}), cfg_path,
+            r = _run_child(argparse.Namespace(**{**vars(a), side_key: sd}), cfg_path,
                            a.profile if i == 0 and sd == sides[0] else None)
             by_side[sd].append(r)
             st = r["stages"]
@@ -286,7 +297,7 @@ def main(argv=None) -> None:
     meds = {}
     for sd in sides:
         if len(sides) > 1:
-            print(f"\n=== batch forward {sd}")
+            print(f"\n=== {side_key.replace('_', ' ')} {sd}")
         meds[sd] = _report(by_side[sd])
     if a.profile:
         print(f"profile of run 1 in {a.profile}")
@@ -320,6 +331,12 @@ def _report(runs: list) -> dict:
         print(f"child processes (slip-detector prefetch, forked initialiser, METIS), CPU median "
               f"{statistics.median(kids):.2f} s: on the second core, not in the CPU column")
     r0 = runs[0]
+    if r0.get("batch_split"):
+        bs = r0["batch_split"]
+        print(f"batch split (run 1): used {bs.get('used')}, junction epoch {bs.get('split_epoch')}, warm-up "
+              f"{bs.get('warmup_epochs')} epochs, arcs tied {bs.get('tied_arcs')}, child CPU "
+              f"{bs.get('child_cpu_s', 0.0):.2f} s ({', '.join(f'{k} {v:.2f}' for k, v in bs.get('child_timing_s', {}).items())})"
+              + (f"; not used: {bs['reason']}" if bs.get("reason") else ""))
     if "nhc_rounds" in r0:
         print("batch NHC rounds per run: " + ", ".join(str(r.get("nhc_rounds")) for r in runs)
               + "; LM iterations: " + ", ".join(str(r.get("lm_iterations")) for r in runs))

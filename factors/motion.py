@@ -57,12 +57,24 @@ def double_values(items) -> gtsam.Values:
     keys = []
     for key, x in items:
         if not _ZERO_DOUBLES.exists(key):
-            _ZERO_DOUBLES.insert(key, 0.0)
+            insert_double(_ZERO_DOUBLES, key, 0.0)
         vv.insert(key, np.array((float(x),)))
         keys.append(key)
     if not keys:
         return gtsam.Values()
     return _ZERO_DOUBLES.extract(keys).retract(vv)
+
+
+def insert_double(values: gtsam.Values, key: int, x: float) -> None:
+    """``values.insert(key, float(x))`` through the double overload named by its keyword (``c``).
+
+    Positionally a float reaches that overload, the last of 46, only after the others' conversions failed
+    (~23 us); by keyword pybind skips the overloads with other parameter names (~9 us). The same double.
+    """
+    try:
+        values.insert(key, c=float(x))
+    except TypeError:       # a wrapper whose double overload names its parameter otherwise
+        values.insert(key, float(x))
 
 
 def set_double(values: gtsam.Values, key: int, x: float) -> None:
@@ -124,7 +136,7 @@ def _vector_value(values: gtsam.Values, key: int, dim: int) -> np.ndarray:
 
 def _insert_vector(values: gtsam.Values, key: int, x: np.ndarray) -> None:
     if x.shape[0] == 1:
-        values.insert(key, float(x[0]))
+        insert_double(values, key, x[0])
     elif x.shape[0] == 3:
         values.insert(key, np.asarray(x, float))  # Point3 and Vector3 are the same type in the wrapper
     else:
@@ -168,16 +180,30 @@ def clock_factor(bias0_key: int, drift0_key: int, bias1_key: int, drift1_key: in
     """Exact two-state clock transition ``[b1 - b0 - d0 dt, d1 - d0] ~ N(0, cov)``, variables in s and s/s."""
     cov = np.asarray(cov, float)
     ck = (float(dt_s), cov.tobytes())
-    a = _CLOCK_ROWS.get(ck)
-    if a is None:
+    got = _CLOCK_ROWS.get(ck)
+    if got is None:
         w = whitening(cov)
         # rows of e = [b1 - b0 - dt d0, d1 - d0] as coefficients of (b0, d0, b1, d1)
         e = np.array([[-1.0, -dt_s, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0]])
         a = w @ e
         if len(_CLOCK_ROWS) > 256:
             _CLOCK_ROWS.clear()
-        _CLOCK_ROWS[ck] = a
-    terms = [(bias0_key, a[:, [0]]), (drift0_key, a[:, [1]]), (bias1_key, a[:, [2]]), (drift1_key, a[:, [3]])]
+        got = _CLOCK_ROWS[ck] = (a, [a[:, [j]] for j in range(4)], a.tolist())
+    a, cols, a_l = got
+    keys = (bias0_key, drift0_key, bias1_key, drift1_key)
+    if lin_point is not None and lin_point.size() == 4 and all(lin_point.exists(k) for k in keys):
+        # linear_factor's own arithmetic for four scalar terms and a zero right-hand side, in Python floats:
+        # b - sum_j A_j x_j term by term (each A_j x_j a single product), the same doubles
+        x = [lin_point.atDouble(k) for k in keys]
+        b0 = b1 = 0.0
+        for j in range(4):
+            b0 = b0 - a_l[0][j] * x[j]
+            b1 = b1 - a_l[1][j] * x[j]
+        cond = gtsam.GaussianConditional(list(zip(keys, cols)), 1, np.array([b0, b1]), gtsam.noiseModel.Unit.Create(2))
+        g = gtsam.GaussianFactorGraph()
+        g.push_back(cond)
+        return gtsam.LinearContainerFactor(gtsam.JacobianFactor(g), lin_point.extract(list(keys)))
+    terms = [(bias0_key, cols[0]), (drift0_key, cols[1]), (bias1_key, cols[2]), (drift1_key, cols[3])]
     return linear_factor(terms, np.zeros(2), lin_point)
 
 
@@ -306,6 +332,13 @@ def preintegrate(pim: gtsam.PreintegratedCombinedMeasurements, t_s: np.ndarray, 
     j1 = min(int(np.searchsorted(t_s, t1_s, side="left")), len(t_s))
     if j1 <= j0:
         return 0
+    if interp == "linear":
+        seg = _linear_segments(t_s, accel, gyro, t0_s, t1_s, j0, j1)
+        if seg is not None:
+            a_seg, w_seg, dts = seg
+            if not dts.size:
+                return 0
+            return _integrate_linear(pim, a_seg, w_seg, dts)
     # interval ends of the samples j0..j1-1, computed at once (same arithmetic as sample by sample)
     t_s = np.asarray(t_s, float)
     ta = np.maximum(t_s[j0:j1], t0_s)
@@ -327,8 +360,151 @@ def preintegrate(pim: gtsam.PreintegratedCombinedMeasurements, t_s: np.ndarray, 
     gyr = np.asarray(gyro, float)
     a_seg = acc[idx] + frac * (acc[nx] - acc[idx])
     w_seg = gyr[idx] + frac * (gyr[nx] - gyr[idx])
+    return _integrate_linear(pim, a_seg, w_seg, dts[keep])
+
+
+def _integrate_linear(pim, a_seg: np.ndarray, w_seg: np.ndarray, dts: np.ndarray) -> int:
+    """The "linear" segments' half-rotation correction and their integration (see :func:`preintegrate`).
+
+    ``np.cross`` written out: its own products and differences in the same order (``a1 b2 - a2 b1``, ...), so
+    the same floats, without its ~15 us of axis handling.
+    """
     b = pim.biasHat()
-    a_seg = a_seg + 0.5 * dts[keep, None] * np.cross(w_seg - b.gyroscope(), a_seg - b.accelerometer())
-    for a_j, w_j, dt_j in zip(a_seg, w_seg, dts[keep]):
-        pim.integrateMeasurement(a_j, w_j, float(dt_j))
-    return int(keep.size)
+    u = w_seg - b.gyroscope()
+    v = a_seg - b.accelerometer()
+    u0, u1, u2 = u[:, 0], u[:, 1], u[:, 2]
+    v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
+    cp = np.empty(u.shape)
+    cp[:, 0] = u1 * v2 - u2 * v1
+    cp[:, 1] = u2 * v0 - u0 * v2
+    cp[:, 2] = u0 * v1 - u1 * v0
+    a_seg = a_seg + 0.5 * dts[:, None] * cp
+    integrate = pim.integrateMeasurement
+    for a_j, w_j, dt_j in zip(a_seg, w_seg, dts.tolist()):
+        integrate(a_j, w_j, dt_j)
+    return len(dts)
+
+
+class _SegmentBlock:
+    """The "linear" segments of IMU samples whose whole sample interval [t_j, t_{j+1}] lies inside the
+    preintegration interval: they do not depend on the interval, so they are computed once for a block of
+    samples, with :func:`preintegrate`'s own element-wise formulas (the same floats), and sliced per call.
+
+    The block keeps copies of the samples it was computed from and serves a call only when the call's samples
+    are those, bit for bit (whatever array holds them: no reference to the caller's arrays is kept, and an
+    array written in place is simply recomputed).
+    """
+
+    SIZE = 4096     # samples per block (41 s at 100 Hz: ~330 kB with the copies)
+
+    def __init__(self, t_s: np.ndarray, accel: np.ndarray, gyro: np.ndarray, b0: int, b1: int):
+        self.b0, self.b1 = b0, b1              # segments of samples b0..b1-1 (each with its next sample)
+        t = t_s[b0:b1 + 1].copy()
+        acc = accel[b0:b1 + 1].copy()
+        gyr = gyro[b0:b1 + 1].copy()
+        self.src = (t.view(np.int64), acc.view(np.int64), gyr.view(np.int64))
+        ta, tb = t[:-1], t[1:]
+        self.dts = tb - ta
+        with np.errstate(all="ignore"):     # zero-length sample intervals are never used (not kept)
+            frac = ((0.5 * (ta + tb) - ta) / self.dts)[:, None]
+            self.acc = acc[:-1] + frac * (acc[1:] - acc[:-1])
+            self.gyr = gyr[:-1] + frac * (gyr[1:] - gyr[:-1])
+        self.keep_all = bool((self.dts > 1e-9).all())
+        # finite, non-decreasing times: only then are the segments strictly inside an interval the interior ones
+        self.usable = bool(np.isfinite(t).all() and (self.dts >= 0.0).all())
+
+    def covers(self, t_s, accel, gyro, lo: int, hi: int) -> bool:
+        """True when samples lo..hi (inclusive) are inside the block and equal to those it was computed from."""
+        if not (self.b0 <= lo and hi <= self.b1):
+            return False
+        s, e = lo - self.b0, hi + 1 - self.b0
+        return bool((t_s[lo:hi + 1].view(np.int64) == self.src[0][s:e]).all()
+                    and (accel[lo:hi + 1].view(np.int64) == self.src[1][s:e]).all()
+                    and (gyro[lo:hi + 1].view(np.int64) == self.src[2][s:e]).all())
+
+
+_BLOCK: list = [None]
+
+
+class _Generic(Exception):
+    """A segment only the generic (numpy) code computes exactly."""
+
+
+def _edge_row(t_s, accel, gyro, j: int, t0: float, t1: float):
+    """One segment of :func:`preintegrate`'s "linear" branch in Python floats (the same IEEE operations as the
+    element-wise numpy formulas): (a (3,), w (3,), dt), or None when it is not kept."""
+    n = len(t_s)
+    tj = float(t_s[j])
+    nxt = float(t_s[j + 1]) if j + 1 < n else t1
+    if not (math.isfinite(tj) and math.isfinite(nxt)) or tj == 0.0 or nxt == 0.0:
+        raise _Generic
+    ta = max(tj, t0)       # numpy's maximum/minimum for the finite, nonzero times checked above
+    tb = min(nxt, t1)
+    dt = tb - ta
+    if not dt > 1e-9:
+        return None
+    aj, wj = accel[j].tolist(), gyro[j].tolist()
+    if j + 1 < n:
+        frac = (0.5 * (ta + tb) - tj) / (float(t_s[j + 1]) - tj)
+        an, wn = accel[j + 1].tolist(), gyro[j + 1].tolist()
+    else:
+        frac, an, wn = 0.0, aj, wj
+    return ([x + frac * (y - x) for x, y in zip(aj, an)], [x + frac * (y - x) for x, y in zip(wj, wn)], dt)
+
+
+def _linear_segments(t_s, accel, gyro, t0_s, t1_s, j0: int, j1: int):
+    """The kept "linear" segments of samples j0..j1-1 as (a (k, 3), w (k, 3), dt (k,)), from the block cache and
+    at most two edge segments; None where only the generic code is exact (inputs not float64 arrays,
+    non-finite times, a time of zero whose sign numpy's maximum would pick)."""
+    if not (type(t_s) is np.ndarray and type(accel) is np.ndarray and type(gyro) is np.ndarray
+            and t_s.dtype == np.float64 and accel.dtype == np.float64 and gyro.dtype == np.float64
+            and t_s.ndim == 1 and accel.ndim == 2 and gyro.ndim == 2 and accel.shape[1] == 3 == gyro.shape[1]
+            and len(accel) >= len(t_s) and len(gyro) >= len(t_s)):
+        return None
+    t0, t1 = float(t0_s), float(t1_s)
+    if not (math.isfinite(t0) and math.isfinite(t1)) or t0 == 0.0 or t1 == 0.0:
+        return None
+    n = len(t_s)
+    # rows j0+1 .. j1-2 are interior; j0 is one when its sample is not before t0, j1-1 when its next sample is
+    # not after t1 (and exists)
+    first = j0 if float(t_s[j0]) < t0 else None
+    last = j1 - 1 if (j1 >= n or float(t_s[j1]) > t1) else None
+    lo = j0 + (first is not None)
+    hi = j1 - (last is not None)
+    if first is not None and first == last:
+        lo, hi = j0, j0       # one segment cut at both ends
+        last = None
+    parts = []
+    if hi > lo:
+        if not (float(t_s[lo]) >= t0 and float(t_s[hi]) <= t1):
+            return None
+        blk = _BLOCK[0]
+        if blk is None or not blk.covers(t_s, accel, gyro, lo, hi):
+            b1 = min(n - 1, max(lo + _SegmentBlock.SIZE, hi))
+            if hi > b1:
+                return None
+            blk = _BLOCK[0] = _SegmentBlock(t_s, accel, gyro, lo, b1)
+        if not blk.usable:
+            return None
+        s, e = lo - blk.b0, hi - blk.b0
+        a_c, w_c, d_c = blk.acc[s:e], blk.gyr[s:e], blk.dts[s:e]
+        if not blk.keep_all:
+            k = d_c > 1e-9
+            a_c, w_c, d_c = a_c[k], w_c[k], d_c[k]
+        parts.append((a_c, w_c, d_c))
+    try:
+        if first is not None:
+            r = _edge_row(t_s, accel, gyro, first, t0, t1)
+            if r is not None:
+                parts.insert(0, (np.array([r[0]]), np.array([r[1]]), np.array([r[2]])))
+        if last is not None:
+            r = _edge_row(t_s, accel, gyro, last, t0, t1)
+            if r is not None:
+                parts.append((np.array([r[0]]), np.array([r[1]]), np.array([r[2]])))
+    except _Generic:
+        return None
+    if len(parts) == 1:
+        return parts[0]
+    if not parts:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    return tuple(np.concatenate([p[c] for p in parts]) for c in range(3))

@@ -43,6 +43,7 @@ hook a graph builder calls (returns the native factors, the NHC factor and what 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -410,17 +411,46 @@ class NhcRateSamples:
         return len(self.tau_s)
 
 
+def _norm3(v: np.ndarray) -> float:
+    """``float(np.linalg.norm(v))`` of a 1-D float64 vector: numpy computes exactly ``sqrt(v.dot(v))``."""
+    if type(v) is not np.ndarray or v.ndim != 1 or v.dtype != np.float64:
+        return float(np.linalg.norm(v))
+    return math.sqrt(v.dot(v))
+
+
 def _skew_nd(u: np.ndarray) -> np.ndarray:
     """Skew matrices of (..., 3) vectors -> (..., 3, 3)."""
     u = np.asarray(u, float)
-    out = np.zeros(u.shape + (3,))
-    out[..., 0, 1] = -u[..., 2]
-    out[..., 0, 2] = u[..., 1]
-    out[..., 1, 0] = u[..., 2]
-    out[..., 1, 2] = -u[..., 0]
-    out[..., 2, 0] = -u[..., 1]
-    out[..., 2, 1] = u[..., 0]
-    return out
+    out = np.zeros(u.shape[:-1] + (9,))
+    # the flattened 3x3: (0,1) = -u2, (0,2) = u1, (1,0) = u2, (1,2) = -u0, (2,0) = -u1, (2,1) = u0 (two
+    # scatters instead of six: the same values)
+    out[..., _SKEW_NEG] = -u
+    out[..., _SKEW_POS] = u
+    return out.reshape(u.shape + (3,))
+
+
+_SKEW_NEG = [5, 6, 1]       # flat positions of -u0, -u1, -u2
+_SKEW_POS = [7, 2, 3]       # flat positions of u0, u1, u2
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
+
+
+def _rodrigues_and_jr(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(_rodrigues(phi), _right_jacobian(phi))``: the same floats, the angle, skew matrices and their square
+    computed once for both (``np.linalg.norm(phi, axis=-1)`` is numpy's ``sqrt(add.reduce(phi * phi, -1))``)."""
+    th = np.sqrt(np.add.reduce(phi * phi, axis=-1))
+    K = _skew_nd(phi)
+    KK = K @ K
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
+    E = _EYE3 + a[..., None, None] * K + b[..., None, None] * KK
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
+    b = np.where(small, 1.0 / 6.0 - th ** 2 / 120.0, (ths - np.sin(ths)) / ths ** 3)
+    return E, _EYE3 - a[..., None, None] * K + b[..., None, None] * KK
 
 
 def _rodrigues(phi: np.ndarray) -> np.ndarray:
@@ -525,21 +555,44 @@ def _rate_eval(R, v, db, tau, Q, P, U, G, omega, gravity_mps2, SM, lever):
     dba = db[:, None, :3, None]
     dbg = db[:, None, 3:, None]
     phi = -(K @ dbg)[..., 0]
-    E = _rodrigues(phi)
+    E, Jr = _rodrigues_and_jr(phi)
     Qt = E @ Qs                                                             # (Q Exp(K d))^T = Exp(-K d) Q^T
     z = Rt_w - U + (P @ dba)[..., 0] + (G @ dbg)[..., 0]
     y = (Qt @ z[..., None])[..., 0]
     qz = (Qs @ z[..., None])[..., 0]                                        # Q^T z
     # d/d(db_g) of Exp(-K db_g) Q^T z = Exp(-K db) [Q^T z]x Jr(-K db) K (right Jacobian of SO(3))
-    dEy = E @ _skew_nd(qz) @ _right_jacobian(phi) @ K
-    y_pt = y + np.cross(omega - db[:, None, 3:], lever)
+    dEy = E @ _skew_nd(qz) @ Jr @ K
+    # np.cross(omega - b_g, lever) written out: numpy's own products and differences, in its order
+    u = omega - db[:, None, 3:]
+    lv = np.asarray(lever, float)
+    cp = np.empty(u.shape if lv.shape == (3,) else np.broadcast_shapes(u.shape, lv.shape))
+    cp[..., 0] = u[..., 1] * lv[..., 2] - u[..., 2] * lv[..., 1]
+    cp[..., 1] = u[..., 2] * lv[..., 0] - u[..., 0] * lv[..., 2]
+    cp[..., 2] = u[..., 0] * lv[..., 1] - u[..., 1] * lv[..., 0]
+    y_pt = y + cp
     err = y_pt @ SM.T
     SMQt = SM @ Qt
     H_rot = SMQt @ _skew_nd(Rt_w)
     H_vel = SMQt @ np.swapaxes(R, -1, -2)[:, None]                          # SM Qt R^T
     H_ba = SMQt @ P
-    H_bg = SM @ dEy + SMQt @ G + (SM @ _skew_nd(lever))
+    H_bg = SM @ dEy + SMQt @ G + _sm_skew(SM, lv)
     return err, H_rot, H_vel, np.concatenate([H_ba, H_bg], axis=-1), y
+
+
+_SM_SKEW: dict = {}
+
+
+def _sm_skew(SM: np.ndarray, lever: np.ndarray) -> np.ndarray:
+    """``SM @ _skew_nd(lever)`` (constant of a campaign), computed once per (SM, lever) (read-only)."""
+    key = (SM.shape, SM.strides, SM.tobytes(), lever.shape, lever.tobytes())
+    got = _SM_SKEW.get(key)
+    if got is None:
+        got = SM @ _skew_nd(lever)
+        got.flags.writeable = False
+        if len(_SM_SKEW) > 64:
+            _SM_SKEW.clear()
+        _SM_SKEW[key] = got
+    return got
 
 
 def nhc_rate_error_and_jacobians(nav_R_body, vel_nav_mps, bias, samples: NhcRateSamples, gravity_mps2: float,
@@ -577,7 +630,8 @@ def nhc_rate_set_sigmas(samples: NhcRateSamples, nav_R_body, vel_nav_mps, speed_
     g = np.array([0.0, 0.0, -gravity_mps2])
     R = np.asarray(nav_R_body, float)
     v_i = np.asarray(vel_nav_mps, float)[None] - g * s.tau_s[:, None] - s.U @ R.T
-    s.sigmas = nhc_sigmas(np.linalg.norm(v_i, axis=1), speed_factors, floor_mps)
+    # np.linalg.norm(v_i, axis=1) is numpy's sqrt(add.reduce(v_i * v_i, axis=1))
+    s.sigmas = nhc_sigmas(np.sqrt(np.add.reduce(v_i * v_i, axis=1)), speed_factors, floor_mps)
 
 
 def _compress(A: np.ndarray, b: np.ndarray):
@@ -617,6 +671,20 @@ def _stack_samples(samples: Sequence[NhcRateSamples]) -> dict:
     return out
 
 
+def _stack_one(s: NhcRateSamples) -> dict:
+    """``_stack_samples([s])`` without the copies: the arrays of ``s`` viewed with a leading axis of one (the
+    same values in the same C-ordered float64 layout). Anything else (a shape the padding would broadcast, other
+    dtypes or layouts) goes through :func:`_stack_samples`."""
+    m = len(s)
+    arrs = (s.tau_s, s.Q, s.P, s.U, s.G, s.omega_radps, s.sigmas, s.bias_ref)
+    shapes = ((m,), (m, 3, 3), (m, 3, 3), (m, 3), (m, 3, 3), (m, 3), (m, 2), (6,))
+    for a, shp in zip(arrs, shapes):
+        if type(a) is not np.ndarray or a.dtype != np.float64 or a.shape != shp or not a.flags.c_contiguous:
+            return _stack_samples([s])
+    return {"tau": s.tau_s[None], "Q": s.Q[None], "P": s.P[None], "U": s.U[None], "G": s.G[None],
+            "omega": s.omega_radps[None], "w": (1.0 / s.sigmas)[None], "bref": s.bias_ref[None]}
+
+
 _UNIT_K: dict[int, gtsam.noiseModel.Unit] = {}
 
 
@@ -647,7 +715,7 @@ def nhc_rate_linear_factor(x_key: int, v_key: int, b_key: int, values: gtsam.Val
     bias = values.atConstantBias(b_key)
     M = np.eye(3) if vehicle_R_body is None else np.asarray(vehicle_R_body, float)
     lever = np.zeros(3) if lever_arm_body_m is None else np.asarray(lever_arm_body_m, float)
-    stk = _stack_samples([samples])
+    stk = _stack_one(samples)
     db = np.concatenate([bias.accelerometer(), bias.gyroscope()])[None] - stk["bref"]
     R12, d = _rate_whitened(pose.rotation().matrix()[None], np.asarray(vel, float)[None], db, stk, gravity_mps2,
                             M[1:3], lever)
@@ -941,7 +1009,7 @@ def epoch_constraints(x_key: int, v_key: int, b_key: int, pose_guess: gtsam.Pose
             out.factors.append(zaru_factor(b_key, gyro_mean_radps, sig))
     if nhc and nhc_samples is not None:
         vel = np.asarray(vel_guess_nav_mps, float)
-        sl, sv = nhc_sigmas(float(np.linalg.norm(vel)), p.nhc_speed_factors, p.nhc_floor_mps)
+        sl, sv = nhc_sigmas(_norm3(vel), p.nhc_speed_factors, p.nhc_floor_mps)
         nhc_rate_set_sigmas(nhc_samples, pose_guess.rotation().matrix(), vel, p.nhc_speed_factors, p.nhc_floor_mps,
                             gravity_mps2)
         M = np.asarray(p.vehicle_R_body, float)
@@ -1080,6 +1148,7 @@ class VehicleConstraintProvider:
         # many coming intervals at once (NhcRateCache; one interval per call cost ~11 ms an epoch)
         self.epoch_times_s: np.ndarray | None = None
         self._nhc_cache: NhcRateCache | None = None
+        self._still_table: tuple | None = None   # _still_verdicts of the campaign's epochs
 
     def replaces_motion(self, i: int) -> bool:
         """True when epoch ``i`` was tied to the previous one (the builder then drops its IMU factor)."""
@@ -1089,7 +1158,7 @@ class VehicleConstraintProvider:
     def _gravity(builder) -> float:
         ip = getattr(builder, "_imu_params", None)
         try:
-            return float(np.linalg.norm(ip.n_gravity))
+            return _norm3(np.asarray(ip.n_gravity, float))
         except AttributeError:
             return 9.80665
 
@@ -1097,6 +1166,12 @@ class VehicleConstraintProvider:
         from fgo_nav.immobility import window_end_times
 
         p = self.immobility
+        tab = getattr(self, "_still_table", None)
+        if tab is None or tab[0] is not imu or tab[1] is not self.epoch_times_s or tab[2] is not p:
+            tab = self._still_table = self._still_verdicts(imu)
+        got = tab[3].get(t)
+        if got is not None:
+            return got
         if len(imu.t_gps_s):
             # the log's first epoch has no window before it: the one after it (its ZUPT comes late, with the
             # arrival-end creep test's deferral)
@@ -1106,6 +1181,28 @@ class VehicleConstraintProvider:
         sigma0 = p.sigma_acc0_mps2 if p.sigma_acc0_mps2 is not None else p.default_sigma_acc0_mps2
         enough = n[0] >= max(2, p.min_samples_fraction * p.window_s / dt)
         return bool(enough and np.all(std[0] < p.acc_std_factor * sigma0))
+
+    def _still_verdicts(self, imu) -> tuple:
+        """:meth:`_imu_still` of every epoch of ``epoch_times_s`` at once: ``(imu, epoch times, params, {t: flag})``.
+
+        The same element-wise arithmetic as one epoch at a time (window ends, cumulative-sum std, thresholds), so
+        the same flags; per epoch the window statistics cost ~130 us in numpy call overhead.
+        """
+        from fgo_nav.immobility import window_end_times
+
+        p = self.immobility
+        te = self.epoch_times_s
+        flags: dict = {}
+        if te is not None and len(imu.t_gps_s) and len(te):
+            t_ep = np.asarray(te, float)
+            ends = window_end_times(float(imu.t_gps_s[0]), t_ep, p)
+            self._acc_std(imu, float(ends[0]))          # the per-log cumulative sums and the sample interval
+            std, n = self._std_cache(ends)
+            sigma0 = p.sigma_acc0_mps2 if p.sigma_acc0_mps2 is not None else p.default_sigma_acc0_mps2
+            enough = n >= max(2, p.min_samples_fraction * p.window_s / self._imu_dt)
+            still = enough & np.all(std < p.acc_std_factor * sigma0, axis=1)
+            flags = dict(zip(t_ep.tolist(), still.tolist()))
+        return imu, te, p, flags
 
     def _acc_std(self, imu, t: float):
         """``immobility.window_acc_std`` at one epoch, from cumulative sums computed once per IMU log.
@@ -1174,16 +1271,16 @@ class VehicleConstraintProvider:
         if pre is not None:
             still, late = pre[0], pre[1]
         else:
-            still, late = self._detect(int(i), t, float(np.linalg.norm(vel)), imu)
+            still, late = self._detect(int(i), t, _norm3(vel), imu)
         prev_still = bool(self._t_prev is not None and self.stationary.get(self._t_prev, False))
         self.stationary[t] = still
         t_prev = self._t_prev
         gyro_mean, interval = None, None
         if self._t_prev is not None:
             ts = np.asarray(imu.t_gps_s)
-            i0, i1 = np.searchsorted(ts, self._t_prev, side="left"), np.searchsorted(ts, t, side="left")
+            i0, i1 = ts.searchsorted(self._t_prev, side="left"), ts.searchsorted(t, side="left")
             if i1 > i0:
-                gyro_mean = np.mean(np.asarray(imu.gyro_radps)[i0:i1], axis=0)
+                gyro_mean = np.asarray(imu.gyro_radps)[i0:i1].mean(axis=0)
                 interval = t - self._t_prev
         self._t_prev = t
         omega = None
@@ -1209,7 +1306,7 @@ class VehicleConstraintProvider:
         if predicted.exists(keys.b):
             bias = predicted.atConstantBias(keys.b)
         if self.nhc and self.params.nhc_rate_hz and t_prev is not None:
-            bref = None if bias is None else np.concatenate([bias.accelerometer(), bias.gyroscope()])
+            bref = None if bias is None else bias.vector()      # (accelerometer, gyro)
             if self._nhc_cache is None or self._nhc_cache.imu is not imu:
                 self._nhc_cache = NhcRateCache(imu, self.params.nhc_rate_hz)
                 if self.epoch_times_s is not None:

@@ -72,6 +72,12 @@ def _fld(default=None, *, choices: tuple | None = None, length: int | None = Non
 
 # --------------------------------------------------------------------------------------------------
 # Parsers of table-valued keys
+def _parse_workers(value, where):
+    if isinstance(value, bool) or not isinstance(value, int) or value not in (1, 2):
+        where.fail("expected 1 or 2 (processes of the batch's forward pass)", value)
+    return int(value)
+
+
 def _parse_signal_priority(value, where):
     """``{system: {band: [codes]}}`` e.g. ``G = {L1 = ["1C", "1W"]}``."""
     if not isinstance(value, dict):
@@ -646,6 +652,10 @@ class SolverConfig:
         batch_forward: the batch solver's forward pass (innovation test, slip-detector aiding, initial values
             of the smoother): ``fixed-lag`` (a fixed-lag smoother over the graph's stream) or ``ekf`` (the
             tightly coupled EKF over the same stream; float modes only). See ``GraphParams.batch_forward``.
+        batch_workers: processes of the batch's fixed-lag forward pass: 2 (default) splits campaigns of 30 min
+            or more in time over two processes (both cores; every ambiguity arc restarts at the junction), 1 runs
+            it in one. The split depends on the campaign only, not on the machine. See
+            ``GraphParams.batch_workers``.
     """
 
     mode: str = _fld("float-rtk-ins", choices=MODES)
@@ -656,6 +666,7 @@ class SolverConfig:
     relinearize_threshold: float = _fld(0.01, positive=True)
     initializer: str = _fld("dgnss", choices=("dgnss", "standalone"))
     batch_forward: str = _fld("fixed-lag", choices=("fixed-lag", "ekf"))
+    batch_workers: int = _fld(2, parse=lambda v, where: _parse_workers(v, where))
 
 
 @dataclass(frozen=True)

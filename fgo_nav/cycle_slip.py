@@ -119,6 +119,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
+from operator import itemgetter
 
 import numpy as np
 from scipy import stats as _st
@@ -336,6 +337,9 @@ class CycleSlipParams:
             raise ConfigError("repair_variance_window and nonint_hold_s must be >= 0", section="cycle_slip")
 
 
+_FIRST, _SECOND = itemgetter(0), itemgetter(1)
+
+
 def _median(x: np.ndarray) -> float:
     """``float(np.median(x))`` of a small 1-D float array, without numpy's per-call overhead.
 
@@ -368,6 +372,14 @@ def _cross_rows(u: np.ndarray, e: np.ndarray) -> np.ndarray:
     cp[:, 1] = u[2] * e0 - u[0] * e2
     cp[:, 2] = u[0] * e1 - u[1] * e0
     return cp
+
+
+def _with_ones(u: np.ndarray) -> np.ndarray:
+    """``np.hstack([u, np.ones((m, 1))])`` of an (m, 3) array, without hstack's list handling."""
+    out = np.empty((u.shape[0], 4))
+    out[:, :3] = u
+    out[:, 3] = 1.0
+    return out
 
 
 def _vnorm(v: np.ndarray) -> float:
@@ -522,8 +534,12 @@ class _Side:
 
     @classmethod
     def new(cls, n: int) -> "_Side":
-        return cls(np.full(n, _NEW), np.zeros(n), np.full(n, np.inf), np.zeros(n, bool), np.zeros(n, bool),
-                   np.zeros(n, bool))
+        # np.full's arrays (int64 and float64 fills) without its Python-level wrapper
+        action = np.empty(n, np.int64)
+        action.fill(_NEW)
+        var = np.empty(n)
+        var.fill(np.inf)
+        return cls(action, np.zeros(n), var, np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool))
 
 
 _ZERO4 = np.zeros(4)
@@ -597,6 +613,7 @@ class CycleSlipDetector:
         self._t1 = _norm_thr(self.params.pfa_step1)
         w = max(int(self.params.repair_variance_window), 1)
         self._vf_hist = {"rover": deque(maxlen=w), "base": deque(maxlen=w)}
+        self._vf_memo: dict = {}     # receiver -> (history, its length, its last record, params, factor)
         self._nonint: dict[tuple[str, str], float] = {}
         self._cn0_ref: dict[tuple[str, str], tuple[float, float]] = {}    # key -> (reference [dB-Hz], t [s])
         self._suspect = np.zeros(0, bool)
@@ -687,10 +704,17 @@ class CycleSlipDetector:
         h = self._vf_hist[receiver]
         if p.repair_variance_window <= 0 or len(h) < 10:
             return 1.0
-        chi = sum(c for c, _ in h)
-        dof = sum(d for _, d in h)
+        # asked several times an epoch between two records: the sums only change with the history
+        memo = self._vf_memo.get(receiver)
+        if memo is not None and memo[0] is h and memo[1] == len(h) and memo[2] is h[-1] and memo[3] is p:
+            return memo[4]
+        # the same left-to-right sums as over generators, without their frames
+        chi = sum(map(_FIRST, h))
+        dof = sum(map(_SECOND, h))
         lo, hi = p.repair_variance_bounds
-        return float(np.clip(chi / dof, lo, hi)) if dof > 0 else 1.0
+        out = float(np.clip(chi / dof, lo, hi)) if dof > 0 else 1.0
+        self._vf_memo[receiver] = (h, len(h), h[-1], p, out)
+        return out
 
     def _record_variance(self, receiver: str, v: np.ndarray, dof: float) -> None:
         if dof >= 1 and np.isfinite(v).all():
@@ -725,6 +749,7 @@ class CycleSlipDetector:
         self._idx += 1
         k = self._idx
         keys = list(zip(epoch.sats, [str(b) for b in epoch.bands]))
+        self._keys_memo = (epoch, keys)      # the rover side and the state update use the same list
         phase = np.asarray(epoch.phase_cyc, float)
         lli = np.asarray(epoch.lli, int) if epoch.lli is not None else np.zeros(n, int)
         lam = np.asarray(epoch.wavelength_m, float)
@@ -829,6 +854,13 @@ class CycleSlipDetector:
                 deficit[2] = np.where(ok, d - self._base_offset[0], np.nan)
         return sus
 
+    def _epoch_keys(self, epoch: GnssEpoch) -> list:
+        """``(sat, band)`` of each channel of ``epoch`` (the list :meth:`process` made for it, when it did)."""
+        memo = getattr(self, "_keys_memo", None)
+        if memo is not None and memo[0] is epoch:
+            return memo[1]
+        return list(zip(epoch.sats, [str(b) for b in epoch.bands]))
+
     def _rover_position(self, epoch: GnssEpoch, given) -> np.ndarray | None:
         if given is not None:
             x = np.asarray(given, float).reshape(3)
@@ -841,11 +873,16 @@ class CycleSlipDetector:
         p = self.params
         if p.weighting == "none":
             return np.ones(el.shape)
+        if p.weighting == "cn0" and cn0 is not None:
+            c = np.asarray(cn0, float)
+            by_cn0 = 10.0 ** (-(np.minimum(np.maximum(c, 15.0), 60.0) - 45.0) / 20.0)
+            if c.shape == np.shape(el) and np.isfinite(c).all():
+                # every channel takes its C/N0 scale (np.where's pick): the elevation scale is not needed
+                return by_cn0
         s = np.sin(np.maximum(np.where(np.isfinite(el), el, 0.5), math.radians(5.0)))
         sc = np.sqrt(0.5 + 0.5 / s**2)
         if p.weighting == "cn0" and cn0 is not None:
-            c = np.asarray(cn0, float)
-            sc = np.where(np.isfinite(c), 10.0 ** (-(np.minimum(np.maximum(c, 15.0), 60.0) - 45.0) / 20.0), sc)
+            sc = np.where(np.isfinite(c), by_cn0, sc)
         return sc
 
     def _links(self, store: dict, keys_idx: np.ndarray, keys, t: float, lam: np.ndarray, sat_pos: np.ndarray):
@@ -873,7 +910,7 @@ class CycleSlipDetector:
         p = self.params
         n = epoch.n
         side = _Side.new(n)
-        keys = list(zip(epoch.sats, [str(b) for b in epoch.bands]))
+        keys = self._epoch_keys(epoch)
         sat_pos = np.asarray(epoch.sat_pos_ecef_m, float)
         have = _flatnz(np.isfinite(phase) & np.isfinite(lam))
         link, prev = self._links(self._rover, have, keys, t, lam, sat_pos)
@@ -890,7 +927,7 @@ class CycleSlipDetector:
         idx_prev = k - 1
         geo_ok = self._x_prev is not None
         chain = []
-        for i in _flatnz(link):
+        for i in _flatnz(link).tolist():
             ch = self._chain.between(prev[i].idx, idx_prev) if geo_ok else None
             if ch is None:
                 link[i] = False
@@ -912,15 +949,19 @@ class CycleSlipDetector:
         if not np.isfinite(dx0).all() or _vnorm(dx0) > 500.0 * (t - self._t_prev):
             dx0 = np.zeros(3)
         x_lin = x_prev + dx0
-        pr = [prev[i] for i in L]
+        pr = [prev[i] for i in L.tolist()]
         s_k = sat_pos[L]
         s_r = np.array([c.sat_pos for c in pr])
         # the previous records' scalars in one pass (one list per field, several times over, cost more)
         pr_clk, pr_atmo, pr_t, pr_phase, pr_dop, pr_cn0, pr_sus, pr_idx = np.array(
             [(c.sat_clk, c.atmo, c.t, c.phase, c.doppler, c.cn0, c.suspect, c.idx) for c in pr], float).T
         pr_sus = pr_sus != 0.0
-        chain_th = np.array([c[0] for c in chain])
-        chain_cov = np.array([c[1] for c in chain])
+        if all(c[0] is _ZERO4 for c in chain):
+            # every channel linked to the previous epoch (the usual case): the same +0.0 arrays, unstacked
+            chain_th, chain_cov = np.zeros((L.size, 4)), np.zeros((L.size, 4, 4))
+        else:
+            chain_th = np.array([c[0] for c in chain])
+            chain_cov = np.array([c[1] for c in chain])
         d = s_k - x_lin
         rho_lin = _rownorm(d)
         e = d / rho_lin[:, None]
@@ -933,8 +974,8 @@ class CycleSlipDetector:
         corr = corr + chain_th[:, 3]
         lam_l = lam[L]
         dt_i = t - pr_t
-        h = np.hstack([-e, np.ones((L.size, 1))])
-        h_ref = np.hstack([-(s_r - x_ref) / rho_ref[:, None], np.ones((L.size, 1))])
+        h = _with_ones(-e)
+        h_ref = _with_ones(-(s_r - x_ref) / rho_ref[:, None])
         chain_var = np.einsum("ij,ijk,ik->i", h_ref, chain_cov, h_ref)
         y_phi = lam_l * (phase[L] - pr_phase) - corr
         el = np.asarray(epoch.el_rad, float)[L]
@@ -1064,7 +1105,7 @@ class CycleSlipDetector:
                 # the excess-path change the witnesses predict is taken off before the integer test
                 a_fix = a_e - d_st
                 q_fix = q_fix + np.diag(v_st)
-            fixed, z = self._fix(a_fix, q_fix, lli_half[L][est], allow, [keys[i] for i in L[est]], t)
+            fixed, z = self._fix(a_fix, q_fix, lli_half[L][est], allow, [keys[i] for i in L[est].tolist()], t)
             self.stats["snooped"] = self.stats.get("snooped", 0) + len(snooped)
         if confirmed:
             self.stats["case_a"] += 1
@@ -1111,7 +1152,7 @@ class CycleSlipDetector:
             c_theta[3, 3] += (p.clock_drift_rw_mps * dt_e**1.5) ** 2 / 12.0
             est = np.arange(L.size)
             a_e, q_e = self._slip_floats(est, y_phi, var_phi, h, theta, c_theta, lam_l)
-            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~no_fix[est], [keys[i] for i in L[est]], t)
+            fixed, z = self._fix(a_e, q_e, lli_half[L][est], ~no_fix[est], [keys[i] for i in L[est].tolist()], t)
             self._apply(side, L[est], a_e, q_e, fixed, z)
         self._chain.add(k, theta, c_theta)
         return side
@@ -1132,7 +1173,9 @@ class CycleSlipDetector:
             v0 = last[1] - (last[1] @ up) * up
             n0 = _vnorm(v0)
             if n0 >= 0.2:
-                turn_rad = math.acos(float(np.clip(v0 @ v / (n0 * n1), -1.0, 1.0)))
+                c = float(v0 @ v / (n0 * n1))
+                # np.clip of one float (NaN stays NaN), without its ~3 us
+                turn_rad = math.acos(max(min(c, 1.0), -1.0))     # NaN first: it stays NaN
         turning = turn_rad > 0.01 or self._turn_last[0] != k - 1 or self._turn_last[1] > 0.01
         self._dx_last = (k, np.array(dx, float))
         self._turn_last = (k, turn_rad)
@@ -1974,36 +2017,43 @@ class CycleSlipDetector:
     def _combine(self, keys, out_mask, rover: _Side, base: _Side | None) -> dict:
         p = self.params
         out: dict[tuple[str, str], SlipDecision] = {}
-        # plain Python scalars: element-wise numpy indexing and conversion dominated this loop
-        r_act, r_slip, r_var, r_det, r_rep, r_lli = (np.asarray(x).tolist() for x in (
-            rover.action, rover.slip, rover.var, rover.detected, rover.repaired, rover.lli))
+        sel = _flatnz(out_mask)
+        if not sel.size:
+            return out
+        # element-wise over the epoch's channels: the same float operations as channel by channel (slip
+        # rover - base, variance rover + base, the float tie's floor), then one plain-Python pass
+        act = np.asarray(rover.action)[sel].astype(np.int64)
+        slip = np.asarray(rover.slip, float)[sel]
+        var = np.asarray(rover.var, float)[sel]
+        r_det = np.asarray(rover.detected, bool)[sel]
+        det = r_det.copy()
+        rep = np.asarray(rover.repaired, bool)[sel]
+        lli_f = np.asarray(rover.lli, bool)[sel]
         if base is not None:
-            b_act, b_slip, b_var, b_det, b_rep, b_lli = (np.asarray(x).tolist() for x in (
-                base.action, base.slip, base.var, base.detected, base.repaired, base.lli))
-        for i in _flatnz(out_mask).tolist():
-            act = int(r_act[i])
-            slip = float(r_slip[i])
-            var = float(r_var[i])
-            det = bool(r_det[i])
-            rep = bool(r_rep[i])
-            lli_f = bool(r_lli[i])
-            if base is not None:
-                act = max(act, int(b_act[i]))
-                slip -= float(b_slip[i])
-                var += float(b_var[i])
-                det |= bool(b_det[i])
-                rep |= bool(b_rep[i])
-                lli_f |= bool(b_lli[i])
-                if b_det[i]:
-                    self.stats["base_slips_detected"] += 1
-            if r_det[i]:
-                self.stats["rover_slips_detected"] += 1
-            if act == _NEW:
-                slip, var = 0.0, math.inf
-            elif act == _FLOAT:
-                var = max(var, p.float_sigma2_cyc2)
-            out[keys[i]] = SlipDecision(action=_ACTION[act], slip_cycles=slip, sigma2_cyc2=var, detected=det,
-                                        repaired_integer=rep and act == _CONT, lli=lli_f)
+            act = np.maximum(act, np.asarray(base.action)[sel].astype(np.int64))
+            slip = slip - np.asarray(base.slip, float)[sel]
+            var = var + np.asarray(base.var, float)[sel]
+            b_det = np.asarray(base.detected, bool)[sel]
+            det |= b_det
+            rep = rep | np.asarray(base.repaired, bool)[sel]
+            lli_f = lli_f | np.asarray(base.lli, bool)[sel]
+            self.stats["base_slips_detected"] += int(b_det.sum())
+        self.stats["rover_slips_detected"] += int(r_det.sum())
+        new = act == _NEW
+        flo = act == _FLOAT
+        if new.any():
+            slip[new] = 0.0
+            var[new] = math.inf
+        if flo.any():
+            f = p.float_sigma2_cyc2
+            v = var[flo]
+            var[flo] = np.where(f > v, f, v)       # Python's max(var, f): var unless f is larger
+        rep &= act == _CONT
+        names = _ACTION
+        for i, a_i, s_i, v_i, d_i, r_i, l_i in zip(sel.tolist(), act.tolist(), slip.tolist(), var.tolist(),
+                                                  det.tolist(), rep.tolist(), lli_f.tolist()):
+            # positional: the frozen dataclass's keyword call costs ~0.3 us more a channel
+            out[keys[i]] = SlipDecision(names[a_i], s_i, v_i, d_i, r_i, l_i)
         return out
 
     def _update_state(self, epoch: GnssEpoch, k: int, t: float, phase, lam, x_now, has_base: bool, lli) -> None:
@@ -2022,12 +2072,12 @@ class CycleSlipDetector:
         ph_l, dop_l, clk_l, atmo_l, lam_l, cn0_l = (np.asarray(a, float).tolist() for a in (phase, dop, clk, atmo, lam, cn0))
         lli_l = np.asarray(lli, int).tolist()
         sus_l = (self._suspect.tolist() if self._suspect.size == epoch.n else [False] * epoch.n)
-        bands = [str(b) for b in epoch.bands]
+        keys = self._epoch_keys(epoch)
         # one copy for the epoch; each record keeps its row (a view: same values, no copy per channel)
         sat_pos = sat_pos.copy()
         for i in _flatnz(np.isfinite(phase) & np.isfinite(lam)).tolist():
-            self._rover[(epoch.sats[i], bands[i])] = _Chan(k, t, ph_l[i], dop_l[i], sat_pos[i], clk_l[i],
-                                                          atmo_l[i], lam_l[i], cn0_l[i], lli_l[i], sus_l[i])
+            self._rover[keys[i]] = _Chan(k, t, ph_l[i], dop_l[i], sat_pos[i], clk_l[i], atmo_l[i], lam_l[i], cn0_l[i],
+                                         lli_l[i], sus_l[i])
         if has_base:
             bp = np.asarray(epoch.base_phase_cyc, float)
             blli = (np.asarray(epoch.base_lli, int) if epoch.base_lli is not None else np.zeros(epoch.n, int))
@@ -2038,8 +2088,8 @@ class CycleSlipDetector:
                      if epoch.base_pos_ecef_m is not None else np.full(epoch.n, np.nan))
             bp_l, bclk_l, batmo_l, blli_l = bp.tolist(), bclk.tolist(), np.asarray(batmo, float).tolist(), blli.tolist()
             for i in _flatnz(np.isfinite(bp) & np.isfinite(lam)).tolist():
-                self._base[(epoch.sats[i], bands[i])] = _Chan(k, tb, bp_l[i], math.nan, bpos[i], bclk_l[i],
-                                                             batmo_l[i], lam_l[i], lli=blli_l[i])
+                self._base[keys[i]] = _Chan(k, tb, bp_l[i], math.nan, bpos[i], bclk_l[i], batmo_l[i], lam_l[i],
+                                            math.nan, blli_l[i])
         else:
             self._base_chain.add(k, None, None)
         self._x_prev = x_now
@@ -2090,7 +2140,9 @@ def _consensus_offset(r: np.ndarray, thr: np.ndarray) -> float:
     """
     if r.size == 0:
         return 0.0
-    cand = np.concatenate([[0.0], r])
+    cand = np.empty(r.size + 1)     # [0, r...] without concatenate's list conversion
+    cand[0] = 0.0
+    cand[1:] = r
     inl = np.abs(r[:, None] - cand[None, :]) <= thr[:, None]
     cnt = inl.sum(axis=0)
     best = _flatnz(cnt == cnt.max())
@@ -2174,14 +2226,18 @@ def _prior_rows(pred: MotionPrediction):
     except np.linalg.LinAlgError:
         return None, None
     wi = np.linalg.inv(lo)
-    a = np.zeros((3, 4))
-    a[:, :3] = wi
-    y = wi @ dx
-    if pred.delta_clock_m is not None and pred.var_delta_clock_m2 is not None and pred.var_delta_clock_m2 > 0 \
-            and math.isfinite(pred.delta_clock_m):
-        s = math.sqrt(pred.var_delta_clock_m2)
-        a = np.vstack([a, [0.0, 0.0, 0.0, 1.0 / s]])
-        y = np.concatenate([y, [pred.delta_clock_m / s]])
+    clock = (pred.delta_clock_m is not None and pred.var_delta_clock_m2 is not None and pred.var_delta_clock_m2 > 0
+             and math.isfinite(pred.delta_clock_m))
+    # the clock row written into the arrays directly (vstack / concatenate of the same values cost ~8 us)
+    a = np.zeros((4 if clock else 3, 4))
+    a[:3, :3] = wi
+    if not clock:
+        return a, wi @ dx
+    s = math.sqrt(pred.var_delta_clock_m2)
+    a[3, 3] = 1.0 / s
+    y = np.empty(4)
+    y[:3] = wi @ dx
+    y[3] = pred.delta_clock_m / s
     return a, y
 
 

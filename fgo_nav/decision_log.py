@@ -18,6 +18,7 @@ from .records import SlipDecision
 
 _KNOWN = ("action", "slip_cycles", "sigma2_cyc2", "detected", "repaired_integer", "lli")
 _DETECTED, _REPAIRED, _LLI = 1, 2, 4
+_FLUSH_ROWS = 512      # pending channel-epoch rows moved into the numpy columns at once
 
 
 class Column:
@@ -98,6 +99,7 @@ class DecisionLog(Sequence):
         self._slip = Column(np.float64)
         self._sig2 = Column(np.float64)
         self._rows = 0
+        self._pend: tuple[list, ...] = ([], [], [], [], [])   # rows not yet in the columns (ch, a, flags, slip, sig2)
         self._raw: dict[int, object] = {}                      # epoch index -> decisions as given
         self._extra: dict[int, dict] = {}                      # row -> {field: value} beyond _KNOWN
         self._extra_defaults = {f.name: f.default for f in dataclasses.fields(SlipDecision)
@@ -112,34 +114,71 @@ class DecisionLog(Sequence):
         self._t.append(t_gps_s)
         self._tb.append(t_gps_s if base_t_gps_s is None else base_t_gps_s)
         self._start.append(self._rows)
-        if not all(type(d) is SlipDecision for d in decisions.values()):
+        vals = decisions.values()
+        if not all(type(d) is SlipDecision for d in vals):
             self._raw[j] = decisions
             return
-        ch, a, fl, sl, s2 = [], [], [], [], []
-        for key, d in decisions.items():
-            c = self._chan_id.get(key)
-            if c is None:
-                c = self._chan_id[key] = len(self._chan)
-                self._chan.append(key)
-            k = self._act_id.get(d.action)
-            if k is None:
-                k = self._act_id[d.action] = len(self._act)
-                self._act.append(d.action)
-            ch.append(c)
-            a.append(k)
-            fl.append(_DETECTED * bool(d.detected) | _REPAIRED * bool(d.repaired_integer) | _LLI * bool(d.lli))
-            sl.append(d.slip_cycles)
-            s2.append(d.sigma2_cyc2)
-            if self._extra_defaults:
-                ex = {n: getattr(d, n) for n, v in self._extra_defaults.items() if getattr(d, n) != v}
-                if ex:
-                    self._extra[self._rows + len(ch) - 1] = ex
-        self._ch.extend(np.array(ch, np.int32))
-        self._a.extend(np.array(a, np.int8))
-        self._flags.extend(np.array(fl, np.uint8))
-        self._slip.extend(np.array(sl, np.float64))
-        self._sig2.extend(np.array(s2, np.float64))
+        if self._extra_defaults:
+            self._append_with_extras(decisions)
+            return
+        cid = self._chan_id
+        ch = [cid.get(key) for key in decisions]
+        if None in ch:
+            ch = [self._chan_index(key) for key in decisions]
+        aid = self._act_id
+        a = [aid.get(d.action) for d in vals]
+        if None in a:
+            a = [self._act_index(d.action) for d in vals]
+        pend = self._pend
+        pend[0].extend(ch)
+        pend[1].extend(a)
+        pend[2].extend([(_DETECTED if d.detected else 0) | (_REPAIRED if d.repaired_integer else 0)
+                        | (_LLI if d.lli else 0) for d in vals])
+        pend[3].extend([d.slip_cycles for d in vals])
+        pend[4].extend([d.sigma2_cyc2 for d in vals])
         self._rows += len(ch)
+        if len(pend[0]) >= _FLUSH_ROWS:
+            self._flush()
+
+    def _chan_index(self, key) -> int:
+        c = self._chan_id.get(key)
+        if c is None:
+            c = self._chan_id[key] = len(self._chan)
+            self._chan.append(key)
+        return c
+
+    def _act_index(self, action: str) -> int:
+        k = self._act_id.get(action)
+        if k is None:
+            k = self._act_id[action] = len(self._act)
+            self._act.append(action)
+        return k
+
+    def _append_with_extras(self, decisions) -> None:
+        # SlipDecision has fields beyond _KNOWN: those that differ from their defaults are kept per row
+        for key, d in decisions.items():
+            pend = self._pend
+            pend[0].append(self._chan_index(key))
+            pend[1].append(self._act_index(d.action))
+            pend[2].append(_DETECTED * bool(d.detected) | _REPAIRED * bool(d.repaired_integer) | _LLI * bool(d.lli))
+            pend[3].append(d.slip_cycles)
+            pend[4].append(d.sigma2_cyc2)
+            ex = {n: getattr(d, n) for n, v in self._extra_defaults.items() if getattr(d, n) != v}
+            if ex:
+                self._extra[self._rows] = ex
+            self._rows += 1
+        if len(self._pend[0]) >= _FLUSH_ROWS:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Move the pending rows (plain lists, so that an epoch costs no array constructions) into the columns."""
+        pend = self._pend
+        if not pend[0]:
+            return
+        for col, dtype, rows in zip((self._ch, self._a, self._flags, self._slip, self._sig2),
+                                    (np.int32, np.int8, np.uint8, np.float64, np.float64), pend):
+            col.extend(np.array(rows, dtype))
+            rows.clear()
 
     def times(self) -> np.ndarray:
         """Rover epoch times [s]."""
@@ -152,6 +191,7 @@ class DecisionLog(Sequence):
     @property
     def nbytes(self) -> int:
         """Bytes held by the columns (not counting the channel table and the epochs kept as given)."""
+        self._flush()
         return sum(c.nbytes for c in (self._t, self._tb, self._start, self._ch, self._a, self._flags, self._slip,
                                       self._sig2))
 
@@ -175,6 +215,7 @@ class DecisionLog(Sequence):
             j += n
         if not 0 <= j < n:
             raise IndexError(j)
+        self._flush()
         lo = int(self._start[j])
         hi = int(self._start[j + 1]) if j + 1 < n else self._rows
         cols = (self._ch, self._a, self._flags, self._slip, self._sig2)
@@ -182,6 +223,7 @@ class DecisionLog(Sequence):
         return self._epoch(j, self._t[j], 0, hi - lo, *vals, row0=lo)
 
     def __iter__(self):
+        self._flush()
         t = self._t.array()
         start = np.append(self._start.array(), self._rows)
         ch, a, fl = self._ch.array(), self._a.array(), self._flags.array()

@@ -176,11 +176,21 @@ def solve(camp: Campaign, mode: str, solver: str, on_epoch=None) -> Solution:
         from .estimators.ekf import campaign_ekf_params
 
         fwd_ekf = campaign_ekf_params(cfg)   # the EKF forward pass is configured as the ekf solver
+    def fresh_sources(lo: int):
+        # a split batch forward pass (graph.solve_graph, batch_split): its child's own detector (with its own
+        # prefetch worker over the child's epochs) and constraint providers, made in the child
+        src = slip_source(cfg, mode) if source is not None else None
+        if src is not None:
+            from .slip_prefetch import prefetching
+
+            src = _SlipRecorder(prefetching(src, camp.epochs[lo:]))
+        return src, constraint_providers(cfg, camp, mode, init)
+
     try:
         sol = graph.solve_graph(camp.epochs, camp.imu, params, mode, solver, init=init, slip_source=recorder,
                                 on_epoch=on_epoch, providers=constraint_providers(cfg, camp, mode, init),
                                 fix_hook=hook, slip_repair=slip_repair_params(cfg) if recorder is not None else None,
-                                forward_ekf_params=fwd_ekf)
+                                forward_ekf_params=fwd_ekf, split_factory=fresh_sources)
     finally:
         if prefetch is not None:
             source.__self__.close()
@@ -232,6 +242,34 @@ class _SlipRecorder:
         d = self.source(epoch, prediction, *args)
         self.log.append(epoch.t_gps_s, d, epoch.base_t_gps_s)
         return d
+
+    # a split batch forward pass (fgo_nav.estimators.batch_split): the child's recorder exports what it decided
+    # from the junction on, the parent's absorbs it
+    def snapshot(self):
+        det = getattr(self.source, "__self__", None)
+        import copy
+
+        return {"stats": copy.deepcopy(det.stats) if det is not None and hasattr(det, "stats") else None}
+
+    def export(self, snap, t_from: float) -> dict:
+        from .estimators.batch_split import slip_delta
+
+        det = getattr(self.source, "__self__", None)
+        tb = self.log.base_times()
+        entries = [(t, d, tb[j]) for j, (t, d) in enumerate(self.log) if t >= t_from]
+        delta = None
+        if det is not None and snap.get("stats") is not None:
+            delta = slip_delta(det.stats, snap["stats"])
+        return {"entries": entries, "stats": delta}
+
+    def absorb(self, payload: dict) -> None:
+        from .estimators.batch_split import slip_add
+
+        for t, d, tb in payload["entries"]:
+            self.log.append(t, d, tb)
+        det = getattr(self.source, "__self__", None)
+        if det is not None and payload.get("stats") is not None and hasattr(det, "stats"):
+            slip_add(det.stats, payload["stats"])
 
     def report(self, cfg: Config) -> dict:
         det = getattr(self.source, "__self__", None)
@@ -304,7 +342,8 @@ def graph_params(cfg: Config):
         robust=None if fde.robust_kernel == "none" else fde.robust_kernel, robust_k=fde.robust_k,
         fde_max_reject=fde.max_rejections, nlos_code_sigma_factor=g.nlos_code_sigma_factor,
         nlos_code_margin_db=g.nlos_code_margin_db,
-        batch_max_iterations=sv.max_iterations, batch_forward=getattr(sv, "batch_forward", "fixed-lag"))
+        batch_max_iterations=sv.max_iterations, batch_forward=getattr(sv, "batch_forward", "fixed-lag"),
+        batch_workers=int(getattr(sv, "batch_workers", 2)))
 
 
 def solver_graph_params(cfg: Config, solver: str):

@@ -81,6 +81,8 @@ def _spied_solve(monkeypatch, epochs, truth, solver, robust):
         return out
 
     monkeypatch.setattr(F, "innovation_test", spy)
+    # every epoch's inputs are compared: no epoch may skip the test (graph.FDE_SHORTCUT, tests/test_fde_shortcut.py)
+    monkeypatch.setattr(G, "FDE_SHORTCUT", False)
     sol = G.solve_graph(epochs, None, params(robust=robust), "float-rtk", solver, init=syn.noisy_init(truth, 1.0))
     monkeypatch.setattr(F, "innovation_test", orig)
     rej = [(int(round(r["t_gps_s"] - epochs[0].t_gps_s)), r["sat"], r["kind"]) for r in sol.stats["fde_rejections"]]

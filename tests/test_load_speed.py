@@ -1,8 +1,14 @@
-"""The faster loading path gives the same results as the straightforward one, to the last bit.
+"""The faster loading path gives the same results as the straightforward one.
 
-* pairing (:func:`fgo_nav.gnss.pairing.build_epochs`, two passes, batched geometry) against a plain per-epoch
-  reference implementation kept here (the algorithm as it was before the speed work), on a simulated campaign
-  with faults (blunders, power failure, base dropout, gap; all five constellations) and on real data;
+* pairing (:func:`fgo_nav.gnss.pairing.build_epochs`: rough positions of all epochs solved by batched sweeps,
+  batched geometry) against a plain per-epoch reference implementation kept here (the algorithm as it was
+  before the speed work), on a simulated campaign with faults (blunders, power failure, base dropout, gap; all
+  five constellations), on the same with no first fix, satellite-starved runs and unconvergeable epochs, and on
+  real data. The fields that derive from the rover's rough position (satellite positions and velocities after
+  the Sagnac rotation, elevation, azimuth, ionosphere, troposphere) come from a different but equivalent
+  algorithm (batched Gauss-Newton, vectorised geodetic and ENU conversions), so they are compared to a
+  physically meaningless tolerance (1e-6 m, 1e-9 m/s, 1e-9 rad); every other field, including which channels
+  are usable, is compared to the last bit;
 * the reference (truth) and IMU CSV readers' one-call numeric parse against their per-line path, values and
   error messages;
 * the scalar helpers (geodetic conversion, NaN-median, row norms, memoised chi-square thresholds) and the
@@ -243,12 +249,30 @@ def _same(a, b) -> bool:
     return a == b
 
 
-def _assert_epochs_identical(new, ref):
+# fields computed from the rover's rough position, and how close to the reference they must be [m, m/s, rad]
+_ROUGH_GEOMETRY_TOL = {"sat_pos_ecef_m": 1e-6, "sat_vel_ecef_mps": 1e-9, "el_rad": 1e-9, "az_rad": 1e-9,
+                       "iono_m": 1e-6, "tropo_m": 1e-6}
+
+
+def _close(a, b, tol: float, angle: bool = False) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype != b.dtype or a.shape != b.shape or not np.array_equal(np.isnan(a), np.isnan(b)):
+        return False
+    d = np.abs(a - b)
+    if angle:   # azimuths: 0 and 2 pi are the same direction
+        d = np.minimum(d, 2 * np.pi - d)
+    return bool(np.all(d[~np.isnan(d)] <= tol))
+
+
+def _assert_epochs_equal(new, ref):
+    """Same epochs and fields; bit-identical except the rough-position geometry, within _ROUGH_GEOMETRY_TOL."""
     assert len(new) == len(ref)
     assert len(ref) > 0
     for g, r in zip(new, ref):
         assert set(vars(g)) == set(vars(r))
-        diff = [k for k in vars(r) if not _same(getattr(g, k), getattr(r, k))]
+        diff = [k for k in vars(r) if k not in _ROUGH_GEOMETRY_TOL and not _same(getattr(g, k), getattr(r, k))]
+        diff += [k for k, tol in _ROUGH_GEOMETRY_TOL.items()
+                 if not _close(getattr(g, k), getattr(r, k), tol, angle=k == "az_rad")]
         assert not diff, f"t={r.t_gps_s}: {diff} differ"
 
 
@@ -270,30 +294,31 @@ def faulty_campaign(tmp_path_factory):
     return rover, base, nav
 
 
-def test_pairing_identical_to_reference_on_faulty_campaign(faulty_campaign):
+def test_pairing_equals_reference_on_faulty_campaign(faulty_campaign):
     rover, base, nav = faulty_campaign
     params = pairing.PairingParams(max_base_age_s=10.0)     # the middle of the base dropout stays unpaired
     new = pairing.build_epochs(rover, nav, base, None, params)
     ref = _ref_build_epochs(rover, nav, base, None, params)
-    _assert_epochs_identical(new, ref)
-    # the faults are really exercised: epochs with and without base measurements, a power-failure epoch, excluded satellites
+    _assert_epochs_equal(new, ref)
+    # the faults are really exercised: epochs with and without base measurements, a power-failure epoch,
+    # excluded satellites
     n_base = [int(np.isfinite(g.base_code_m).sum()) if g.has_base else 0 for g in new]
     assert min(n_base) == 0 and max(n_base) > 4
     assert any(g.flag == EPOCH_POWER_FAILURE for g in new)
     assert sum(int((~g.sat_ok).sum()) for g in new) > 0
 
 
-def test_pairing_identical_to_reference_without_base_or_ionosphere(faulty_campaign):
+def test_pairing_equals_reference_without_base_or_ionosphere(faulty_campaign):
     rover, _, nav = faulty_campaign
     from dataclasses import replace
 
     nav0 = replace(nav, ion_alpha=None, ion_beta=None)
     params = pairing.PairingParams(systems=("G", "E"), blunder_m=None)
-    _assert_epochs_identical(pairing.build_epochs(rover, nav0, None, None, params),
+    _assert_epochs_equal(pairing.build_epochs(rover, nav0, None, None, params),
                              _ref_build_epochs(rover, nav0, None, None, params))
 
 
-def test_pairing_identical_to_reference_on_real_data(ucr_dir):
+def test_pairing_equals_reference_on_real_data(ucr_dir):
     """UCR Riverside (GPS, GLONASS, Galileo, BeiDou; real receiver), its first 150 rover epochs."""
     from fgo_nav.io.rinex_nav import read_rinex_nav
     from fgo_nav.io.rinex_obs import read_rinex_obs
@@ -306,8 +331,206 @@ def test_pairing_identical_to_reference_on_real_data(ucr_dir):
     base.epochs = [e for e in base.epochs if t0 <= e.t_gps_s <= t1]
     params = pairing.PairingParams()
     new = pairing.build_epochs(rover, nav, base, None, params)
-    _assert_epochs_identical(new, _ref_build_epochs(rover, nav, base, None, params))
+    _assert_epochs_equal(new, _ref_build_epochs(rover, nav, base, None, params))
     assert any(g.has_base for g in new)
+
+
+def _starved(rover):
+    """A copy of ``rover`` without a header position and with: no usable epoch at the start (3 satellites), a
+    run of 3-satellite epochs in the middle, and two epochs whose codes cannot give a position (rough_position
+    fails: the solution lands far inside the Earth)."""
+    import copy
+    from dataclasses import replace
+
+    rv = copy.deepcopy(rover)
+    rv.header = replace(rv.header, approx_pos_ecef_m=None)
+    for k in list(range(4)) + list(range(30, 38)):
+        rv.epochs[k].code_m[3:, :] = np.nan
+    for k in (60, 61):
+        c = rv.epochs[k].code_m
+        c[np.isfinite(c)] = 1.0e3
+    return rv
+
+
+def test_pairing_equals_reference_without_first_fix_and_with_starved_or_failed_epochs(faulty_campaign, caplog):
+    import logging
+
+    rover, base, nav = faulty_campaign
+    rv = _starved(rover)
+    params = pairing.PairingParams(max_base_age_s=10.0)
+    with caplog.at_level(logging.DEBUG, logger="fgo_nav.gnss.pairing"):
+        new = pairing.build_epochs(rv, nav, base, None, params)
+    ref = _ref_build_epochs(rv, nav, base, None, params)
+    _assert_epochs_equal(new, ref)
+    t_out = {g.t_gps_s for g in new}
+    # no position before the first 4-satellite epoch: those epochs are dropped; later failures keep the
+    # previous position (so the starved run's epochs are all there)
+    assert all(rv.epochs[k].t_gps_s not in t_out for k in range(4))
+    assert all(rv.epochs[k].t_gps_s in t_out for k in list(range(30, 38)) + [60, 61])
+    # a starved run hands its start down one epoch per sweep: the sweeps really iterated
+    sweeps = [int(r.getMessage().split(" in ")[1].split()[0]) for r in caplog.records
+              if r.getMessage().startswith("rough positions of")]
+    assert sweeps and sweeps[0] > 8
+
+
+def test_pairing_equals_reference_starved_without_blunder_screen(faulty_campaign):
+    rover, _, nav = faulty_campaign
+    rv = _starved(rover)
+    params = pairing.PairingParams(systems=("G", "R", "C"), blunder_m=None, approx_rover_pos_ecef_m=(1e3, 0.0, 0.0))
+    _assert_epochs_equal(pairing.build_epochs(rv, nav, None, None, params),
+                         _ref_build_epochs(rv, nav, None, None, params))
+
+
+def test_pairing_errors_for_bad_input(faulty_campaign):
+    from dataclasses import replace
+
+    from fgo_nav.errors import DataMismatchError
+
+    rover, base, nav = faulty_campaign
+    with pytest.raises(DataMismatchError, match="no observed satellite has a valid ephemeris"):
+        pairing.build_epochs(rover, nav, base, None, pairing.PairingParams(systems=("X",)))
+    import copy
+
+    rv = copy.deepcopy(rover)
+    rv.header = replace(rv.header, approx_pos_ecef_m=None)
+    for ep in rv.epochs:
+        ep.code_m[3:, :] = np.nan
+    with pytest.raises(DataMismatchError, match="no epoch could be positioned"):
+        pairing.build_epochs(rv, nav, None, None, pairing.PairingParams())
+
+
+def _random_epochs(rng, n_ep: int, m: int):
+    """Padded (n_ep, m) rough-position problems: 1-3 of 4 systems, a few unusable rows and padding (so some
+    epochs are under-determined), receivers on the Earth's surface, satellites down to about -3 deg, codes
+    with clocks and 3-m noise."""
+    sys_letters = np.array(["C", "E", "G", "R"])
+    sat = np.full((n_ep, m, 3), np.nan)
+    pr = np.full((n_ep, m), np.nan)
+    sidx = np.zeros((n_ep, m), np.intp)
+    rx = rng.normal(size=(n_ep, 3))
+    rx *= (6.371e6 / np.linalg.norm(rx, axis=1))[:, None]
+    for k in range(n_ep):
+        n = int(rng.integers(3, m + 1))
+        d = rng.normal(size=(4 * m, 3))
+        d /= np.linalg.norm(d, axis=1)[:, None]
+        p = d * 26.56e6
+        up = rx[k] / np.linalg.norm(rx[k])
+        p = p[(p - rx[k]) @ up > -0.05 * np.linalg.norm(p - rx[k], axis=1)][:n]
+        n = len(p)
+        s = rng.choice(rng.permutation(4)[:int(rng.integers(1, 4))], n)
+        rho = np.linalg.norm(sagnac_rotate(p, np.linalg.norm(p - rx[k], axis=1) / C_MPS) - rx[k], axis=1)
+        clk = np.array([1e3, -2e4, 50.0, 7e5])[s]
+        sat[k, :n], pr[k, :n], sidx[k, :n] = p, rho + clk + rng.normal(0, 3.0, n), s
+        pr[k, :n][rng.random(n) < 0.1] = np.nan
+    return sat, pr, sidx, sys_letters, rx
+
+
+def _dop(sat, pr, systems, x) -> float:
+    """sqrt(trace((H^T H)^-1)) of the unweighted rough-position problem at x (position and clocks)."""
+    good = np.isfinite(pr) & np.isfinite(sat).all(axis=1)
+    e = sat[good] - x
+    e /= np.linalg.norm(e, axis=1)[:, None]
+    us = sorted(set(systems[good].tolist()))
+    h = np.hstack([-e, (systems[good][:, None] == np.array(us)).astype(float)])
+    return float(np.sqrt(np.trace(np.linalg.inv(h.T @ h))))
+
+
+@pytest.mark.parametrize("start", ["none", "near", "far", "one-iteration"])
+def test_rough_position_many_equals_rough_position(start):
+    """The batched Gauss-Newton against rough_position, epoch by epoch: the same failures, the same solutions
+    up to rounding (which the geometry amplifies: ~3e-9 m per unit of DOP, so 1e-6 m plus 1e-8 m x DOP)."""
+    rng = np.random.default_rng({"none": 1, "near": 2, "far": 3, "one-iteration": 4}[start])
+    n_ep, m = 300, 10
+    sat, pr, sidx, letters, rx = _random_epochs(rng, n_ep, m)
+    if start == "near":
+        x0 = rx + rng.normal(0, 30.0, rx.shape)
+    elif start == "far":
+        x0 = rx + rng.normal(0, 3e5, rx.shape)
+    else:
+        x0 = np.zeros((n_ep, 3))
+    n_iter = 1 if start == "one-iteration" else 8
+    x, clk, solved, present = pairing._rough_position_many(sat, pr, sidx, 4, x0, n_iter=n_iter)
+    n_solved = 0
+    for k in range(n_ep):
+        sys_k = letters[sidx[k]]
+        xr, cr = pairing.rough_position(sat[k], pr[k], sys_k, None if start in ("none", "one-iteration") else x0[k],
+                                        n_iter=n_iter)
+        assert (xr is not None) == bool(solved[k]), k
+        if xr is None:
+            continue
+        n_solved += 1
+        tol = 1e-6 + 1e-8 * _dop(sat[k], pr[k], sys_k, xr)
+        assert np.max(np.abs(x[k] - xr)) < tol, k
+        assert sorted(cr) == sorted(letters[present[k]].tolist())
+        for c, s in enumerate(letters):
+            if s in cr:
+                assert abs(clk[k, c] - cr[s]) < tol, k
+    assert 0 < n_solved < n_ep      # both outcomes exercised
+
+
+def test_solve_many_reports_singular_matrices():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(5, 4, 4))
+    a[2] = 0.0
+    a[4, :, 1] = 0.0
+    b = rng.normal(size=(5, 4))
+    x, sing = pairing._solve_many(a, b)
+    assert sing.tolist() == [False, False, True, False, True]
+    for k in (0, 1, 3):
+        assert np.allclose(a[k] @ x[k], b[k], rtol=0, atol=1e-12)
+    x2, sing2 = pairing._solve_many(a[[0, 1, 3]], b[[0, 1, 3]])
+    assert not sing2.any() and np.allclose(x2, x[[0, 1, 3]])
+
+
+def test_rough_chain_equals_its_step_applied_epoch_after_epoch(faulty_campaign, monkeypatch):
+    """The sweeps give what the chain step gives applied sequentially (each epoch from its predecessor), and
+    so do sweeps in small chunks of epochs."""
+    rover, _, nav = faulty_campaign
+    rv = _starved(rover)
+    cap = {}
+
+    class Spy(pairing._Channels):
+        def __init__(self, *a):
+            super().__init__(*a)
+            cap["ch"] = self
+
+    orig = pairing._Channels
+    pairing._Channels = Spy
+    try:
+        pairing.build_epochs(rv, nav, None, None, pairing.PairingParams())
+    finally:
+        pairing._Channels = orig
+    ch = cap["ch"]
+    x, positioned, ok, excluded = pairing._rough_chain(ch, None, 500.0)
+    prev, prev_none = np.zeros(3), True
+    for k in range(ch.n_ep):
+        xs, ps, oks, exc = pairing._chain_step(ch, np.array([k]), prev[None], np.array([prev_none]), 500.0)
+        assert bool(ps[0]) == bool(positioned[k])
+        assert np.array_equal(oks[0], ok[k])
+        assert exc == ({k: excluded[k]} if k in excluded else {})
+        if ps[0]:
+            assert np.max(np.abs(xs[0] - x[k])) < 1e-6
+            prev, prev_none = xs[0], False
+    assert not positioned[:4].any() and positioned[4:].all()
+    assert excluded     # the orbit blunder went through the scalar screen
+    monkeypatch.setattr(pairing, "_CHUNK_EPOCHS", 7)
+    x7, positioned7, ok7, excluded7 = pairing._rough_chain(ch, None, 500.0)
+    assert np.array_equal(positioned7, positioned) and np.array_equal(ok7, ok) and excluded7 == excluded
+    assert np.max(np.abs(x7 - x)[positioned]) < 1e-6
+
+
+def test_padded_nanmedian_equals_nanmedian():
+    rng = np.random.default_rng(5)
+    counts = rng.integers(1, 12, 400)
+    group = np.repeat(np.arange(counts.size), counts)
+    slot = np.arange(group.size) - np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    v = rng.normal(size=group.size) * 1e3
+    v[rng.random(group.size) < 0.3] = np.nan
+    med, n_fin = pairing._padded_nanmedian(v, group, slot, counts.size, int(counts.max()))
+    for k in range(counts.size):
+        want = pairing._nanmedian(v[group == k])
+        assert (np.isnan(want) and np.isnan(med[k])) or med[k] == want
+        assert n_fin[k] == np.isfinite(v[group == k]).sum()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -173,6 +174,11 @@ class GraphParams:
         init_pos_sigma_m, init_vel_sigma_mps: priors on the first epoch.
         init_reset_m: when a prediction is farther than this from the initial solution, the initial solution
             is used as initial value instead.
+        init_reset_vote_m: opt-in (None: off, every reset kept): a reset by more than this is undone when this
+            epoch's own code fix (from the prediction) lies within ``10 * init_pos_sigma_m`` of the prediction
+            and closer to it than to the initial solution, i.e. the initialiser is the outlier (a canyon DGNSS
+            fix 1.5 km off while motion model and code agree; ``GraphBuilder._vote_reset``) [m]. Not the default:
+            on the simulated urban campaigns 300 m was not better overall (helpers/notes/s7/reset-clock.md).
         lag_s: fixed-lag smoother lag [s]; batch_forward_lag_s: lag of the forward (FDE/initialisation) pass
             of the batch solver.
         batch_forward: the batch solver's forward pass ([solver] batch_forward), which decides the rows the
@@ -188,6 +194,10 @@ class GraphParams:
             epoch; the graph's factors go to the smoother), its modelled
             differential-atmosphere correction (``EkfParams.diff_atmosphere``) is not applied (the smoother's
             measurement model stays the graph's) and the forward ``std_enu_m`` is the filter's.
+        batch_workers: processes of the batch's fixed-lag forward pass ([solver] batch_workers): 2 splits a
+            campaign of at least ``batch_split_min_epochs`` epochs in time at a moving epoch, the second half's
+            forward pass starting ``batch_split_warmup_s`` earlier in a forked child; every ambiguity arc starts
+            afresh at the junction (:mod:`fgo_nav.estimators.batch_split`). Needs the caller's ``split_factory``.
         fde: innovation tests on (pfa_global, pfa_local paper 0.2/0.03); fde_min_keep: minimum rows kept.
         fde_max_reject: without an IMU (constant-acceleration model), when the test at the prediction would
             reject more rows than this, the prediction (not the measurements) is taken to be at fault and the
@@ -252,9 +262,13 @@ class GraphParams:
     init_pos_sigma_m: float = 30.0
     init_vel_sigma_mps: float = 5.0
     init_reset_m: float = 30.0
+    init_reset_vote_m: float | None = None
     lag_s: float = 10.0
     batch_forward_lag_s: float = 5.0
     batch_forward: str = "fixed-lag"
+    batch_workers: int = 2
+    batch_split_min_epochs: int = 1800
+    batch_split_warmup_s: float = 60.0
     fde: bool = True
     fde_pfa_global: float = 0.2
     fde_pfa_local: float = 0.03
@@ -406,6 +420,7 @@ class GraphBuilder:
         # re-keying of long-lived scalar variables (iSAM2, see _rekey_constants): None = off
         self.rekey_s: float | None = None
         self.estimate_fn = None         # key -> current estimate (initial value of a re-keyed variable)
+        self.n_reset_vetoed = 0         # 30-m resets undone by the epoch's code fix (_vote_reset)
         self._current: dict = {}        # base key (O_KEY, I_KEY(s)) -> (current key, creation time)
         self._n_rekey = 0
         self.arcs: dict = {}
@@ -699,6 +714,10 @@ class GraphBuilder:
         clock_kind = "rx" if self.standalone_now else "sd"
         if self.standalone_now and code_sel.any():
             self.fallback_epochs.add(i)
+        if rx_motion is not None and p.init_reset_vote_m is not None and \
+                np.linalg.norm(rx_motion - rx0) > p.init_reset_vote_m:
+            rx0, rho_rov, rx_motion = self._vote_reset(e, code_meas, code_sig, code_sel, rx0, rx_motion, keys,
+                                                       pred_pose, values, rho_rov)
         clk0 = None
         rx_fix = rx0
         if code_sel.any():
@@ -807,6 +826,40 @@ class GraphBuilder:
         self.prev_keys = keys
         self.prev_t = t
         return inc
+
+    def _vote_reset(self, e, code_meas, code_sig, code_sel, rx0, rx_motion, keys, pred_pose, values, rho_rov):
+        """Undo a 30-m reset the epoch's own code fix contradicts (``GraphParams.init_reset_vote_m``).
+
+        The reset trusts the initialiser over the motion model. In a canyon the initialiser's DGNSS fix can be
+        km off while the motion model and this epoch's code agree (urban seed 0 at 531 s: the initial solution
+        1557 m from the track, the code fix on it). Kept, the reset initialises the epoch at the bad point, where
+        the forward pass's innovation test (predicted covariance: cm) rejects most of the epoch's rows, the code
+        clock is taken there (a false receiver clock jump breaks the clock chain when the offset is mostly
+        vertical) and new arcs' prior centres are computed there. The code fix decides: within
+        ``10 * init_pos_sigma_m`` of the prediction (the code-fix acceptance radius) and closer to it than to
+        the initial solution, the prediction stays.
+
+        Returns:
+            (rx0, rho_rov, rx_motion): the antenna initial value [m ECEF], the ranges from it [m] and the motion
+            model's position when the reset stays (None when it was undone).
+        """
+        sat = np.asarray(e.sat_pos_ecef_m, float)
+        fix_sel = code_sel & (np.asarray(e.systems) != "R")
+        if fix_sel.sum() < 5:
+            return rx0, rho_rov, rx_motion
+        x_fix, _ = _code_fix(sat[fix_sel], code_meas[fix_sel], rx_motion, 1.0 / code_sig[fix_sel] ** 2)
+        d_motion = float(np.linalg.norm(x_fix - rx_motion))
+        if not (d_motion < 10 * self.p.init_pos_sigma_m and d_motion < np.linalg.norm(x_fix - rx0)):
+            return rx0, rho_rov, rx_motion
+        log.debug("epoch at %.1f: 30-m reset by %.0f m undone (code fix %.0f m from the prediction)",
+                  float(e.t_gps_s), float(np.linalg.norm(rx_motion - rx0)), d_motion)
+        self.n_reset_vetoed += 1
+        if keys.pose:
+            values.update(keys.x, gtsam.Pose3(pred_pose.rotation(),
+                                              pred_pose.translation() + self.R_en.T @ (rx_motion - rx0)))
+        else:
+            values.update(keys.x, np.asarray(rx_motion, float))
+        return np.asarray(rx_motion, float), np.linalg.norm(sat - rx_motion, axis=1), None
 
     # -------------------------------------------------------------------------------------------
     def _antenna_ecef(self, pose: gtsam.Pose3) -> np.ndarray:
@@ -1254,8 +1307,120 @@ def _block_transform(pm: np.ndarray, sl: np.ndarray, t: np.ndarray) -> np.ndarra
     return out
 
 
+# Skip the joint marginal of an epoch whose innovation test provably rejects nothing (_fde_cannot_reject);
+# False: always the full test (the tests compare both)
+FDE_SHORTCUT = True
+# relative margin below the chi-square threshold for a skip: the exact statistic is computed in floating point
+# too (symmetrised A P A^T + I, Cholesky), and its rounding grows with the largest whitened variance (a new arc's
+# 1-km prior on a 3-mm phase row: 1e11, i.e. up to ~1e-5 relative in the worst case). Within the margin the
+# exact test decides.
+_FDE_BOUND_MARGIN = 1e-4
+
+
+def _fde_additive_cov(inc: EpochIncrement, keys: EpochKeys, idx: dict, tie_sig: dict, extra: list,
+                      clock_reset: bool, params: GraphParams) -> tuple[np.ndarray, np.ndarray]:
+    """The part of :func:`_fde_filter`'s predicted covariance that does not come from the joint marginal.
+
+    ``_fde_filter`` forms ``P = Z (T M T^T + Q) Z + D`` from the joint marginal ``M`` (PSD): ``T`` the motion/clock
+    transforms, ``Q`` the process noise (motion model and clock), ``Z`` the clock-reset mask (identity when no
+    reset), ``D`` the reset clock's prior, the ties' and the new keys' variances. This is ``P_lb = Z Q Z + D``:
+    ``P - P_lb = Z T M T^T Z`` is PSD whatever ``Q`` is, so ``P_lb <= P``. The terms sit on disjoint
+    coordinates (pose/velocity/acceleration, clock/drift, one per tie or new key), so ``P_lb`` is block diagonal.
+
+    Returns:
+        (cols, block): ``P_lb`` is zero outside the coordinates ``cols`` (of the layout ``idx``, in block order)
+        and ``block`` there [tangent units of the keys].
+
+    Raises:
+        ValueError: two terms on the same coordinate (not the layout _fde_filter builds; no bound then).
+    """
+    proc = inc.process_cov
+    blocks = []     # (coordinates, matrix)
+    if "ca" in proc:
+        blocks.append(([*range(*idx[keys.x]), *range(*idx[keys.v]), *range(*idx[keys.a])], proc["ca"][1]))
+    elif "imu" in proc:
+        blocks.append(([*range(*idx[keys.x]), *range(*idx[keys.v])], proc["imu"][1]))
+    else:
+        for k in (keys.x, keys.v):
+            if k in proc:
+                blocks.append((list(range(*idx[k])), proc[k]))
+    if "clock" in proc:
+        q = np.asarray(proc["clock"][1], float)
+        if clock_reset:
+            # the reset masks the clock's row and column, then sets its prior (the drift keeps its noise)
+            q = q.copy()
+            q[0, :] = 0.0
+            q[:, 0] = 0.0
+            q[0, 0] = (params.clock_prior_sigma_m / C_MPS) ** 2
+        blocks.append(([idx[keys.c][0], idx[keys.d][0]], q))
+    scalars = [(idx[k][0], sig ** 2) for k, sig in tie_sig.items()]
+    scalars += [(idx[k][0], inc.new_amb_sigma.get(k, (None, 1e3))[1] ** 2) for k in extra]
+    cols = [c for sl, _ in blocks for c in sl] + [a for a, _ in scalars]
+    if len(set(cols)) != len(cols):
+        raise ValueError("additive covariance terms overlap")
+    block = np.zeros((len(cols), len(cols)))
+    o = 0
+    for sl, q in blocks:
+        block[o:o + len(sl), o:o + len(sl)] = q
+        o += len(sl)
+    for j, (_, var) in enumerate(scalars):
+        block[o + j, o + j] = var
+    return np.array(cols, int), block
+
+
+def _fde_cannot_reject(inc: EpochIncrement, keys: EpochKeys, idx: dict, tie_sig: dict, extra: list,
+                       a_rows: np.ndarray, r: np.ndarray, clock_reset: bool, params: GraphParams,
+                       builder=None) -> bool:
+    """True when :func:`fde.innovation_test` of the epoch would return [] whatever the joint marginal.
+
+    The test returns [] when no more than ``fde_min_keep`` rows exist, and otherwise when its first global test
+    ``r^T C^-1 r <= chi2`` passes (the cascade re-test needs rejections). With whitened rows
+    ``C = A P A^T + I >= A P_lb A^T + I >= I`` for the additive part ``P_lb <= P`` (:func:`_fde_additive_cov`),
+    so ``r^T C^-1 r <= r^T (A P_lb A^T + I)^-1 r <= ||r||^2``: either bound below the threshold (less the
+    margin) decides. Counts of the decisions go to ``builder.fde_shortcut_counts`` (when given).
+
+    Args:
+        a_rows: (m, n_all) whitened Jacobian in the layout ``idx``.
+        r: (m,) whitened innovations.
+
+    Returns:
+        True: skip (the test cannot reject); False: run the full test.
+    """
+    counts = None
+    if builder is not None:
+        counts = builder.__dict__.setdefault("fde_shortcut_counts",
+                                             {"few_rows": 0, "identity": 0, "additive": 0, "full": 0})
+    m = r.shape[0]
+    verdict = None
+    if m <= max(params.fde_min_keep, 0):
+        verdict = "few_rows"
+    else:
+        thr = fde_mod._chi2_quantile(1.0 - params.fde_pfa_global, m) * (1.0 - _FDE_BOUND_MARGIN)
+        if float(r @ r) <= thr:
+            verdict = "identity"
+        else:
+            try:
+                cols, block = _fde_additive_cov(inc, keys, idx, tie_sig, extra, clock_reset, params)
+                ac = a_rows[:, cols]
+                c_lb = ac @ block @ ac.T
+                c_lb = 0.5 * (c_lb + c_lb.T)
+                c_lb.flat[::m + 1] += 1.0
+                if fde_mod._sse(c_lb, r) <= thr:
+                    verdict = "additive"
+            except (RuntimeError, KeyError, ValueError, IndexError):
+                # no bound (not positive definite, unexpected layout): the full test decides
+                verdict = None
+    if counts is not None:
+        counts[verdict or "full"] += 1
+    return verdict is not None
+
+
 def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: GraphParams) -> list[int]:
-    """Innovation test of this epoch's GNSS rows at the predicted state; returns rejected row indices."""
+    """Innovation test of this epoch's GNSS rows at the predicted state; returns rejected row indices.
+
+    An epoch whose test provably rejects nothing (:func:`_fde_cannot_reject`, ``FDE_SHORTCUT``) skips the joint
+    marginal, with the same decisions (measured: 3590 of the 3600 epochs of the 1-h open-sky campaign, 66-70 % of
+    those of the simulated urban canyons)."""
     if not inc.gnss or inc.prev_keys is None:
         return []
     prev = inc.prev_keys
@@ -1308,6 +1473,42 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
             state_map.append((k_prev, k_new))
             tie_sig[k_new] = sig
     query = [a for a, _ in state_map] + existing
+    # the layout of the predicted covariance (known before the marginal: the rows and the bound need it)
+    new_of = {a: b for a, b in state_map}
+    order = [new_of.get(k, k) for k in query]
+    dims = [_key_dim(k) for k in order]
+    offs = np.cumsum([0] + dims)
+    n = int(offs[-1])
+    idx = {k: (int(offs[i]), int(offs[i + 1])) for i, k in enumerate(order)}
+    # other new keys of this epoch (new arcs, new bias variables): their prior variance, uncorrelated
+    extra = [k for k in inc.values.keys() if k not in idx and k in row_key_set]
+    for ii, k in enumerate(extra):
+        idx[k] = (n + ii, n + ii + 1)
+    n_all = n + len(extra)
+    # linearise the rows (each is one scalar measurement): whitened [A | b] of the whole epoch at once, columns
+    # in the order of row_keys, scattered into the layout of pm
+    if any(k not in idx for k in row_keys):
+        return []
+    ordering = gtsam.Ordering()
+    for k in row_keys:
+        ordering.push_back(k)
+    amat, bvec = rows_graph.linearize(vals).jacobian(ordering)
+    if amat.shape[0] != len(inc.gnss):
+        return []
+    a_rows = np.zeros((len(inc.gnss), n_all))
+    col = 0
+    for k in row_keys:
+        lo, hi = idx[k]
+        a_rows[:, lo:hi] = amat[:, col:col + hi - lo]
+        col += hi - lo
+    if col != amat.shape[1]:
+        return []
+    r = np.asarray(bvec, float).reshape(-1)
+    if FDE_SHORTCUT and _fde_cannot_reject(inc, keys, idx, tie_sig, extra, a_rows, r, clock_reset, params,
+                                           builder):
+        # innovation_test would return [] (its first global test passes): no marginal. The batch driver's
+        # deferred std then reads the previous pose's marginal itself (finish_pending)
+        return []
     try:
         pm = solver.joint_marginal(query)
     except RuntimeError:
@@ -1316,14 +1517,8 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     d_prev = _key_dim(prev.x)
     if pm.shape[0] >= d_prev:
         builder.fde_prev_cov = (prev.x, pm[:d_prev, :d_prev].copy())
-    new_of = {a: b for a, b in state_map}
-    order = [new_of.get(k, k) for k in query]
-    dims = [_key_dim(k) for k in order]
-    offs = np.cumsum([0] + dims)
-    n = int(offs[-1])
     if pm.shape != (n, n):
         return []
-    idx = {k: (int(offs[i]), int(offs[i + 1])) for i, k in enumerate(order)}
     # process noise
     if "ca" in inc.process_cov:
         phi, q = inc.process_cov["ca"]
@@ -1353,8 +1548,7 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
     for k_new, sig in tie_sig.items():
         a, _ = idx[k_new]
         pm[a, a] += sig ** 2
-    # other new keys of this epoch (new arcs, new bias variables): their prior variance, uncorrelated
-    extra = [k for k in inc.values.keys() if k not in idx and k in row_key_set]
+    # the other new keys (``extra``, placed after the n marginal coordinates in ``idx``)
     if extra:
         m0 = pm.shape[0]
         ext = np.zeros((m0 + len(extra), m0 + len(extra)))
@@ -1362,28 +1556,7 @@ def _fde_filter(inc: EpochIncrement, solver, builder: GraphBuilder, params: Grap
         for ii, k in enumerate(extra):
             prev_key, sig = inc.new_amb_sigma.get(k, (None, 1e3))
             ext[m0 + ii, m0 + ii] = sig ** 2
-            idx[k] = (m0 + ii, m0 + ii + 1)
         pm = ext
-        n = pm.shape[0]
-    # linearise the rows (each is one scalar measurement): whitened [A | b] of the whole epoch at once, columns
-    # in the order of row_keys, scattered into the layout of pm
-    if any(k not in idx for k in row_keys):
-        return []
-    ordering = gtsam.Ordering()
-    for k in row_keys:
-        ordering.push_back(k)
-    amat, bvec = rows_graph.linearize(vals).jacobian(ordering)
-    if amat.shape[0] != len(inc.gnss):
-        return []
-    a_rows = np.zeros((len(inc.gnss), n))
-    col = 0
-    for k in row_keys:
-        lo, hi = idx[k]
-        a_rows[:, lo:hi] = amat[:, col:col + hi - lo]
-        col += hi - lo
-    if col != amat.shape[1]:
-        return []
-    r = np.asarray(bvec, float).reshape(-1)
     rej = fde_mod.innovation_test(a_rows, r, pm, params.fde_pfa_global, params.fde_pfa_local,
                                   min_keep=params.fde_min_keep)
     limit = params.fde_max_reject
@@ -1428,7 +1601,8 @@ def _diffuse_epoch_state(pm: np.ndarray, idx: dict, keys: EpochKeys) -> np.ndarr
 
 def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParams, mode: str, solver: str,
                 init: Solution | None = None, slip_source=None, on_epoch=None, providers=None,
-                fix_hook=None, slip_repair=None, forward_ekf_params=None) -> Solution:
+                fix_hook=None, slip_repair=None, forward_ekf_params=None, split_factory=None,
+                _part=None) -> Solution:
     """Factor-graph estimation of a campaign.
 
     Args:
@@ -1452,6 +1626,10 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             None: off.
         forward_ekf_params: :class:`fgo_nav.estimators.ekf.EkfParams` of the batch's EKF forward pass
             (``params.batch_forward == "ekf"``; default ``EkfParams()``).
+        split_factory: ``callable(lo) -> (slip_source, providers)`` making fresh ones for a forward pass that
+            starts at epoch ``lo``: with it, a long batch campaign's forward pass is split over two processes
+            (:mod:`fgo_nav.estimators.batch_split`, ``params.batch_workers``; ``stats["batch_split"]``).
+        _part: internal (the child of a split forward pass).
 
     Returns:
         :class:`fgo_nav.records.Solution` with one row per epoch. ``std_enu_m`` comes from the marginal of
@@ -1492,7 +1670,20 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
 
         # the slip detector gets the filter's prediction and rover position (as with the ekf solver)
         slip_source = ekf_mod._SlipSourceAdapter(slip_source)
-    builder = GraphBuilder(params, graph_fixing.FIXED_MODES.get(mode, mode), imu, init, slip_source, providers)
+    builder = GraphBuilder(params, graph_fixing.FIXED_MODES.get(mode, mode), imu, init, slip_source, providers,
+                           origin_ecef_m=None if _part is None else _part.origin_ecef_m)
+    from fgo_nav.estimators import batch_split
+
+    if _part is not None:
+        builder.n_amb = batch_split.CHILD_AMB_KEY0
+    split = None
+    if (_part is None and split_factory is not None and solver == "batch" and params.batch_forward == "fixed-lag"
+            and int(getattr(params, "batch_workers", 1)) >= 2 and fix_hook is None and slip_hook is None
+            and not getattr(on_epoch, "wants_ambiguities", False)):
+        split = batch_split.plan_split(epochs, init, params.batch_split_min_epochs, params.batch_split_warmup_s)
+    split_info = None if split is None else {"used": False, "split_epoch": split.n_s,
+                                             "t_split_gps_s": split.t_split_gps_s,
+                                             "warmup_epochs": split.n_s - split.lo_b}
     ekf_fwd = None
     if ekf_mod is not None:
         ekf_fwd = ekf_mod.EkfStepper(epochs, imu, params, builder.mode, init,
@@ -1579,14 +1770,19 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             row["forward_pass"] = True
         return row
 
-    skipped_start = 0
-    blas = None
-    if ekf_fwd is not None:
-        # the filter's small dense matrices: single-threaded OpenBLAS (ekf._SingleThreadBlas)
-        blas = ekf_mod._SingleThreadBlas()
-        blas.__enter__()
-    try:
-        for i, e in enumerate(epochs):
+    emit_from = 0 if _part is None else int(_part.emit_from)
+    job = None          # the split's child (batch_split.ChildLink)
+    job_started = False
+    joined = None       # the child's HalfSummary once joined
+    junction = None     # the child: its state right before its first emitted epoch
+    split_merge: dict = {}      # what batch_split.merge_part reports
+    def run_epochs(lo: int, hi: int) -> None:
+        nonlocal state, skipped_start, job, job_started, junction, pending
+        for i in range(lo, hi):
+            e = epochs[i]
+            emit = i >= emit_from
+            if _part is not None and i == emit_from:
+                junction = batch_split.junction_snapshot(builder, online, state, slip_source)
             t0 = time.perf_counter()
             c0 = time.process_time()
             builder.fde_prev_cov = None     # set by this epoch's FDE only (never a stale one: shared stop keys)
@@ -1628,8 +1824,10 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             used_sats = set()
             for ir, row in enumerate(inc.gnss):
                 if ir in rej_set:
-                    rejected[row.kind] += 1
-                    fde_list.append({"t_gps_s": inc.t_gps_s, "sat": row.sat, "band": row.band, "kind": row.kind})
+                    if emit:
+                        rejected[row.kind] += 1
+                        fde_list.append({"t_gps_s": inc.t_gps_s, "sat": row.sat, "band": row.band,
+                                         "kind": row.kind})
                     continue
                 g.add(fde_mod.plain_gaussian(row.factor) if kernel_all_rows else row.factor)
                 if row.kind != "doppler":
@@ -1653,7 +1851,7 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                 ekf_fwd.log_scalars()
             latency[i] = time.perf_counter() - t0
             cpu["read"] += time.process_time() - c3
-            if full_graph is not None:
+            if full_graph is not None and emit:
                 epoch_keys.append(inc.keys)   # batch only (rows rewritten after LM): online runs keep no per-epoch keys
                 # where this epoch's non-GNSS factors (the only possible NHC containers) land in the batch graph
                 nhc_candidates.extend(range(full_graph.size(), full_graph.size() + inc.factors.size()))
@@ -1682,6 +1880,54 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                     row["n_factors"] = int(inc.factors.size())     # motion, clock, priors, ties, constraints
                     row["n_gnss_rows"] = int(g.size() - inc.factors.size())
                 on_epoch(i, row)
+            if split is not None and not job_started and builder.origin is not None:
+                # the child starts once the navigation frame exists (its origin is the parent's)
+                job_started = True
+                job = batch_split.ChildLink.start(
+                    batch_split.child_main, solve_graph, (epochs, imu, params, mode, solver),
+                    dict(init=init, forward_ekf_params=forward_ekf_params), split_factory,
+                    batch_split.ChildSpec(split.lo_b, split.n_s, builder.origin.copy()))
+
+    skipped_start = 0
+    blas = None
+    if ekf_fwd is not None:
+        # the filter's small dense matrices: single-threaded OpenBLAS (ekf._SingleThreadBlas)
+        blas = ekf_mod._SingleThreadBlas()
+        blas.__enter__()
+    try:
+        t_fwd = time.perf_counter()
+        run_epochs(0 if _part is None else int(_part.lo), n if split is None else split.n_s)
+        if split is not None:
+            # the child has about as much to do as this process had (plan_split balances them): a child that
+            # takes far longer is taken for hung (a fork can deadlock in a library lock) and the parent goes on
+            wait_s = max(120.0, 4.0 * (time.perf_counter() - t_fwd))
+            part = job.recv(wait_s) if job is not None else None
+            reason = "the child gave no result" if part is None else None
+            if part is not None:
+                split_info["child_timing_s"] = part.cpu
+                split_info["child_lm"] = part.lm
+                reason = batch_split.join_half(part, epochs=epochs, sol=sol, full_graph=full_graph,
+                                               full_values=full_values, epoch_keys=epoch_keys, n_sats=n_sats,
+                                               has_gnss=has_gnss, rejected=rejected, fde_list=fde_list,
+                                               builder=builder, slip_source=slip_source, info=split_merge)
+            if reason is None:
+                joined = part
+                finish_pending()    # the parent's last row, before the child's rows
+                split_info["used"] = True
+                split_info["junction_variables"] = len(part.s_keys)
+                split_info["junction_arcs"] = len(part.junction_arcs)
+                if on_epoch is not None:
+                    for j in range(split.n_s, n):
+                        on_epoch(j, _epoch_row(j))
+            else:
+                # the parent carries on alone: the same forward pass as without a split
+                if job is not None:
+                    job.close(kill=True)
+                    split_info["child_cpu_s"] = job.child_cpu_s
+                    job = None
+                split_info["reason"] = reason
+                log.info("batch: the split forward pass is not used (%s); continuing in one process", reason)
+                run_epochs(split.n_s, n)
         finish_pending()
     except BaseException:
         # a failed or interrupted forward pass still delivers the last finished row (as without the deferral)
@@ -1702,6 +1948,11 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
     stats = {"outliers_rejected": rejected, "fde_rejections": fde_list,
              "solver_fallbacks": online.fallbacks if online is not None else 0,
              "timing_s": cpu, "unsolved_start_epochs": skipped_start}
+    if split_info is not None:
+        stats["batch_split"] = split_info
+        stats["solver_fallbacks"] += int(split_merge.get("solver_fallbacks", 0))
+        if "tied_arcs" in split_merge:
+            split_info["tied_arcs"] = split_merge["tied_arcs"]
     if solver == "batch":
         stats["batch_forward"] = params.batch_forward
     if ekf_fwd is not None:
@@ -1710,6 +1961,10 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         slip_hook.finish()
     if builder.n_code_suspects:
         stats["nlos_code_deweighted"] = builder.n_code_suspects   # code rows of reflection suspects
+    if _part is not None:
+        # the child of a split forward pass: its half of the batch, solved here (batch_split.HalfSolve)
+        return _half_solve(_part, junction, builder, online, sol, full_graph, full_values, epoch_keys,
+                           nhc_candidates, n_sats, has_gnss, rejected, fde_list, cpu, slip_source, n, params)
     if full_graph is not None:
         c_lm = time.process_time()
         # refresh the ambiguity/constant initial values from the forward pass where still available
@@ -1722,66 +1977,7 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             for k in list(builder.constant_keys) + [a.key for a in builder.arcs.values()]:
                 if online.has(k):
                     full_values.update(k, online.estimate(k, "double"))
-        nhc = [p for p in builder.providers if hasattr(p, "nhc_slots") and getattr(p, "nhc_specs", None)]
-        if nhc:
-            # NHC rides in linear containers (no Python factor in the LM inner loop): solve, re-linearise the
-            # containers at the solution, repeat until the states settle (factors/vehicle.py)
-            from factors.vehicle import optimize_with_nhc
-
-            lm = gtsam.LevenbergMarquardtParams()
-            lm.setMaxIterations(int(params.batch_max_iterations))
-            lm.iterationHook = lm_signal_hook   # Ctrl-C is raised between LM iterations, not after LM
-            lm.setOrderingType("COLAMD")
-            # lambda shrinks by max(1/3, 1 - (2 rho - 1)^3) after a success instead of a fixed 10x: fewer
-            # rejected (Cholesky-failing) small lambdas after each accepted step (CPU of the LM, same inputs:
-            # 1 h 6.9 -> 6.5 s, urban 600 s 2.06 -> 1.71 and 1.60 -> 1.36 s; final errors lower, positions
-            # within 1e-7 m)
-            lm.setUseFixedLambdaFactor(False)
-            ordering = None
-            job = None
-            if params.batch_ordering == "metis":
-                from fgo_nav.estimators.ordering import start_metis_ordering
-
-                # the child orders the graph while this process finds the NHC slots and evaluates the initial
-                # error (neither changes the graph)
-                job = start_metis_ordering(full_graph)
-            try:
-                slots = nhc[0].nhc_slots(full_graph, nhc_candidates)
-                e0 = float(full_graph.error(full_values))
-            except BaseException:
-                if job is not None:
-                    job.cancel()
-                raise
-            if job is not None:
-                ordering, child_cpu_s = job.result()
-                # the child's CPU time is not in this process's process_time
-                cpu["ordering_child"] = child_cpu_s
-            stats["batch_ordering"] = "metis" if ordering is not None else "colamd"
-            result, ninfo = optimize_with_nhc(full_graph, full_values, slots, lm, ordering=ordering)
-            stats["lm_iterations"] = int(sum(ninfo.lm_iterations))
-            stats["nhc_rounds"] = len(ninfo.lm_iterations)
-            stats["lm_initial_error"] = e0
-            stats["lm_final_error"] = float(full_graph.error(result))
-            stats["batch_converged"] = bool(ninfo.converged)
-            stats["nhc_last_change"] = float(ninfo.max_change_m[-1]) if ninfo.max_change_m else None
-        else:
-            result, info = batch_optimize(full_graph, full_values, params.batch_max_iterations)
-            stats["lm_iterations"] = info.iterations
-            stats["batch_converged"] = bool(info.iterations < params.batch_max_iterations)
-            stats["lm_initial_error"] = info.initial_error
-            stats["lm_final_error"] = info.final_error
-        lm_limited = nhc and any(it >= params.batch_max_iterations for it in ninfo.lm_iterations)
-        if not stats["batch_converged"] and nhc and not lm_limited:
-            # the NHC re-linearisation rounds ran out with every LM converged: say by how much the states still
-            # moved (the demo: 0.11 mm in the last of 6 rounds against the 0.1 mm tolerance)
-            log.warning("batch: the NHC re-linearisation stopped after %d rounds with the states still moving by "
-                        "%.2g (m, m/s, rad; tolerance 1e-4)", stats["nhc_rounds"], stats["nhc_last_change"])
-        elif not stats["batch_converged"]:
-            # an unconverged smoother looks like a converged one in the output: say so (seen on a simulated
-            # urban canyon: 6 NHC rounds of 50 LM iterations each, p95 4.7 m against 7.1 m converged)
-            log.warning("batch: the smoother stopped before converging (%d LM iterations in all, limit %d a "
-                        "solve); raise [solver] max_iterations", stats["lm_iterations"],
-                        int(params.batch_max_iterations))
+        result = _batch_solve(full_graph, full_values, builder, nhc_candidates, params, cpu, stats)
         cpu["lm"] = time.process_time() - c_lm
         if slip_hook is not None:
             c_sr = time.process_time()
@@ -1795,6 +1991,19 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         for keys in epoch_keys:
             st = _state_from_values(result, keys, builder)
             _write_row(sol, keys.index, None, st, builder, None, std=False, keys=keys)
+        if joined is not None:
+            # the child's epochs: its interior given the joint solution of the junction variables
+            c_j = time.process_time()
+            upd = batch_split.finish_join(job, joined, result, sol)
+            split_info["junction_update"] = upd is not None
+            if upd is None:
+                log.warning("batch: the split's child did not update its half to the joint solution; its epochs keep "
+                            "its own half solution")
+            else:
+                split_info["child_update_cpu_s"] = upd
+            job.close()
+            split_info["child_cpu_s"] = job.child_cpu_s
+            cpu["join"] = time.process_time() - c_j
         sol.epoch_latency_s = None
     else:
         sol.epoch_latency_s = latency
@@ -1822,6 +2031,146 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
         stats["graph_slip_repair"] = slip_hook.report()
     sol.stats = stats
     return sol
+
+
+def _batch_solve(full_graph: gtsam.NonlinearFactorGraph, full_values: gtsam.Values, builder, nhc_candidates: list,
+                 params: GraphParams, cpu: dict, stats: dict) -> gtsam.Values:
+    """Levenberg-Marquardt over the batch graph (the NHC outer loop when the providers hold NHC containers);
+    writes the LM figures into ``stats`` (and the METIS child's CPU into ``cpu``)."""
+    nhc = [p for p in builder.providers if hasattr(p, "nhc_slots") and getattr(p, "nhc_specs", None)]
+    if nhc:
+        # NHC rides in linear containers (no Python factor in the LM inner loop): solve, re-linearise the
+        # containers at the solution, repeat until the states settle (factors/vehicle.py)
+        from factors.vehicle import optimize_with_nhc
+
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(int(params.batch_max_iterations))
+        lm.iterationHook = lm_signal_hook   # Ctrl-C is raised between LM iterations, not after LM
+        lm.setOrderingType("COLAMD")
+        # lambda shrinks by max(1/3, 1 - (2 rho - 1)^3) after a success instead of a fixed 10x: fewer
+        # rejected (Cholesky-failing) small lambdas after each accepted step (CPU of the LM, same inputs:
+        # 1 h 6.9 -> 6.5 s, urban 600 s 2.06 -> 1.71 and 1.60 -> 1.36 s; final errors lower, positions
+        # within 1e-7 m)
+        lm.setUseFixedLambdaFactor(False)
+        ordering = None
+        job = None
+        if params.batch_ordering == "metis":
+            from fgo_nav.estimators.ordering import start_metis_ordering
+
+            # the child orders the graph while this process finds the NHC slots and evaluates the initial
+            # error (neither changes the graph)
+            job = start_metis_ordering(full_graph)
+        try:
+            slots = nhc[0].nhc_slots(full_graph, nhc_candidates)
+            e0 = float(full_graph.error(full_values))
+        except BaseException:
+            if job is not None:
+                job.cancel()
+            raise
+        if job is not None:
+            ordering, child_cpu_s = job.result()
+            # the child's CPU time is not in this process's process_time
+            cpu["ordering_child"] = child_cpu_s
+        stats["batch_ordering"] = "metis" if ordering is not None else "colamd"
+        result, ninfo = optimize_with_nhc(full_graph, full_values, slots, lm, ordering=ordering)
+        stats["lm_iterations"] = int(sum(ninfo.lm_iterations))
+        stats["nhc_rounds"] = len(ninfo.lm_iterations)
+        stats["lm_initial_error"] = e0
+        stats["lm_final_error"] = float(full_graph.error(result))
+        stats["batch_converged"] = bool(ninfo.converged)
+        stats["nhc_last_change"] = float(ninfo.max_change_m[-1]) if ninfo.max_change_m else None
+    else:
+        result, info = batch_optimize(full_graph, full_values, params.batch_max_iterations)
+        stats["lm_iterations"] = info.iterations
+        stats["batch_converged"] = bool(info.iterations < params.batch_max_iterations)
+        stats["lm_initial_error"] = info.initial_error
+        stats["lm_final_error"] = info.final_error
+    lm_limited = nhc and any(it >= params.batch_max_iterations for it in ninfo.lm_iterations)
+    if not stats["batch_converged"] and nhc and not lm_limited:
+        # the NHC re-linearisation rounds ran out with every LM converged: say by how much the states still
+        # moved (the demo: 0.11 mm in the last of 6 rounds against the 0.1 mm tolerance)
+        log.warning("batch: the NHC re-linearisation stopped after %d rounds with the states still moving by "
+                    "%.2g (m, m/s, rad; tolerance 1e-4)", stats["nhc_rounds"], stats["nhc_last_change"])
+    elif not stats["batch_converged"]:
+        # an unconverged smoother looks like a converged one in the output: say so (seen on a simulated
+        # urban canyon: 6 NHC rounds of 50 LM iterations each, p95 4.7 m against 7.1 m converged)
+        log.warning("batch: the smoother stopped before converging (%d LM iterations in all, limit %d a "
+                    "solve); raise [solver] max_iterations", stats["lm_iterations"],
+                    int(params.batch_max_iterations))
+    return result
+
+
+def _half_solve(spec, junction, builder, online, sol, full_graph, full_values, epoch_keys, nhc_candidates,
+                n_sats, has_gnss, rejected, fde_list, cpu, slip_source, n, params):
+    """The child's half of a split batch (epochs ``[spec.emit_from, n)``): solved with its junction variables
+    free, eliminated onto them (:class:`~fgo_nav.estimators.batch_split.HalfSolve`, kept in the child)."""
+    from fgo_nav.estimators import batch_split
+
+    lo = int(spec.emit_from)
+    if junction is None or junction.get("state_values") is None:
+        raise RuntimeError("split child: no state at the junction")
+    # the forward pass's latest estimates of the arcs and constants (as the batch refreshes its own)
+    for k in list(builder.constant_keys) + [a.key for a in builder.arcs.values()]:
+        if full_values.exists(k) and online.has(k):
+            full_values.update(k, online.estimate(k, "double"))
+    carried = batch_split.carried_variables(full_graph, full_values, junction, builder.p.amb_prior_sigma_cyc)
+    state_vals = junction["state_values"]
+    s_keys = [k for k in state_vals.keys()]
+    junction_amb = {kb for kb, _ in junction.get("arcs", {}).values()}
+    for k, (val, sig) in carried.items():
+        if state_vals.exists(k):
+            continue
+        if val is None:
+            raise RuntimeError(f"split child: no estimate of {gtsam.DefaultKeyFormatter(k)} at the junction")
+        if sig is not None and online.has(k):
+            val = float(online.estimate(k, "double"))
+        fm.insert_double(full_values, k, float(val))
+        if sig is not None:
+            # an arc from the warm-up: the new-arc prior (gauge); the junction tie joins it to the parent's arc
+            full_graph.add(gtsam.PriorFactorDouble(k, float(val), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
+            if k in junction_amb:
+                s_keys.append(k)
+        else:
+            s_keys.append(k)    # a constant of both halves (base drift, inter-system and GLONASS biases)
+    full_values.insert(state_vals)
+    c0 = time.process_time()
+    stats: dict = {}
+    result = _batch_solve(full_graph, full_values, builder, nhc_candidates, params, cpu, stats)
+    cpu["lm"] = time.process_time() - c0
+
+    def rows_of(values: gtsam.Values) -> dict:
+        for keys in epoch_keys:
+            _write_row(sol, keys.index, None, _state_from_values(values, keys, builder), builder, None, std=False,
+                       keys=keys)
+        return {name: np.array(getattr(sol, name)[lo:n]) for name in ("pos_ecef_m", "vel_enu_mps", "rpy_rad",
+                                                                       "clock_m")}
+
+    fwd_rows = {name: np.array(getattr(sol, name)[lo:n]) for name in
+                ("t_gps_s", "pos_ecef_m", "vel_enu_mps", "rpy_rad", "clock_m", "std_enu_m")}
+    c0 = time.process_time()
+    half = batch_split.HalfSolve(full_graph, full_values, result, s_keys, builder, epoch_keys, rows_of)
+    cpu["marginal"] = time.process_time() - c0
+    half_rows = rows_of(result)
+    t_from = float(sol.t_gps_s[lo]) if lo < n else math.inf
+    stationary = {}
+    for prov in builder.providers:
+        if hasattr(prov, "stationary"):
+            stationary.update({t: v for t, v in prov.stationary.items() if t >= t_from})
+    export = getattr(slip_source, "export", None)
+    payload = export(junction["slip"], t_from) if export is not None and junction["slip"] is not None else None
+    s_vals = gtsam.Values()
+    for k in half.s_keys:
+        s_vals.insert(k, batch_split._value_of(result, k))
+    half.summary = batch_split.HalfSummary(
+        emit_from=lo, hi=n, epoch_keys=epoch_keys, rows=fwd_rows, half_rows=half_rows,
+        n_sats=np.array(n_sats[lo:n]), has_gnss=np.array(has_gnss[lo:n]), rejected=dict(rejected),
+        fde_list=fde_list, fallback_epochs=sorted(j for j in builder.fallback_epochs if j >= lo),
+        n_code_suspects=int(builder.n_code_suspects) - int(junction["n_code_suspects"]), stationary=stationary,
+        junction_keys=junction["keys"], junction_state=junction["state"], junction_arcs=junction.get("arcs", {}),
+        s_keys=list(half.s_keys), s_values=batch_split.pack_values(s_vals), marginal_a=half.marginal_a,
+        marginal_b=half.marginal_b, slip_payload=payload, cpu=dict(cpu), lm=stats,
+        solver_fallbacks=int(online.fallbacks))
+    return half
 
 
 def ambiguity_row(builder: GraphBuilder, t_gps_s: float, estimate) -> dict:
