@@ -475,7 +475,8 @@ def _right_jacobian(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) - a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
-def nhc_rate_samples(imu, t_prev_s, t_s, rate_hz: float, bias_ref=None) -> list[NhcRateSamples]:
+def nhc_rate_samples(imu, t_prev_s, t_s, rate_hz: float, bias_ref=None,
+                     dt_imu_s: float | None = None) -> list[NhcRateSamples]:
     """:class:`NhcRateSamples` of many epoch intervals (t_prev, t] at once, vectorised over the intervals.
 
     Args:
@@ -485,6 +486,8 @@ def nhc_rate_samples(imu, t_prev_s, t_s, rate_hz: float, bias_ref=None) -> list[
         bias_ref: reference bias (6,) or (n, 6) (accelerometer, gyro); default zero (the first-order bias
             terms carry the estimate; their neglected second-order part is ~|d b_g|^2 tau^2 |v|, 4e-5 m/s for
             2e-3 rad/s over 1 s at 10 m/s).
+        dt_imu_s: the log's sample interval when the caller knows it (:func:`_imu_interval` of ``imu``, as
+            :class:`NhcRateCache` keeps it: the median over a 1-h log costs ~4 ms a call); default computed here.
 
     Returns:
         list of n :class:`NhcRateSamples`.
@@ -496,7 +499,7 @@ def nhc_rate_samples(imu, t_prev_s, t_s, rate_hz: float, bias_ref=None) -> list[
     t1 = np.atleast_1d(np.asarray(t_s, float))
     n = t0.size
     bref = np.zeros((n, 6)) if bias_ref is None else np.broadcast_to(np.asarray(bias_ref, float), (n, 6)).copy()
-    dt_imu = float(np.median(np.diff(t_imu))) if t_imu.size > 1 else 1.0
+    dt_imu = _imu_interval(t_imu) if dt_imu_s is None else float(dt_imu_s)
     stride = max(1, int(round(1.0 / (rate_hz * dt_imu))))
     # samples covering [t0, t1): i0 = last sample at or before t0, i1 = first sample at or after t1
     i0 = np.maximum(np.searchsorted(t_imu, t0, side="right") - 1, 0)
@@ -543,6 +546,12 @@ def nhc_rate_samples(imu, t_prev_s, t_s, rate_hz: float, bias_ref=None) -> list[
         sel = keep[e]
         out.append(NhcRateSamples(*(a[e, sel] for a in arr), bref[e].copy()))
     return out
+
+
+def _imu_interval(t_imu: np.ndarray) -> float:
+    """The IMU log's sample interval as :func:`nhc_rate_samples` takes it: the median difference [s] (1 when a
+    single sample)."""
+    return float(np.median(np.diff(t_imu))) if t_imu.size > 1 else 1.0
 
 
 def _rate_eval(R, v, db, tau, Q, P, U, G, omega, gravity_mps2, SM, lever):
@@ -1060,6 +1069,7 @@ class NhcRateCache:
         self.t_epochs: np.ndarray | None = None
         self.samples: dict = {}
         self.bias_ref = None
+        self.dt_imu_s: float | None = None     # _imu_interval of the log, computed at the first call
 
     def get(self, t_prev: float, t: float, bias6: np.ndarray):
         hit = self.samples.get(t)
@@ -1078,7 +1088,9 @@ class NhcRateCache:
         if d[0] > 2.0:
             cut = 1
         t0, t1 = t0[:cut], t1[:cut]
-        out = nhc_rate_samples(self.imu, t0, t1, self.rate_hz, bias6)
+        if self.dt_imu_s is None:
+            self.dt_imu_s = _imu_interval(np.asarray(self.imu.t_gps_s, float))
+        out = nhc_rate_samples(self.imu, t0, t1, self.rate_hz, bias6, dt_imu_s=self.dt_imu_s)
         self.n_computed += 1
         self.samples = {b: (a, smp) for a, b, smp in zip(t0, t1, out)}
         self.bias_ref = np.array(bias6, float)

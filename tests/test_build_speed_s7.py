@@ -476,3 +476,22 @@ def test_combined_decisions_equal_the_channel_by_channel_ones():
         if base is not None:
             assert (det.stats["base_slips_detected"] - before["base_slips_detected"]
                     == int(base.detected[sel].sum()))
+
+
+def test_nhc_rate_cache_keeps_the_sample_interval_and_the_samples():
+    imu = _imu(19, 4000)
+    te = imu.t_gps_s[0] + np.arange(1.0, 38.0)
+    cache = fv.NhcRateCache(imu, 10.0, chunk=8)
+    cache.t_epochs = te
+    bias = np.r_[0.01, -0.02, 0.03, 1e-4, -2e-4, 3e-4]
+    for t0, t1 in zip(te[:-1], te[1:]):
+        got = cache.get(float(t0), float(t1), bias)
+        ref = fv.nhc_rate_samples(imu, [t0], [t1], 10.0, cache.bias_ref)[0]     # the interval computed here
+        assert _bits(got.tau_s, got.Q, got.P, got.U, got.G, got.omega_radps) == _bits(
+            ref.tau_s, ref.Q, ref.P, ref.U, ref.G, ref.omega_radps)
+    assert cache.dt_imu_s == float(np.median(np.diff(imu.t_gps_s))) and cache.n_computed == 5
+    # the interval given is the one used (it sets the row stride): the computed one gives the default's rows
+    own = fv.nhc_rate_samples(imu, te[:3], te[1:4], 10.0)
+    same = fv.nhc_rate_samples(imu, te[:3], te[1:4], 10.0, dt_imu_s=fv._imu_interval(imu.t_gps_s))
+    assert all(_bits(x.tau_s, x.Q, x.G) == _bits(y.tau_s, y.Q, y.G) for x, y in zip(own, same))
+    assert len(fv.nhc_rate_samples(imu, te[:1], te[1:2], 10.0, dt_imu_s=0.02)[0]) == 2 * len(own[0])
