@@ -55,7 +55,7 @@ JUNCTION_MAX_CLOCK_M = 10.0
 JUNCTION_MIN_SPEED_MPS = 2.0
 JUNCTION_CLEAR_S = 15.0
 #: the parent's share of the campaign (plan_split): where both processes finish their first part together
-JUNCTION_BALANCE = 0.6
+JUNCTION_BALANCE = 0.62
 #: the junction is searched within this fraction of the campaign around the balanced point
 JUNCTION_SEARCH_FRACTION = 0.3
 #: the junction's arc ties: the slip-free tie of section 4.4 (1e-8 cycle^2), GLONASS arcs in metres
@@ -303,38 +303,63 @@ def child_main(conn, solve, args: tuple, kwargs: dict, factory, spec: ChildSpec)
 
 
 class HalfSolve:
-    """The child's half of the batch, kept in the child: its graph, its LM solution and the elimination of its
-    interior onto the junction variables ``S``."""
+    """The child's half of the batch, kept in the child: its graph at its LM solution in an iSAM2 Bayes tree
+    whose root holds the junction variables ``S`` (constrained last; QR, no relinearisation).
+
+    The root gives the marginal of the half on ``S`` (its information matrix, and the Gauss-Newton step at the
+    solution, ~0, for the right-hand side); after the parent's joint solve, priors pinning ``S`` at its final
+    values re-eliminate the root only, and the back-substitution moves the interior to its conditional mean given
+    ``S`` (one Gauss-Newton step of the half about its solution: the linearisation point stays the LM's).
+    """
+
+    #: sigma of the priors pinning S, relative to the tangent units (rad, m, m/s, s, cycles)
+    PIN_SIGMA = 1e-7
 
     def __init__(self, graph, values, result, s_keys, builder, epoch_keys, sol_rows_fn):
-        self.graph, self.result, self.s_keys = graph, result, list(s_keys)
+        from fgo_nav.estimators.solvers import _newest_last, isam2_params
+
+        self.result, self.s_keys = result, list(s_keys)
         self.builder, self.epoch_keys, self.sol_rows_fn = builder, epoch_keys, sol_rows_fn
-        self.lin = graph.linearize(result)
-        s_set = set(self.s_keys)
-        interior = [k for k in self.lin.keyVector() if k not in s_set]
-        _, rem = self.lin.eliminatePartialMultifrontal(interior, gtsam.EliminateQR)
-        order = gtsam.Ordering()
-        for k in self.s_keys:
-            order.push_back(k)
-        a, b = rem.jacobian(order)
-        self.marginal_a, self.marginal_b = np.asarray(a, float), np.asarray(b, float).reshape(-1)
+        self.isam = gtsam.ISAM2(isam2_params(qr=True, relinearize=False, wildfire=0.0))
+        self.isam.update(graph, result, [], _newest_last(self.s_keys))
+        order = self.s_keys
+        info = np.asarray(self.isam.jointMarginalInformation(order).fullMatrix(), float)
+        info = 0.5 * (info + info.T)
+        delta = self.isam.getDelta()
+        ds = np.concatenate([np.asarray(delta.at(k), float).reshape(-1) for k in order])
+        # |A dS - b|^2 = (dS - ds)^T info (dS - ds) + const: A = chol(info) (scaled: clock columns in seconds)
+        d = np.sqrt(np.clip(np.diag(info), 1e-300, None))
+        scaled = info / np.outer(d, d)
+        try:
+            low = np.linalg.cholesky(scaled)
+        except np.linalg.LinAlgError:
+            w, v = np.linalg.eigh(scaled)
+            low = v * np.sqrt(np.clip(w, 0.0, None))
+        self.marginal_a = (low.T * d[None, :]).copy()
+        self.marginal_b = self.marginal_a @ ds
         self.summary = None
 
     def finish(self, s_final: gtsam.Values) -> dict:
-        """One Gauss-Newton step of the half with ``S`` moved to ``s_final`` (the joint solution): the interior
-        follows its conditional given ``S``; returns the rows of the child's epochs."""
-        fix = gtsam.GaussianFactorGraph()
-        w = 1e6     # S fixed: 1e-6 of its whitened unit, far below any other row's sigma
-        for k in self.s_keys:
-            d = _local(self.result, s_final, k)
-            fix.push_back(gtsam.JacobianFactor(k, w * np.eye(d.size), w * d, gtsam.noiseModel.Unit.Create(d.size)))
-        g = gtsam.GaussianFactorGraph()
-        g.push_back(self.lin)
-        g.push_back(fix)
+        """The half's interior given the joint solution ``s_final`` of ``S``; returns the rows of its epochs."""
         c0 = time.process_time()
-        order = gtsam.Ordering.ColamdGaussianFactorGraph(g)
-        delta = g.eliminateMultifrontal(order, gtsam.EliminateQR).optimize()
-        final = self.result.retract(delta)
+        pins = gtsam.NonlinearFactorGraph()
+        for k in self.s_keys:
+            ch = chr(gtsam.Symbol(k).chr())
+            if ch == "X":
+                pins.add(gtsam.PriorFactorPose3(k, s_final.atPose3(k), gtsam.noiseModel.Isotropic.Sigma(6, self.PIN_SIGMA)))
+            elif ch == "B":
+                pins.add(gtsam.PriorFactorConstantBias(k, s_final.atConstantBias(k),
+                                                       gtsam.noiseModel.Isotropic.Sigma(6, self.PIN_SIGMA)))
+            elif ch == "P":
+                pins.add(gtsam.PriorFactorPoint3(k, s_final.atPoint3(k), gtsam.noiseModel.Isotropic.Sigma(3, self.PIN_SIGMA)))
+            elif ch in "VA":
+                pins.add(gtsam.PriorFactorVector(k, s_final.atVector(k), gtsam.noiseModel.Isotropic.Sigma(3, self.PIN_SIGMA)))
+            else:
+                # scalars: the clock in seconds needs a sigma in seconds (1e-7 m of range)
+                sig = self.PIN_SIGMA / 299792458.0 if ch in "CDO" else self.PIN_SIGMA
+                pins.add(gtsam.PriorFactorDouble(k, s_final.atDouble(k), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
+        self.isam.update(pins, gtsam.Values())
+        final = self.isam.calculateEstimate()
         return {"rows": self.sol_rows_fn(final), "cpu_s": time.process_time() - c0}
 
 
