@@ -46,10 +46,13 @@ log = logging.getLogger(__name__)
 
 #: first ambiguity key index of the child (the parent's arcs count from 0; a campaign has ~1e4 arcs)
 CHILD_AMB_KEY0 = 10 ** 9
-#: junction agreement: antenna position [m], velocity [m/s], clock [m] of epoch n_s - 1 in both halves
-JUNCTION_MAX_POS_M = 0.5
-JUNCTION_MAX_VEL_MPS = 0.3
-JUNCTION_MAX_CLOCK_M = 10.0
+#: junction agreement of the two forward passes at epoch n_s - 1: antenna position [m], velocity [m/s], clock [m].
+#: A gross-error check (the same trajectory, frame and clock in both): the halves are solved from their own data,
+#: the forward values only start the child's LM (ucr float-rtk: a fresh float filter 60 s after its start was
+#: 0.70 m from the parent's, its half solution within centimetres)
+JUNCTION_MAX_POS_M = 5.0
+JUNCTION_MAX_VEL_MPS = 1.0
+JUNCTION_MAX_CLOCK_M = 30.0
 #: the junction epoch is chosen where the vehicle moves (a stop shares keys across epochs): initial speed
 #: above this [m/s] on the epochs within JUNCTION_CLEAR_S of it
 JUNCTION_MIN_SPEED_MPS = 2.0
@@ -517,6 +520,15 @@ def finish_join(link: ChildLink, part: HalfSummary, result: gtsam.Values, sol) -
     s_final = gtsam.Values()
     for k in part.s_keys:
         s_final.insert(k, _value_of(result, k))
+    try:
+        lin = unpack_values(part.s_values)
+        k = part.junction_keys.x
+        a = lin.atPose3(k).translation() if part.junction_keys.pose else lin.atPoint3(k)
+        b = result.atPose3(k).translation() if part.junction_keys.pose else result.atPoint3(k)
+        info_shift = float(np.linalg.norm(np.asarray(a, float) - np.asarray(b, float)))
+    except Exception:    # noqa: BLE001  (a report only)
+        info_shift = float("nan")
+    part.lm["junction_shift_m"] = info_shift
     rows = None
     if link.send(pack_values(s_final)):
         rows = link.recv(300.0)

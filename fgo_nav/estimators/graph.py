@@ -2001,6 +2001,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
                             "its own half solution")
             else:
                 split_info["child_update_cpu_s"] = upd
+            # how far the joint solution moved the junction pose from the child's own half solution [m]
+            split_info["junction_shift_m"] = joined.lm.get("junction_shift_m")
             job.close()
             split_info["child_cpu_s"] = job.child_cpu_s
             cpu["join"] = time.process_time() - c_j
