@@ -53,8 +53,9 @@ def _h(sol, truth):
 @pytest.mark.skipif(not forked.ENABLED, reason="no fork")
 def test_split_equals_one_process(drive, single):
     """float-rtk-ins: the split is used, every arc alive at the junction is tied, and the joined batch is the
-    one-process batch within a millimetre (the halves' forward passes differ only in their rejections and
-    initial values, the LM optimises the same model)."""
+    one-process batch within 2 mm: the same rows (no FDE decision differs here), the child's half eliminated at
+    its own solution, which the joint solve moves by a few centimetres at the junction (the join is exact to first
+    order in that shift: 0.1-1.1 mm over junctions at epochs 85-111 of this drive; 26 mm without the arc ties)."""
     _, _, truth, _ = drive
     rows = []
     sol = _solve(drive, 2, rows=rows)
@@ -64,7 +65,8 @@ def test_split_equals_one_process(drive, single):
     assert 50 < info["split_epoch"] < 130 and info["warmup_epochs"] == 20
     assert "solver_fallbacks" not in info and sol.stats["batch_converged"]
     d = np.linalg.norm(sol.pos_ecef_m - single.pos_ecef_m, axis=1)
-    assert np.all(np.isfinite(d)) and d.max() < 1e-3, d.max()
+    assert np.all(np.isfinite(d)) and d.max() < 2e-3, d.max()
+    assert sol.stats["outliers_rejected"] == single.stats["outliers_rejected"]
     assert np.percentile(_h(sol, truth), 95) < 0.05
     # the forward rows reach the callback once each, in order (the child's after the parent's)
     assert rows == list(range(len(truth.t_gps_s)))

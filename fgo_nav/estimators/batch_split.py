@@ -318,7 +318,7 @@ class HalfSolve:
     #: sigma of the priors pinning S, relative to the tangent units (rad, m, m/s, s, cycles)
     PIN_SIGMA = 1e-7
 
-    def __init__(self, graph, values, result, s_keys, builder, epoch_keys, sol_rows_fn):
+    def __init__(self, graph, values, result, s_keys, builder, epoch_keys, sol_rows_fn, s_priors=None):
         from fgo_nav.estimators.solvers import _newest_last, isam2_params
 
         self.result, self.s_keys = result, list(s_keys)
@@ -330,16 +330,29 @@ class HalfSolve:
         info = 0.5 * (info + info.T)
         delta = self.isam.getDelta()
         ds = np.concatenate([np.asarray(delta.at(k), float).reshape(-1) for k in order])
-        # |A dS - b|^2 = (dS - ds)^T info (dS - ds) + const: A = chol(info) (scaled: clock columns in seconds)
-        d = np.sqrt(np.clip(np.diag(info), 1e-300, None))
+        # the marginal is (dS - ds)^T info (dS - ds) + const: as a quadratic dS^T info dS - 2 g^T dS, g = info ds
+        g = info @ ds
+        # the gauge priors the half put on its junction arcs (their parent arcs carry the parent's own priors and
+        # the ties join them): taken out again, exactly (unary terms on S add to its marginal), so the joint
+        # problem holds each arc's prior once
+        col = 0
+        for k in order:
+            dk = _dim(k)
+            if s_priors and k in s_priors:
+                centre, sig = s_priors[k]
+                w = 1.0 / float(sig) ** 2
+                info[col, col] -= w
+                g[col] -= w * (float(centre) - result.atDouble(k))
+            col += dk
+        # A^T A = info, A^T b = g, on the diagonally scaled matrix (clock columns in seconds); a direction the
+        # half does not determine (e.g. the common mode of arcs that all continue at the junction) gets no row
+        d = np.sqrt(np.clip(np.abs(np.diag(info)), 1e-300, None))
         scaled = info / np.outer(d, d)
-        try:
-            low = np.linalg.cholesky(scaled)
-        except np.linalg.LinAlgError:
-            w, v = np.linalg.eigh(scaled)
-            low = v * np.sqrt(np.clip(w, 0.0, None))
-        self.marginal_a = (low.T * d[None, :]).copy()
-        self.marginal_b = self.marginal_a @ ds
+        w, v = np.linalg.eigh(0.5 * (scaled + scaled.T))
+        keep = w > 1e-12 * max(float(w.max()), 1e-300)
+        rows = np.sqrt(w[keep])[:, None] * v[:, keep].T          # A in scaled coordinates
+        self.marginal_a = (rows * d[None, :]).copy()
+        self.marginal_b = (v[:, keep].T @ (g / d)) / np.sqrt(w[keep])
         self.summary = None
 
     def finish(self, s_final: gtsam.Values) -> dict:

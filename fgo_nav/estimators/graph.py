@@ -2119,6 +2119,7 @@ def _half_solve(spec, junction, builder, online, sol, full_graph, full_values, e
     state_vals = junction["state_values"]
     s_keys = [k for k in state_vals.keys()]
     junction_amb = {kb for kb, _ in junction.get("arcs", {}).values()}
+    s_priors = {}
     for k, (val, sig) in carried.items():
         if state_vals.exists(k):
             continue
@@ -2132,6 +2133,7 @@ def _half_solve(spec, junction, builder, online, sol, full_graph, full_values, e
             full_graph.add(gtsam.PriorFactorDouble(k, float(val), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
             if k in junction_amb:
                 s_keys.append(k)
+                s_priors[k] = (float(val), float(sig))
         else:
             s_keys.append(k)    # a constant of both halves (base drift, inter-system and GLONASS biases)
     full_values.insert(state_vals)
@@ -2150,7 +2152,7 @@ def _half_solve(spec, junction, builder, online, sol, full_graph, full_values, e
     fwd_rows = {name: np.array(getattr(sol, name)[lo:n]) for name in
                 ("t_gps_s", "pos_ecef_m", "vel_enu_mps", "rpy_rad", "clock_m", "std_enu_m")}
     c0 = time.process_time()
-    half = batch_split.HalfSolve(full_graph, full_values, result, s_keys, builder, epoch_keys, rows_of)
+    half = batch_split.HalfSolve(full_graph, full_values, result, s_keys, builder, epoch_keys, rows_of, s_priors)
     cpu["marginal"] = time.process_time() - c0
     half_rows = rows_of(result)
     t_from = float(sol.t_gps_s[lo]) if lo < n else math.inf
