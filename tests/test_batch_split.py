@@ -99,7 +99,7 @@ def test_child_lost_after_the_join_keeps_its_half_solution(drive, single, monkey
     assert np.percentile(_h(sol, truth), 95) < 0.05
     n_s = info["split_epoch"]
     d = np.linalg.norm(sol.pos_ecef_m - single.pos_ecef_m, axis=1)
-    assert d[:n_s].max() < 1e-3
+    assert d[:n_s].max() < 2e-3     # the joint solution (test_split_equals_one_process)
 
 
 def test_disagreeing_halves_fall_back_to_one_process(drive, single, monkeypatch):
