@@ -49,6 +49,21 @@ def reap_child(state: dict, kill: bool) -> None:
         pass
 
 
+def read_exact(fd: int, n: int, timeout_s: float | None) -> bytes | None:
+    """``n`` bytes from the pipe ``fd``; None at end of file or when it stays silent for ``timeout_s`` [s]
+    (None: wait for ever). Shared by the child processes' readers (slip_prefetch, batch_split)."""
+    parts, got = [], 0
+    while got < n:
+        if timeout_s is not None and not select.select([fd], [], [], timeout_s)[0]:
+            return None
+        b = os.read(fd, min(n - got, 1 << 22))
+        if not b:
+            return None
+        parts.append(b)
+        got += len(b)
+    return b"".join(parts)
+
+
 class ForkedCall:
     """``fn(*args)`` started in a forked child; :meth:`result` gives its value (module docstring).
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 import logging
 import os
 import pickle
-import select
 import signal
 import struct
 import weakref
@@ -37,7 +36,7 @@ import weakref
 import numpy as np
 
 from .cycle_slip import CycleSlipDetector, _Side
-from .forked import reap_child
+from .forked import read_exact, reap_child
 
 log = logging.getLogger(__name__)
 
@@ -224,23 +223,10 @@ class PrefetchDetector(CycleSlipDetector):
 
     def _read_chunk(self) -> list | None:
         rfd = self._pf["rfd"]
-
-        def read_exact(n: int) -> bytes | None:
-            parts, got = [], 0
-            while got < n:
-                if not select.select([rfd], [], [], TIMEOUT_S)[0]:
-                    return None
-                b = os.read(rfd, min(n - got, 1 << 20))
-                if not b:
-                    return None
-                parts.append(b)
-                got += len(b)
-            return b"".join(parts)
-
-        hdr = read_exact(_HDR.size)
+        hdr = read_exact(rfd, _HDR.size, TIMEOUT_S)
         if hdr is None:
             return None
-        blob = read_exact(_HDR.unpack(hdr)[0])
+        blob = read_exact(rfd, _HDR.unpack(hdr)[0], TIMEOUT_S)
         return None if blob is None else pickle.loads(blob)
 
     def _stop(self, why: str) -> None:

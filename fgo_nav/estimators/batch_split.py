@@ -29,10 +29,8 @@ so a run gives the same result on one core or two.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import pickle
-import select
 import signal
 import struct
 import time
@@ -41,6 +39,8 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+
+from fgo_nav.forked import read_exact
 
 log = logging.getLogger(__name__)
 
@@ -214,10 +214,10 @@ class ChildLink:
     def recv(self, timeout_s: float = 600.0):
         """The child's next message, or None (it failed, died or stayed silent for ``timeout_s``)."""
         try:
-            head = _read_exact(self.rfd, 8, timeout_s)
+            head = read_exact(self.rfd, 8, timeout_s)
             if head is None:
                 return None
-            body = _read_exact(self.rfd, struct.unpack("<Q", head)[0], timeout_s)
+            body = read_exact(self.rfd, struct.unpack("<Q", head)[0], timeout_s)
             return None if body is None else pickle.loads(body)
         except Exception as err:    # noqa: BLE001
             log.debug("split child: no message (%s)", err)
@@ -249,10 +249,10 @@ class _ChildEnd:
         _write_msg(self.wfd, obj)
 
     def recv(self):
-        head = _read_exact(self.rfd, 8, None)
+        head = read_exact(self.rfd, 8, None)
         if head is None:
             return None
-        body = _read_exact(self.rfd, struct.unpack("<Q", head)[0], None)
+        body = read_exact(self.rfd, struct.unpack("<Q", head)[0], None)
         return None if body is None else pickle.loads(body)
 
 
@@ -261,20 +261,6 @@ def _write_msg(fd: int, obj) -> None:
     view = memoryview(struct.pack("<Q", len(blob)) + blob)
     while view:
         view = view[os.write(fd, view):]
-
-
-def _read_exact(fd: int, n: int, timeout_s: float | None) -> bytes | None:
-    parts, got = [], 0
-    while got < n:
-        if timeout_s is not None and not select.select([fd], [], [], timeout_s)[0]:
-            log.warning("split child: silent for %.0f s", timeout_s)
-            return None
-        b = os.read(fd, min(n - got, 1 << 22))
-        if not b:
-            return None
-        parts.append(b)
-        got += len(b)
-    return b"".join(parts)
 
 
 def _reap_link(st: dict, wfd: int) -> None:
