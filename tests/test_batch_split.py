@@ -113,10 +113,28 @@ def test_disagreeing_halves_fall_back_to_one_process(drive, single, monkeypatch)
     assert sol.stats["outliers_rejected"] == single.stats["outliers_rejected"]
 
 
-def test_no_fork_falls_back_to_one_process(drive, single, monkeypatch):
-    """Without a child (no fork, or it failed: ForkedCall computes in the parent, where the child's function
-    returns None), the parent runs the whole forward pass: the one-process batch bit for bit."""
+@pytest.mark.skipif(not forked.ENABLED, reason="no fork")
+def test_without_fork_the_same_split_runs_in_process(drive, monkeypatch):
+    """No fork (one CPU, no os.fork, or forked.ENABLED off): the child's work runs in this process after the
+    parent's forward pass, with the same messages: bit for bit the forked result (the split does not depend on the
+    machine)."""
+    forked_sol = _solve(drive, 2)
     monkeypatch.setattr(forked, "ENABLED", False)
+    local = _solve(drive, 2)
+    assert local.stats["batch_split"]["used"] and local.stats["batch_split"]["junction_update"]
+    assert np.array_equal(local.pos_ecef_m, forked_sol.pos_ecef_m)
+    assert np.array_equal(local.vel_enu_mps, forked_sol.vel_enu_mps)
+    assert local.stats["outliers_rejected"] == forked_sol.stats["outliers_rejected"]
+
+
+def test_failed_in_process_child_falls_back_to_one_process(drive, single, monkeypatch):
+    """The child's half failing (here in process) leaves the parent to run the rest: the one-process batch."""
+    monkeypatch.setattr(forked, "ENABLED", False)
+
+    def boom(*a, **k):
+        raise RuntimeError("no half")
+
+    monkeypatch.setattr(bs, "_run_half", boom)
     sol = _solve(drive, 2)
     assert sol.stats["batch_split"]["used"] is False
     assert sol.stats["batch_split"]["reason"] == "the child gave no result"

@@ -1,29 +1,27 @@
-"""The batch solver's forward pass split over two processes (issue #4: the 1-h campaign end to end on 2 cores).
+"""The batch solver's forward pass and smoother split over two processes (issue #4: the 1-h campaign on 2 cores).
 
 The batch solver runs a forward fixed-lag pass (innovation test, slip-detector aiding, initial values) and then
 Levenberg-Marquardt over the accepted rows (:func:`fgo_nav.estimators.graph.solve_graph`). The forward pass is
-sequential (each epoch's test and aiding use the previous estimate) and the gtsam wheel holds the GIL, so on
-long campaigns it is split in time over two processes:
+sequential (each epoch's test and aiding use the previous estimate) and the gtsam wheel holds the GIL, so a long
+campaign is split in time at a junction epoch ``n_s`` (:func:`plan_split`: a moving epoch, ``JUNCTION_BALANCE``):
 
-* the parent runs epochs ``[0, n_s)`` as usual;
-* a forked child starts a fresh forward pass (new builder, fixed-lag smoother, slip detector and constraint
-  providers, the same navigation frame) a warm-up before the junction, at ``lo_b``, runs ``[lo_b, n)``, and
-  hands back what epochs ``[n_s, n)`` contribute to the batch graph (factors, initial values, epoch keys,
-  forward-pass rows, rejections, slip decisions);
-* the parent joins both halves into one graph: the child's motion, clock and constraint factors of epoch
-  ``n_s`` connect to the parent's states of epoch ``n_s - 1`` (same keys), the constants (base drift,
-  inter-system and GLONASS biases) are the same variables, and the child's ambiguity arcs are its own
-  variables (keys from :data:`CHILD_AMB_KEY0`). An arc that the child carried from its warm-up into
-  ``[n_s, n)`` gets the new-arc prior (``amb_prior_sigma_cyc``) at the child's estimate, which only fixes the
-  gauge (the warm-up rows are not in the graph). At the junction every ambiguity therefore starts afresh,
-  like a reset of all arcs at one epoch; the code, Doppler, IMU and clock chains stay continuous.
+* the parent runs the forward pass of ``[0, n_s)`` as usual;
+* a child (forked: :class:`ChildLink`; in this process when no fork is possible: :class:`InProcessLink`, the same
+  result) starts a fresh forward pass (new builder, fixed-lag smoother, slip detector and constraint providers,
+  the parent's navigation frame) a warm-up before the junction, runs to the end, and solves its half
+  ``[n_s, n)`` by LM with the junction variables ``S`` free: the state of epoch ``n_s - 1``, the constants (base
+  drift, inter-system and GLONASS biases) and the ambiguity arcs it uses at ``n_s - 1``. It eliminates its half
+  onto ``S`` (:class:`HalfSolve`) and sends the marginal with its forward rows and reports (:class:`HalfSummary`);
+* the parent adds that marginal as one linear container and ties its own arcs at ``n_s - 1`` exactly to the
+  child's (the same single-difference ambiguity of the same raw phase), solves, and sends ``S`` back; the child
+  moves its interior to the joint solution (one Gauss-Newton step of its half) and sends its epochs' rows.
 
-The junction is checked before it is used: both halves must have epoch ``n_s - 1`` with the same plain
-(not stop-shared) keys, agree on its position, velocity and clock, and every variable the child's rows
-touch must exist in the joined graph. Otherwise (or if the child failed) the parent simply continues the
-forward pass through ``[n_s, n)`` itself, as without a split (``stats["batch_split"]["used"]`` False, with the
-reason). Which epochs are split depends only on the campaign and the configuration (never on the machine),
-so a run gives the same result on one core or two.
+Only small messages cross. The child's rows are its own forward pass's decisions, so the batch is not the
+one-process batch: with the same rows it equals it to first order in how far the joint solution moves the
+junction. The junction is checked before it is used (:func:`join_half`: the same plain keys at ``n_s - 1``, no
+gross disagreement of the two forward passes there, every junction variable known to the parent); otherwise, or
+when the child fails, the parent continues the forward pass through ``[n_s, n)`` itself: exactly the one-process
+result (``stats["batch_split"]["used"]`` False, with the reason).
 """
 
 from __future__ import annotations
@@ -273,18 +271,69 @@ def _reap_link(st: dict, wfd: int) -> None:
     reap_child(st, True)
 
 
+class InProcessLink:
+    """:class:`ChildLink`'s protocol run in this process (no fork, one CPU, or ``forked.ENABLED`` off): the child's
+    work runs at the first :meth:`recv`, after the parent's forward pass; the same messages, the same result."""
+
+    def __init__(self, solve, args: tuple, kwargs: dict, factory, spec: ChildSpec):
+        self._job = (solve, args, kwargs, factory, spec)
+        self._half = None
+        self._reply = None
+        self.child_cpu_s = 0.0
+
+    def recv(self, timeout_s: float = 0.0):
+        if self._half is None:
+            solve, args, kwargs, factory, spec = self._job
+            c0 = time.process_time()
+            try:
+                self._half = _run_half(solve, args, kwargs, factory, spec)
+            except Exception as err:    # noqa: BLE001  (the parent carries on alone, as with a forked child)
+                log.debug("split (in process): the child's half failed (%s)", err)
+                return None
+            finally:
+                self.child_cpu_s += time.process_time() - c0
+            return self._half.summary
+        reply, self._reply = self._reply, None
+        return reply
+
+    def send(self, obj) -> bool:
+        if self._half is None:
+            return False
+        c0 = time.process_time()
+        try:
+            self._reply = self._half.finish(unpack_values(obj))
+        except Exception as err:    # noqa: BLE001
+            log.debug("split (in process): the junction update failed (%s)", err)
+            self._reply = None
+        self.child_cpu_s += time.process_time() - c0
+        return True
+
+    def close(self, kill: bool = False) -> None:
+        self._half = None
+
+
+def start_child(solve, args: tuple, kwargs: dict, factory, spec: ChildSpec):
+    """A forked :class:`ChildLink` when possible, else an :class:`InProcessLink` (the same result, sequential)."""
+    return ChildLink.start(child_main, solve, args, kwargs, factory, spec) or InProcessLink(solve, args, kwargs,
+                                                                                           factory, spec)
+
+
+def _run_half(solve, args: tuple, kwargs: dict, factory, spec: ChildSpec):
+    slip_source, providers = factory(spec.lo)
+    try:
+        return solve(*args, **dict(kwargs, slip_source=slip_source, providers=providers, _part=spec))
+    finally:
+        det = getattr(getattr(slip_source, "source", None), "__self__", None)
+        if det is not None and hasattr(det, "close"):
+            det.close()
+
+
 def child_main(conn, solve, args: tuple, kwargs: dict, factory, spec: ChildSpec) -> None:
     """The forked child: the forward pass of ``[spec.lo, n)`` with fresh sources, its half solved, the summary
     sent; then, given the junction variables' final values, its epochs' rows."""
     # the child's warnings would repeat the parent's (same data); its outcome is in the summary
     logging.getLogger("fgo_nav").setLevel(logging.ERROR)
-    slip_source, providers = factory(spec.lo)
-    try:
-        half = solve(*args, **dict(kwargs, slip_source=slip_source, providers=providers, _part=spec))
-    finally:
-        det = getattr(getattr(slip_source, "source", None), "__self__", None)
-        if det is not None and hasattr(det, "close"):
-            det.close()
+    half = _run_half(solve, args, kwargs, factory, spec)
     conn.send(half.summary)
     msg = conn.recv()
     if msg is not None:

@@ -1882,8 +1882,8 @@ def solve_graph(epochs: list[GnssEpoch], imu: ImuData | None, params: GraphParam
             if split is not None and not job_started and builder.origin is not None:
                 # the child starts once the navigation frame exists (its origin is the parent's)
                 job_started = True
-                job = batch_split.ChildLink.start(
-                    batch_split.child_main, solve_graph, (epochs, imu, params, mode, solver),
+                job = batch_split.start_child(
+                    solve_graph, (epochs, imu, params, mode, solver),
                     dict(init=init, forward_ekf_params=forward_ekf_params), split_factory,
                     batch_split.ChildSpec(split.lo_b, split.n_s, builder.origin.copy()))
 
