@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from fgo_nav.estimators.graph import _key_dim
 from fgo_nav.forked import read_exact
 
 log = logging.getLogger(__name__)
@@ -229,13 +230,7 @@ class ChildLink:
             return False
 
     def close(self, kill: bool = False) -> None:
-        from fgo_nav.forked import reap_child
-
-        try:
-            os.close(self.wfd)
-        except OSError:
-            pass
-        reap_child(self._st, kill)
+        _reap_link(self._st, self.wfd, kill)
         self.child_cpu_s = float(self._st.get("child_cpu_s", 0.0))
 
 
@@ -261,14 +256,14 @@ def _write_msg(fd: int, obj) -> None:
         view = view[os.write(fd, view):]
 
 
-def _reap_link(st: dict, wfd: int) -> None:
+def _reap_link(st: dict, wfd: int, kill: bool = True) -> None:
     from fgo_nav.forked import reap_child
 
     try:
         os.close(wfd)
     except OSError:
         pass
-    reap_child(st, True)
+    reap_child(st, kill)
 
 
 class InProcessLink:
@@ -353,11 +348,11 @@ class HalfSolve:
     #: sigma of the priors pinning S, relative to the tangent units (rad, m, m/s, s, cycles)
     PIN_SIGMA = 1e-7
 
-    def __init__(self, graph, values, result, s_keys, builder, epoch_keys, sol_rows_fn, s_priors=None):
+    def __init__(self, graph, result, s_keys, sol_rows_fn, s_priors=None):
         from fgo_nav.estimators.solvers import _newest_last, isam2_params
 
         self.result, self.s_keys = result, list(s_keys)
-        self.builder, self.epoch_keys, self.sol_rows_fn = builder, epoch_keys, sol_rows_fn
+        self.sol_rows_fn = sol_rows_fn
         self.isam = gtsam.ISAM2(isam2_params(qr=True, relinearize=False, wildfire=0.0))
         self.isam.update(graph, result, [], _newest_last(self.s_keys))
         order = self.s_keys
@@ -372,7 +367,7 @@ class HalfSolve:
         # problem holds each arc's prior once
         col = 0
         for k in order:
-            dk = _dim(k)
+            dk = _key_dim(k)
             if s_priors and k in s_priors:
                 centre, sig = s_priors[k]
                 w = 1.0 / float(sig) ** 2
@@ -515,7 +510,7 @@ def join_half(part: HalfSummary, *, epochs, sol, full_graph, full_values, epoch_
     # the marginal: one container over S at the child's solution (local coordinates there)
     terms, col = [], 0
     for k in part.s_keys:
-        d = _dim(k)
+        d = _key_dim(k)
         terms.append((k, part.marginal_a[:, col:col + d]))
         col += d
     if col != part.marginal_a.shape[1]:
@@ -561,7 +556,7 @@ def join_half(part: HalfSummary, *, epochs, sol, full_graph, full_values, epoch_
     return None
 
 
-def finish_join(link: ChildLink, part: HalfSummary, result: gtsam.Values, sol) -> bool:
+def finish_join(link, part: HalfSummary, result: gtsam.Values, sol) -> float | None:
     """After the parent's LM: the junction variables' final values to the child, its epochs' rows back into
     ``sol``. Returns the child's CPU time of that update [s], or None (the child did not answer: its own half
     solution is written instead, with a warning)."""
@@ -585,20 +580,6 @@ def finish_join(link: ChildLink, part: HalfSummary, result: gtsam.Values, sol) -
     for name, arr in (rows["rows"] if ok else part.half_rows).items():
         getattr(sol, name)[sl] = arr
     return float(rows["cpu_s"]) if ok else None
-
-
-_DIMS = {"X": 6, "B": 6, "V": 3, "A": 3, "P": 3}
-
-
-def _dim(k: int) -> int:
-    return _DIMS.get(chr(gtsam.Symbol(k).chr()), 1)
-
-
-_SCALAR = set("CDNOIGRK")
-
-
-def _is_scalar_key(k: int) -> bool:
-    return chr(gtsam.Symbol(k).chr()) in _SCALAR
 
 
 def _value_of(values: gtsam.Values, k: int):

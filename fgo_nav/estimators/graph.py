@@ -2151,7 +2151,7 @@ def _half_solve(spec, junction, builder, online, sol, full_graph, full_values, e
     fwd_rows = {name: np.array(getattr(sol, name)[lo:n]) for name in
                 ("t_gps_s", "pos_ecef_m", "vel_enu_mps", "rpy_rad", "clock_m", "std_enu_m")}
     c0 = time.process_time()
-    half = batch_split.HalfSolve(full_graph, full_values, result, s_keys, builder, epoch_keys, rows_of, s_priors)
+    half = batch_split.HalfSolve(full_graph, result, s_keys, rows_of, s_priors)
     cpu["marginal"] = time.process_time() - c0
     half_rows = rows_of(result)
     t_from = float(sol.t_gps_s[lo]) if lo < n else math.inf
