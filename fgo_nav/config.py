@@ -475,6 +475,9 @@ class CycleSlipConfig:
             one-epoch interval whose C/N0 changed by at most this [dB] (inside one reflection) may be
             integer-fixed when the other such channels on its side of the street (at least this many; 3 while
             moving) show that the reflection geometry did not change by half a cycle for it.
+        nlos_steady_still_m (0: off): at rest (the interval's horizontal displacement, plus its standard
+            deviation at the step-1 confidence, below this [m]) the reflection geometry cannot change, so no
+            witness is needed.
         base_offset_min_el_deg, base_offset_min_cn0_dbhz (0: off): the screen's usual rover-base C/N0
             difference is the median over channels at or above this elevation [deg] and C/N0 [dB-Hz] only
             (e.g. the ``[gnss]`` masks, 10 and 35). Off by default: on the simulated urban canyon it helped
@@ -530,6 +533,7 @@ class CycleSlipConfig:
     suspect_in_s: bool = _fld(False)
     nlos_steady_cn0_db: float = _fld(1.0, minimum=0.0, unit="dB")
     nlos_steady_witnesses: int = _fld(2, minimum=1)
+    nlos_steady_still_m: float = _fld(0.05, minimum=0.0, unit="m")
     base_offset_min_el_deg: float = _fld(0.0, minimum=0.0, unit="deg")
     base_offset_min_cn0_dbhz: float = _fld(0.0, minimum=0.0, unit="dB-Hz")
     delayed_repair_s: float = _fld(0.0, minimum=0.0, unit="s")
@@ -548,7 +552,8 @@ class CycleSlipConfig:
         for key in GRAPH_REPAIR_KEYS:     # the estimators' graph-level repair, not the detector's
             kw.pop(key)
         for key in ("pfa_step2_recover", "max_cn0_jump_db", "nlos_cn0_drop_db", "nlos_envelope_drop_db",
-                    "nlos_base_drop_db", "nlos_steady_cn0_db", "base_offset_min_el_deg", "base_offset_min_cn0_dbhz"):
+                    "nlos_base_drop_db", "nlos_steady_cn0_db", "base_offset_min_el_deg", "base_offset_min_cn0_dbhz",
+                    "nlos_steady_still_m"):
             if kw[key] == 0.0:
                 kw[key] = None
         kw["repair_variance_bounds"] = tuple(kw["repair_variance_bounds"])

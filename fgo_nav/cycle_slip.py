@@ -41,7 +41,8 @@ The four steps, per epoch:
 3. S confirmed (case a): the slips of F are estimated with the S phases as precise constraints,
    ``CS_i = (dPhi_i - H_i theta) / lambda_i`` with the full covariance ``(R_F + H_F C_theta H_F^T) /
    lambda lambda^T``. Otherwise (case b): theta comes from the Dopplers of all channels (and the
-   prediction) and the slips of ALL channels are estimated. With the inertial prediction, S needs only
+   prediction; only those of the channels the reflection screen does not suspect when they determine it: a
+   reflected Doppler carries its excess path's rate) and the slips of ALL channels are estimated. With the inertial prediction, S needs only
    ``5 - n_prediction_rows`` phases (e.g. 2 with a position prediction, 1 with position and clock) - the
    paper's future work for fewer than 4-5 slip-free satellites. (The paper's case a also carries the F
    Dopplers; at 1/400 of a phase row's weight they do not change theta, and NLOS Dopplers could bias it.)
@@ -90,22 +91,29 @@ crosses the street axis (the other wall takes over). A channel suspected at both
 (``nlos_steady_cn0_db``) may therefore be integer-fixed when the other steady channels on its side of the
 street, which did not jump, pin the wall shift and heading change (least squares, chi-square check) to
 change its excess path by less than half a cycle; that predicted change is taken off its float slip (its
-variance added) before the usual integer tests. Onsets and ends (a C/N0 step or a change of the suspicion)
+variance added) before the usual integer tests. At rest (``nlos_steady_still_m``) the geometry cannot change and
+no witness is needed, which also repairs the slips of direct signals that the screen suspects (weakened near a
+building edge) while the vehicle stands. Onsets and ends (a C/N0 step or a change of the suspicion)
 stay float: their jump is the slip plus the whole excess path, metres.
 
 Delayed repair (``delayed_repair_s``, off by default): a steady-reflection slip that the single-epoch tests
 leave float (its float too imprecise for the 0.999 success rate, or the witness rule unable to vouch) is kept
 pending and decided later from the window of its channel's steady intervals before and after it, with the
 covariance of those interval floats across epochs (consecutive intervals share a phase) and the witness rule
-re-run with windowed jumps (``CycleSlipDetector._delayed_decide``). The per-epoch decisions are unchanged; the
-repairs are reported in ``CycleSlipDetector.delayed_repairs`` (the estimators do not use them yet).
+re-run with windowed jumps (``CycleSlipDetector._delayed_decide``). Each interval float may be taken against a
+displacement re-solved with the phases of the other steady channels that did not jump (inside a steady reflection
+the excess path cancels in the time difference), which replaces most of the inertial prediction's share when S
+holds few unsuspected phases. The per-epoch decisions are unchanged; the repairs are reported in
+``CycleSlipDetector.delayed_repairs`` (the estimators do not use them yet).
 
 Noise model: sigma of a phase = ``phase_sigma_m`` x 10^(-(C/N0 - 45)/20) (``weighting="cn0"``), of a
 Doppler likewise; half-cycle flagged channels are allowed half-integer slips. Known limits: a reflection
 that the C/N0 does not reveal (a loss of < 6 dB at a satellite seen only by reflection) can still get an
 integer tie inside the reflected stretch (its end, a C/N0 step, then gets a float tie); genuine slips on
-suspected channels (diffraction near a building edge) stay float; 1-cycle slips on channels below
-~28 dB-Hz are near the model's detection limit.
+suspected channels (diffraction near a building edge) stay float unless the vehicle is at rest or witnesses
+vouch, and so do those at a change of the suspicion or a C/N0 step of a direct signal (the screen cannot tell
+them from a reflection's onset or end); 1-cycle slips on channels below ~28 dB-Hz are near the model's detection
+limit.
 
 A channel whose previous observation is not at the previous epoch (a short outage, up to ``max_gap_s``)
 is still linked: the phase-derived displacements and clock changes of the intermediate epochs are
@@ -139,6 +147,8 @@ _ENV_SLOPE = np.where(_ENV_J[None, :] >= _ENV_J[:, None], -2.0 * (_ENV_J[None, :
 _CONT, _FLOAT, _NEW = 0, 1, 2
 _DR_KEY_SPACE = 1 << 16      # channel ids of the delayed repair's noise-source codes
 _ACTION = (ARC_CONTINUE, ARC_CONTINUE_FLOAT, ARC_NEW)
+_NO_ID = np.zeros(0, np.int64)      # a delayed-repair record without extra theta rows
+_NO_F = np.zeros(0)
 
 
 @dataclass(frozen=True)
@@ -222,7 +232,10 @@ class CycleSlipParams:
         suspect_in_s: suspected channels may be members of S. False (default): they are kept out of the
             displacement/clock estimate (on the simulated urban canyon a reflected S member shifted theta by
             0.7 cycle and direct-signal slips were fixed one cycle off) and continue slip-free only when
-            their estimated jump is zero within its precision (case a), else float.
+            their estimated jump is zero within its precision (case a), else float. In case b their Dopplers
+            are left out of theta too when the others (with the prediction rows) determine it: on the simulated
+            urban canyon (seeds 0-4, aided) the median error of the float slips of direct signals in case-b epochs
+            fell from 1.33 to 0.86 cycles (37 channel-epochs; seed 0: a slip of -18 estimated -15.94, now -17.08).
         nlos_steady_cn0_db: integer repair inside a steady reflection [dB]: a channel suspected at both ends of
             a one-epoch interval whose C/N0 changed by at most this much is inside one reflection, whose excess
             path is common to both ends; its jump may be integer-fixed when the other reflected channels show
@@ -231,6 +244,16 @@ class CycleSlipParams:
             24-42 % with no wrong integer on a slipped channel. None: off (every suspected jump float).
         nlos_steady_witnesses: standing, at least this many other steady channels without a jump; moving, at
             least max(this, 3) on the same side of the street (the geometry change has two unknowns).
+        nlos_steady_still_m: at rest no witness is needed [m]: when the interval's horizontal displacement plus
+            its standard deviation at the step-1 confidence (from the displacement estimate's covariance) is
+            below this, the reflection point moved less than that, too little to pass a building boundary, so
+            the reflection geometry did not change (other steady channels showing a path change still veto).
+            The C/N0 screen also suspects direct signals weakened near a building edge (diffraction, 2-8 dB in
+            the simulator), which have no other suspected channel to vouch for them: on the simulated suburban
+            campaigns (seeds 0-2, aided and unaided) exact repairs of the >= 5 slip-free slips rose from
+            43/26/36 to 45/28/38 (of 51/33/40; direct signals 41->42 of 43 and 36->38 of 39), the urban canyon
+            unchanged (its displacement estimate at rest, prediction-dominated, is too uncertain), no wrong
+            integer anywhere. None: witnesses always required.
         base_offset_min_el_deg, base_offset_min_cn0_dbhz: the usual rover-base C/N0 difference of
             ``nlos_base_drop_db`` is the median over channels at or above this elevation [deg] and rover C/N0
             [dB-Hz] (the estimators' masks), when at least 4 are; else over all. None: no restriction. Below-mask channels in a canyon are mostly reflections: at the start of the
@@ -241,9 +264,8 @@ class CycleSlipParams:
             and after it (see :meth:`CycleSlipDetector._delayed_decide`); the decisions returned by
             :meth:`CycleSlipDetector.process` are unchanged, the repairs are reported in
             :attr:`CycleSlipDetector.delayed_repairs`. On the simulated urban canyon (seeds 0-4, aided, 10 s)
-            it repaired 13/6/3/4/11 more of the detected slips (>= 5 slip-free) exactly, with no wrong integer
-            in any campaign (suburban seeds 0-2: none); every one on a reflected channel at 25-33 dB-Hz, below
-            the estimators' 35 dB-Hz mask. 0: off.
+            it repaired 23/28/17/9/20 more of the detected slips (>= 5 slip-free) exactly (unaided 21/11/9/9/26),
+            with no wrong integer in any campaign (suburban seeds 0-2: none); all on reflected channels. 0: off.
     """
 
     method: str = "csdr"
@@ -283,6 +305,7 @@ class CycleSlipParams:
     suspect_in_s: bool = False
     nlos_steady_cn0_db: float | None = 1.0
     nlos_steady_witnesses: int = 2
+    nlos_steady_still_m: float | None = 0.05
     base_offset_min_el_deg: float | None = None
     base_offset_min_cn0_dbhz: float | None = None
     delayed_repair_s: float = 0.0
@@ -320,7 +343,8 @@ class CycleSlipParams:
         if not 0.0 < lo <= hi:
             raise ConfigError(f"expected 0 < low <= high, got {self.repair_variance_bounds}", section="cycle_slip",
                               key="repair_variance_bounds")
-        for key in ("nlos_cn0_drop_db", "nlos_envelope_drop_db", "nlos_base_drop_db", "nlos_steady_cn0_db"):
+        for key in ("nlos_cn0_drop_db", "nlos_envelope_drop_db", "nlos_base_drop_db", "nlos_steady_cn0_db",
+                    "nlos_steady_still_m"):
             value = getattr(self, key)
             if value is not None and not value > 0.0:
                 raise ConfigError(f"must be > 0 (or absent), got {value}", section="cycle_slip", key=key)
@@ -1100,7 +1124,7 @@ class CycleSlipDetector:
             turning = self._track_heading(theta[:3], x_lin, k)
             if n_pass == 0 and steady.any():
                 ok_st, d_st, v_st = self._steady_reflection(steady[est], a_e, q_fix, e[est], lam_l[est], theta[:3],
-                                                            x_lin, turning)
+                                                            x_lin, turning, c_theta[:3, :3])
                 allow |= ok_st
                 # the excess-path change the witnesses predict is taken off before the integer test
                 a_fix = a_e - d_st
@@ -1131,6 +1155,14 @@ class CycleSlipDetector:
             in_s[:] = False
             rows_a, rows_y = [], []
             di = _flatnz(has_dop)
+            if self._screen and not p.suspect_in_s:
+                # a reflected Doppler follows its phase, so it carries the rate of the excess path (half a wall
+                # step on each side of the epoch), which shifted the clock of every float here: the unsuspected
+                # channels' Dopplers alone when, with the prediction rows, they determine theta
+                clean = _flatnz(has_dop & ~no_fix)
+                if clean.size < di.size and clean.size + (n_pri if use_prior else 0) >= 4:
+                    di = clean
+                    self.stats["case_b_clean_doppler"] = self.stats.get("case_b_clean_doppler", 0) + 1
             if di.size:
                 wd = 1.0 / np.sqrt(var_dop[di])
                 rows_a.append(h[di] * wd[:, None])
@@ -1181,7 +1213,8 @@ class CycleSlipDetector:
         self._turn_last = (k, turn_rad)
         return turning
 
-    def _steady_reflection(self, steady, a, q, e, lam, dx, x, turning: bool):
+    def _steady_reflection(self, steady, a, q, e, lam, dx, x, turning: bool, dx_cov=None,
+                           exact_pair: bool = False, weights: dict | None = None):
         """Channels whose jump lies inside a steady reflection, so that it may be integer-fixed.
 
         The excess path of a reflection on a vertical wall parallel to the street is ``2 d cos(el) |sin(az
@@ -1192,7 +1225,8 @@ class CycleSlipDetector:
         one-epoch interval, same C/N0) is taken as an integer slip only when
 
         * the vehicle stands (no wall change without motion) and at least ``nlos_steady_witnesses`` other
-          steady channels show no jump and none shows a path change; or
+          steady channels show no jump and none shows a path change; none needs to when it is at rest
+          (``nlos_steady_still_m``, with ``dx_cov``); or
         * it moves without turning (heading changes between the phase-derived displacements ``dx`` of the
           last three epochs below 0.01 rad), the satellite is off the street axis (``|sin(az - psi)| >=
           0.2``), none of the other steady channels on the same side shows a path change (a jump that is not
@@ -1209,6 +1243,15 @@ class CycleSlipDetector:
             e: (m, 3) unit vectors to the satellites (ECEF); lam: (m,) wavelengths [m].
             dx: estimated rover displacement since the previous epoch (ECEF) [m]; x: rover position [m].
             turning: :meth:`_track_heading` of this epoch.
+            dx_cov: covariance of ``dx`` [m^2] for the standstill test (``nlos_steady_still_m``); None: no
+                standstill test (witnesses required).
+            exact_pair: moving, also accept exactly 2 same-side witnesses (both off the street axis, ``|sin(az -
+                psi)| >= 0.2``): they determine the two unknowns without redundancy (no chi-square check), the
+                predicted change carries their full covariance. Only for the windowed re-run of the delayed
+                repair (:meth:`_delayed_witnesses`), whose witness jumps are window estimates; the per-epoch
+                rule keeps 3.
+            weights: if a dict, filled with ``i -> (witness indices, b)`` for each vouched channel: its predicted
+                change is ``b @ a[witnesses]`` (for the correction's covariance with other estimates).
 
         Returns:
             ``(ok, change, change_var)``: which channels may be fixed, and the predicted excess-path change of
@@ -1231,11 +1274,21 @@ class CycleSlipDetector:
         corr_var = np.zeros(a.size)
         if speed < 0.2:
             # standing: the geometry changes only with the satellites' motion (mm per second)
+            n_wit = p.nlos_steady_witnesses
+            if p.nlos_steady_still_m is not None and dx_cov is not None:
+                # at rest the reflection geometry cannot change (the reflection point must pass a building
+                # boundary for the wall to change): with the displacement's upper bound (its horizontal
+                # standard deviation at the step-1 confidence) below nlos_steady_still_m, no witness is needed
+                c_dx = np.asarray(dx_cov, float)
+                sd_h = math.sqrt(max(float(np.trace(c_dx)) - float(up @ c_dx @ up), 0.0))     # trace of P C P
+                if speed + self._t1 * sd_h < p.nlos_steady_still_m:
+                    n_wit = 0
+                    self.stats["steady_still"] = self.stats.get("steady_still", 0) + 1
             for i in _flatnz(steady):
                 others = steady.copy()
                 others[i] = False
                 out[i] = (not (others & path_change).any()
-                          and int(np.count_nonzero(others & ~jump)) >= p.nlos_steady_witnesses)
+                          and int(np.count_nonzero(others & ~jump)) >= n_wit)
         elif not turning:
             u = v / speed
             cr = _cross_rows(u, e) @ up          # cos(el) sin(az - psi), sign = side of the street
@@ -1250,7 +1303,9 @@ class CycleSlipDetector:
                 if (same & path_change).any():
                     continue
                 wit = _flatnz(same & ~jump)
-                if wit.size < max(p.nlos_steady_witnesses, 3):
+                pair = (exact_pair and wit.size == 2 and p.nlos_steady_witnesses <= 2
+                        and bool((sin_a[wit] >= 0.2).all()))
+                if wit.size < max(p.nlos_steady_witnesses, 3) and not pair:
                     continue
                 # the geometry change of that side from the witnesses' jumps: a_j lam_j = 2 f_j dd + 2 c_j
                 # d dpsi (wall shift dd, heading change dpsi; c = -cos(el) cos(az - psi) sgn(sin(az - psi)))
@@ -1264,13 +1319,15 @@ class CycleSlipDetector:
                 geo_hat = c_geo @ (g.T @ qi @ a[wit])
                 r = a[wit] - g @ geo_hat
                 # the witnesses must agree with one change of the geometry
-                if float(r @ qi @ r) > _chi2_thr(wit.size - 2, p.pfa_step1):
+                if wit.size > 2 and float(r @ qi @ r) > _chi2_thr(wit.size - 2, p.pfa_step1):
                     continue
                 h_i = np.array([f[i], c_turn[i]]) * (2.0 / lam[i])
                 d_i, v_i = float(h_i @ geo_hat), float(h_i @ c_geo @ h_i)
                 out[i] = abs(d_i) + self._t1 * math.sqrt(v_i) <= 0.5
                 if out[i]:
                     corr[i], corr_var[i] = d_i, v_i
+                    if weights is not None:
+                        weights[i] = (wit, h_i @ c_geo @ g.T @ qi)
         self.stats["steady_reflection_fixable"] = self.stats.get("steady_reflection_fixable", 0) + int(out.sum())
         return out, corr, corr_var
 
@@ -1287,6 +1344,20 @@ class CycleSlipDetector:
         each S phase (the S phase of epoch k enters theta of the intervals ending and starting at k with
         opposite signs), the part of ``h_i C_theta h_i^T`` that the prediction rows carry (their errors may
         be correlated across epochs in any way) and the witnesses' correction variance.
+
+        The float is taken against one of three thetas, per record the one whose single-interval variance
+        bound (phase part plus prediction share) is smallest; the choice depends on the geometry and on which
+        channels jumped, never on the candidate's own value:
+
+        * the epoch's own (S phases and prediction rows);
+        * S phases alone, where at least 5 determine it (no prediction share);
+        * either of these re-solved with the phases of the other *good* steady channels of the epoch as extra
+          rows (no jump, no flag, their interval vouched for by the witness rule or quiet): inside a steady
+          reflection the excess path cancels in the time difference, so such a phase constrains the
+          displacement like a direct one. With 2-4 unsuspected phases in S the prediction's share (3 cm per
+          axis, a quarter cycle) dominated the window bound; these rows replace most of it. Their phases
+          enter the record as noise sources of those channels' own (``wid``, ``bw``), so the covariance with
+          their floats (the windowed witness rule) stays exact.
         """
         S = _flatnz(in_s)
         if S.size == 0:
@@ -1296,15 +1367,14 @@ class CycleSlipDetector:
         # S phases' only, whose correlation across epochs is known; the prediction's is not
         hs = h[S] / var_phi[S, None]
         c_s = None
+        n_s = hs.T @ h[S]
         if S.size >= 5:
-            n_s = hs.T @ h[S]
             if _cond2(n_s) < 1e10:
                 c_s = np.linalg.inv(n_s)
+        g_a = c_theta @ hs.T                    # (4, nS): the S phases' share of the epoch's theta
         if c_s is not None:
             theta_s = c_s @ (hs.T @ y_phi[S])
-            g = c_s @ hs.T
-        else:
-            g = c_theta @ hs.T                  # (4, nS)
+            g_s = c_s @ hs.T
         skeys = {keys[L[j]]: n_ for n_, j in enumerate(S.tolist())}
         sid = np.array([self._dr_id(keys[L[j]]) for j in S.tolist()], np.int64)
         ok_all = ok_st if ok_st is not None else np.zeros(est.size, bool)
@@ -1319,22 +1389,76 @@ class CycleSlipDetector:
         up = x_lin / _vnorm(x_lin)
         dxh = np.asarray(dx, float) - (np.asarray(dx, float) @ up) * up
         calm = _vnorm(dxh) < 0.2 or not turning
+        # steady channels usable as extra theta rows for the others' floats: no jump, no flag, their interval
+        # vouched for (witness rule) or quiet
+        quiet_w = np.full(est.size, calm and n_pc == 0)
+        quiet_c = np.zeros(est.size, bool)
+        sp = _vnorm(dxh)
+        if calm and sp >= 0.2 and n_pc:
+            # moving straight: a wall step moves the channels of one side of the street only (the same wall
+            # model as the witness rule's), so a side without a precise path change is quiet for its channels;
+            # for a candidate's own interval its own path change does not count (that interval is a jump)
+            side_e = np.sign(_cross_rows(dxh / sp, e_est) @ up)
+            for sg in (-1.0, 1.0):
+                grp = side_e == sg
+                pcg = pc_e & grp
+                if not pcg.any():
+                    quiet_w |= grp
+                quiet_c |= grp & (np.count_nonzero(pcg) - pcg == 0)
+        good_w = self._delayed_extra_rows(steady_e & ~jump_e & ~forced[est] & ~half[est], ok_all, quiet_w)
+        n_a = None
+        if good_w.sum() >= 2:
+            try:
+                n_a = np.linalg.inv(c_theta)
+            except np.linalg.LinAlgError:
+                n_a = None
+            if n_a is not None:
+                n_pred = n_a - n_s          # the prediction rows' part of the normal matrix
         # the inputs of the witness rule at this epoch, for a re-run with windowed jumps (_delayed_decide)
         sel = _flatnz(steady_e)
         self._dr_epoch_geo = dict(keys=[keys[L[int(est[j])]] for j in sel.tolist()], e=e_est[sel],
                                   lam=lam_l[est[sel]], dx=np.array(dx, float), x=np.array(x_lin, float),
                                   turning=turning)
+        ext_cache: dict = {}        # per base (S-only or the epoch's theta): the inverse with every extra row
         for jj in _flatnz(steady_e).tolist():
             i = int(est[jj])
-            b = h[i] @ g
             sd1 = math.sqrt(q_fix[jj, jj])
+            b = h[i] @ g_a
+            s_part = float(b**2 @ var_phi[S])
+            p_part = max(float(h[i] @ c_theta @ h[i]) - s_part, 0.0)
+            a0 = float(a_e[jj])
             if c_s is not None:
-                p_part = 0.0
-                a0 = float((y_phi[i] - h[i] @ theta_s) / lam_l[i])
-            else:
-                s_part = float(b**2 @ var_phi[S])
-                p_part = max(float(h[i] @ c_theta @ h[i]) - s_part, 0.0)
-                a0 = float(a_e[jj])
+                b_s = h[i] @ g_s
+                white = vfr * (float(var_phi[i]) + s_part)
+                white_s = vfr * (float(var_phi[i]) + float(b_s**2 @ var_phi[S]))
+                if p_part == 0.0 or white_s <= white + p_part:
+                    b, p_part = b_s, 0.0
+                    a0 = float((y_phi[i] - h[i] @ theta_s) / lam_l[i])
+            best = vfr * (float(var_phi[i]) + float(b**2 @ var_phi[S])) + p_part
+            wid, bw, wvar = _NO_ID, _NO_F, _NO_F
+            wset = good_w.copy()
+            wset[jj] = False
+            if n_a is not None and wset.any():
+                # a Gauss-Newton step from the chosen theta with the other good steady phases as extra rows
+                wi = est[_flatnz(wset)]
+                hw = h[wi] / var_phi[wi, None]
+                if p_part == 0.0 and c_s is not None:
+                    n_b, n_p, r_w = n_s, None, y_phi[wi] - h[wi] @ theta_s
+                else:
+                    n_b, n_p, r_w = n_a, n_pred, lam_l[wi] * a_e[_flatnz(wset)]
+                c_ext = self._delayed_ext_cov(ext_cache, n_p is None, n_b, est[good_w], h, var_phi, i,
+                                              bool(good_w[jj]))
+                if c_ext is not None:
+                    ch = c_ext @ h[i]
+                    b_x = hs @ ch
+                    bw_x = hw @ ch
+                    p_x = 0.0 if n_p is None else max(float(ch @ n_p @ ch), 0.0)
+                    white_x = vfr * (float(var_phi[i]) + float(b_x**2 @ var_phi[S]) + float(bw_x**2 @ var_phi[wi]))
+                    if white_x + p_x < best:
+                        a0 = a0 - float(bw_x @ r_w) / float(lam_l[i])
+                        b, p_part = b_x, p_x
+                        wid = np.array([self._dr_id(keys[L[j]]) for j in wi.tolist()], np.int64)
+                        bw, wvar = bw_x, 0.5 * var_phi[wi] * vfr
             a1 = a0 - float(d_st[jj])
             # a half-cycle channel is never good nor repaired here (its grid is half a cycle)
             hf = bool(half[i])
@@ -1342,9 +1466,41 @@ class CycleSlipDetector:
                 src=None, key=keys[L[i]], oid=self._dr_id(keys[L[i]]), sid=sid, k=k, t=t, a=a1, a_raw=a0,
                 sd1=sd1, q0=float(q_fix[jj, jj] - v_st[jj]), lam=float(lam_l[i]),
                 own=0.5 * float(var_phi[i]) * vfr, b=b, skeys=skeys, sig2s=sig2_s, vfr=vfr, p=p_part,
-                v=float(v_st[jj]), ok=bool(ok_all[jj]) and not hf, quiet=calm and n_pc == int(pc_e[jj]) and not hf,
+                wid=wid, bw=bw, wvar=wvar,
+                v=float(v_st[jj]), ok=bool(ok_all[jj]) and not hf,
+                quiet=(calm and n_pc == int(pc_e[jj]) or bool(quiet_c[jj])) and not hf,
                 half=hf, lli=bool(forced[i]), jump=max(abs(a1), abs(a0)) > min(self._t1 * sd1, 0.5),
                 act=int(side.action[L[i]]), chan=int(L[i]))
+
+    @staticmethod
+    def _delayed_ext_cov(cache: dict, s_only: bool, n_b, rows, h, var_phi, i: int, drop: bool):
+        """Covariance of theta re-solved with the extra rows ``rows`` (channel indices) on the normal matrix
+        ``n_b``, without channel ``i``'s own row when ``drop``: the inverse with all rows is computed once per
+        epoch and base (``cache``), each candidate's row taken out by a rank-1 (Sherman-Morrison) downdate."""
+        c_all = cache.get(s_only)
+        if c_all is None:
+            hw = h[rows] / var_phi[rows, None]
+            try:
+                c_all = np.linalg.inv(n_b + hw.T @ h[rows])
+            except np.linalg.LinAlgError:
+                c_all = False
+            cache[s_only] = c_all
+        if c_all is False:
+            return None
+        if not drop:
+            return c_all
+        u = c_all @ h[i]
+        den = float(var_phi[i] - h[i] @ u)
+        if not den > 1e-12 * float(var_phi[i]):
+            return None
+        return c_all + np.outer(u, u) / den
+
+    @staticmethod
+    def _delayed_extra_rows(calm_steady, vouched, quiet: bool):
+        """Which steady channels of an epoch serve as extra theta rows in :meth:`_delayed_record`: no jump, no
+        loss-of-lock or half-cycle flag (``calm_steady``), and their interval vouched for by the witness rule
+        (``vouched``) or the epoch ``quiet`` (not turning, no steady channel with a precise non-integer jump)."""
+        return calm_steady & (vouched | quiet)
 
     def _dr_id(self, key) -> int:
         """A small integer per channel key (noise-source codes of :meth:`_delayed_loadings`)."""
@@ -1365,7 +1521,7 @@ class CycleSlipDetector:
         non-integer jump (a wall step moves every channel of a side at once). Any other interval (a
         reflection onset or end, a C/N0 step, a path change, another slip, a case-b or unconfirmed epoch, a
         gap) ends the window before it: nothing of that interval enters the estimate; the slip is decided on
-        the window so far (cancelled when it holds no other interval) and the channel's history restarts.
+        the window so far (also when it holds the slip's interval alone) and the channel's history restarts.
         """
         p = self.params
         st = self.stats
@@ -1376,12 +1532,10 @@ class CycleSlipDetector:
             if r is None or not (r["ok"] or r["quiet"]) or r["jump"] or r["lli"]:
                 # a reflection onset or end, a C/N0 step, a jump of its own (path change or another slip), a
                 # loss-of-lock flag, an unconfirmed epoch, or the witness rule unable to vouch for the interval:
-                # the window ends before it (nothing of it enters the estimate) and is decided as it is, when
-                # it has at least one interval besides the slip's; else the pending slip is cancelled
-                if pd["after"] or pd["before"]:
-                    self._delayed_decide(pd, t)
-                    continue
-                st["delayed_cancelled"] = st.get("delayed_cancelled", 0) + 1
+                # the window ends before it (nothing of it enters the estimate) and is decided as it is - also
+                # when it holds the slip's interval alone: its float may be against a better theta than the
+                # epoch's (_delayed_record) and the witness rule is re-run with the witnesses' own windows
+                self._delayed_decide(pd, t)
                 continue
             pd["after"].append(r)
             if t - pd["t"] >= p.delayed_repair_s - 1e-6:
@@ -1445,17 +1599,19 @@ class CycleSlipDetector:
         a-posteriori variance factor as the single-epoch repair is. Two parts have an unknown correlation
         across epochs: the inertial prediction rows' share of theta and the witnesses' excess-path
         correction. The estimate is the best linear one given the others, ``s = a_k - Sigma_kr Sigma_rr^-1
-        a_r`` (the level after the slip minus the level before, in effect). theta is recomputed from the S
-        phases alone where at least 5 determine it, so the prediction share is zero; where it is not, the
-        design covariance treats the prediction share as independent across epochs and the standard
-        deviation is bounded for ANY correlation of it: ``sd = sqrt(w^T Sigma w) + sum_j |w_j| sd_pred_j``
-        (triangle inequality).
+        a_r`` (the level after the slip minus the level before, in effect). Each record's float is against the
+        theta of smallest single-interval bound (:meth:`_delayed_record`: the epoch's, S-only, or either with
+        the other good steady phases as extra rows). Where a prediction share remains, it is taken independent
+        of the phase noise (as in the single-epoch repair) but with ANY correlation across epochs, ``sd^2 = w^T
+        Sigma w + (sum_j |w_j| sd_pred_j)^2``, and the weights minimise that bound (:meth:`_delayed_window`).
 
         The excess path may change at the slip (a wall step, a turn): the witness rule of
         :meth:`_steady_reflection` is re-run at the slip epoch with every steady channel's jump there
         estimated from its own window (:meth:`_delayed_witnesses`), and its predicted change is taken off the
-        estimate with its variance added (as the single-epoch rule does); elsewhere the window takes no
-        correction, and the residual tests check that it is flat.
+        estimate with its variance added (as the single-epoch rule does) and its covariance with the window's
+        floats taken off (they share the witnesses' and S phases); the windowed rule also accepts exactly two
+        same-side witnesses (``exact_pair``). Elsewhere the window takes no correction, and the residual tests
+        check that it is flat.
 
         Accepted when, as for the single-epoch repair: the integer is nonzero, ``sd <=
         repair_max_sigma_cyc``, the success rate ``2 Phi(0.5 / sd) - 1 >= repair_min_success_rate``, the
@@ -1498,14 +1654,18 @@ class CycleSlipDetector:
             st["delayed_rejected"] = st.get("delayed_rejected", 0) + 1
             st["delayed_no_witness"] = st.get("delayed_no_witness", 0) + 1
             return
-        d_i, v_i = rule
+        d_i, v_i, cv = rule
         s_hat = s_raw - d_i
-        sd = math.sqrt(sd_raw**2 + v_i)
+        # the correction shares noise sources with the window (witness phases in theta, S phases): its
+        # covariance with each interval float ``cv`` is taken off
+        sd = math.sqrt(max(sd_raw**2 + v_i - 2.0 * float(w @ cv), 0.0))
         z = float(np.round(s_hat))
         a_c = a.copy()
         a_c[kk] -= d_i
         sdes = sdes0
         sdes[kk, kk] += v_i
+        sdes[kk, :] -= cv
+        sdes[:, kk] -= cv
         try:
             r_full = a_c.copy()
             r_full[kk] -= z
@@ -1518,20 +1678,63 @@ class CycleSlipDetector:
         self._delayed_accept(pd, ok, t_now, s_hat, sd, z, a_c, kk, n, sd1, chi_rest, chi_full)
 
     def _delayed_window(self, a, sk, kk: int, sd_p):
-        """Best linear estimate of interval ``kk`` of one channel's window given the others: ``(w, s, sd)`` with
-        the weights, the estimate and its standard deviation (bounded for any correlation of the prediction
-        share ``sd_p``), or None when singular."""
+        """Linear estimate of interval ``kk`` of one channel's window from the others: ``(w, s, sd)`` with the
+        weights (``w[kk] = 1``), the estimate and its standard deviation, or None when singular.
+
+        The phase-noise part ``sk`` is exact. The prediction shares ``sd_p`` are taken, as in the single-epoch
+        repair, independent of the phase noise, but with ANY correlation among the epochs: ``sd^2 = w^T sk w +
+        (sum_j |w_j| sd_p_j)^2`` (with ``w = e_kk`` that is the single-epoch variance). For fixed signs of
+        ``w`` the bound is the quadratic form of ``sk + u u^T`` (``u = sign(w) sd_p``), whose minimiser under
+        ``w[kk] = 1`` is a generalised least-squares solve; from the best of the solutions with the prediction
+        shares on the diagonal (weights 1 and n) and the single interval, the signs are iterated, and the
+        weights with the smallest bound are kept (they depend on the covariances only, not on the values ``a``). With no prediction share it is the best linear estimate
+        given the others.
+        """
         n = a.size
-        sdes = sk + np.diag(sd_p**2)
         rest = np.array([j for j in range(n) if j != kk], int)
-        w = np.zeros(n)
-        w[kk] = 1.0
-        try:
+
+        def solve(cov):
+            w_ = np.zeros(n)
+            w_[kk] = 1.0
             if rest.size:
-                w[rest] = -np.linalg.solve(sdes[np.ix_(rest, rest)], sdes[rest, kk])
+                w_[rest] = -np.linalg.solve(cov[np.ix_(rest, rest)], cov[rest, kk])
+            return w_
+
+        def bound(w_):
+            return math.sqrt(max(float(w_ @ sk @ w_), 0.0) + float(np.abs(w_) @ sd_p) ** 2)
+
+        try:
+            w = solve(sk + np.diag(sd_p**2))
         except np.linalg.LinAlgError:
             return None
-        sd = math.sqrt(max(float(w @ sk @ w), 0.0)) + float(np.abs(w) @ sd_p)
+        sd = bound(w)
+        if rest.size and sd_p.any():
+            # the single interval, and heavier prediction penalties (fewer, nearer intervals)
+            w_one = np.zeros(n)
+            w_one[kk] = 1.0
+            cands = [w_one]
+            for m_ in (float(n),):
+                try:
+                    cands.append(solve(sk + np.diag(m_ * sd_p**2)))
+                except np.linalg.LinAlgError:
+                    pass
+            for w_c in cands:
+                sd_c = bound(w_c)
+                if sd_c < sd:
+                    w, sd = w_c, sd_c
+            w_try = w
+            for _ in range(2):
+                u = np.where(w_try < 0.0, -1.0, 1.0) * sd_p
+                try:
+                    w_new = solve(sk + np.outer(u, u))
+                except np.linalg.LinAlgError:
+                    break
+                sd_new = bound(w_new)
+                if sd_new < sd:
+                    w, sd = w_new, sd_new
+                if np.array_equal(np.sign(w_new), np.sign(w_try)):
+                    break
+                w_try = w_new
         return w, float(w @ a), sd
 
     def _delayed_witnesses(self, pd: dict, w_cand, recs_cand, k_end: int):
@@ -1540,8 +1743,9 @@ class CycleSlipDetector:
         Each steady channel of that epoch gets the estimate of its jump there from its own run of intervals
         without another jump or loss-of-lock flag (at most ``delayed_repair_s`` before, up to the candidate's
         last interval after); their joint covariance comes from the shared noise sources (each channel's own
-        phases, the S phases through theta). Returns ``(change, change_var)`` predicted for the candidate, or
-        None when the rule does not vouch for it."""
+        phases, the S phases through theta). Returns ``(change, change_var, cov)`` predicted for the candidate,
+        ``cov`` the change's covariance with each of the candidate's interval floats, or None when the rule does
+        not vouch for it."""
         p = self.params
         geo = self._dr_geo.get(pd["k"])
         if geo is None:
@@ -1557,12 +1761,12 @@ class CycleSlipDetector:
                 if r_k is None:
                     return None
                 before, j = [], k - 1
-                while (j in buf and not buf[j]["jump"] and not buf[j]["lli"] and buf[j]["p"] == 0.0
+                while (j in buf and not buf[j]["jump"] and not buf[j]["lli"]
                        and r_k["t"] - buf[j]["t"] < p.delayed_repair_s - 1e-6):
                     before.append(buf[j])
                     j -= 1
                 after, j = [], k + 1
-                while j <= k_end and j in buf and not buf[j]["jump"] and not buf[j]["lli"] and buf[j]["p"] == 0.0:
+                while j <= k_end and j in buf and not buf[j]["jump"] and not buf[j]["lli"]:
                     after.append(buf[j])
                     j += 1
                 recs, kk_c = before[::-1] + [r_k] + after, len(before)
@@ -1595,15 +1799,23 @@ class CycleSlipDetector:
         for g_i, recs in enumerate(groups):
             sd_p[g_i] = float(np.abs(m[g_i, row:row + len(recs)]) @ (np.sqrt([r["p"] for r in recs]) / recs[0]["lam"]))
             row += len(recs)
-        q = q + np.diag(sd_p**2 + 2.0 * sd_p * np.sqrt(np.diag(q)))      # (sd + sd_p)^2 on the diagonal
+        q = q + np.diag(sd_p**2)      # the prediction shares' bound (see _delayed_window)
         i_c = geo["keys"].index(pd["key"])
         saved = self.stats.get("steady_reflection_fixable", 0)
+        beta: dict = {}
         ok, corr, corr_var = self._steady_reflection(np.ones(len(groups), bool), np.array(vals), q, geo["e"],
-                                                     geo["lam"], geo["dx"], geo["x"], geo["turning"])
+                                                     geo["lam"], geo["dx"], geo["x"], geo["turning"], exact_pair=True,
+                                                     weights=beta)
         self.stats["steady_reflection_fixable"] = saved
         if not ok[i_c]:
             return None
-        return float(corr[i_c]), float(corr_var[i_c])
+        cv = np.zeros(len(recs_cand))
+        if i_c in beta:
+            wit, b_w = beta[i_c]
+            row_c = sum(len(g) for g in groups[:i_c])
+            lc = lmat[row_c:row_c + len(recs_cand)]
+            cv = ((lc * var[None, :]) @ ml[wit].T) @ b_w
+        return float(corr[i_c]), float(corr_var[i_c]), cv
 
     def _delayed_precheck(self, sd_raw: float, chi_rest: float, n_rest: int) -> bool:
         """The part of :meth:`_delayed_tests_ok` that the witnesses' correction cannot change: precision and
@@ -1645,7 +1857,7 @@ class CycleSlipDetector:
         for r in flat:
             if r["src"] is None:     # built when first needed: most records never enter a decision
                 r["src"] = CycleSlipDetector._delayed_sources(r["k"], r["lam"], r["oid"], r["sid"], r["b"], r["own"],
-                                                              r["sig2s"], r["vfr"])
+                                                              r["sig2s"], r["vfr"], r["wid"], r["bw"], r["wvar"])
         code = np.concatenate([r["src"][0] for r in flat])
         rows = np.repeat(np.arange(len(flat)), [r["src"][0].size for r in flat])
         uniq, inv = np.unique(code, return_inverse=True)
@@ -1659,10 +1871,12 @@ class CycleSlipDetector:
         return lmat, var
 
     @staticmethod
-    def _delayed_sources(k: int, lam: float, oid: int, sid, b, own: float, sig2s, vfr: float):
+    def _delayed_sources(k: int, lam: float, oid: int, sid, b, own: float, sig2s, vfr: float, wid=_NO_ID, bw=_NO_F,
+                         wvar=_NO_F):
         """One record's noise sources for :meth:`_delayed_loadings`: (codes, coefficients, variances, whether
-        the variance is the source's own epoch's). Code: (epoch * key space + channel id) * 2 + kind (0: own
-        phase, 1: an S phase)."""
+        the variance is the source's own epoch's). Code: (epoch * key space + channel id) * 2 + kind (0: a
+        steady channel's phase, its own or, ``wid`` with sensitivities ``bw`` and variances ``wvar``, an extra
+        theta row of :meth:`_delayed_record`; 1: an S phase)."""
         m_ = _DR_KEY_SPACE
         bl = b / lam
         v = sig2s * vfr
@@ -1672,6 +1886,13 @@ class CycleSlipDetector:
         coef = np.concatenate([[1.0 / lam, -1.0 / lam], -bl, bl])
         var = np.concatenate([[own, own], v, v])
         cur = np.concatenate([[True, False], np.ones(ns, bool), np.zeros(ns, bool)])
+        if wid.size:
+            bwl = bw / lam
+            nw = wid.size
+            code = np.concatenate([code, (k * m_ + wid) * 2, ((k - 1) * m_ + wid) * 2])
+            coef = np.concatenate([coef, -bwl, bwl])
+            var = np.concatenate([var, wvar, wvar])
+            cur = np.concatenate([cur, np.ones(nw, bool), np.zeros(nw, bool)])
         return code, coef, var, cur
 
     def _delayed_accept(self, pd, ok, t_now, s_hat, sd, z, a, kk, n, sd1, chi_rest, chi_full) -> None:
