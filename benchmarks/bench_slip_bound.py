@@ -9,7 +9,8 @@ per axis unless ``--unaided``); the campaign is re-simulated to recover the exce
 phases plus a prediction of S m per axis instead of knowing it). For the detected slips on epochs with >= 5 slip-free satellites it prints per
 class the count, how many a generous oracle could repair at the detector's success-rate standard (0.999), and how
 many the detector repaired exactly (per epoch, and with the delayed repairs when ``--delayed`` is on), and the
-oracle's expected exact repairs when its wrong integers may use the acceptance's whole 0.5 % budget.
+oracle's expected exact repairs when its wrong integers may use the acceptance's whole 0.5 % budget; and the same
+counts on the phases the estimators use (C/N0 at or above ``[gnss] cn0_mask_dbhz`` at both epochs).
 """
 
 from __future__ import annotations
@@ -40,6 +41,20 @@ def one(d: Path, delayed_s: float, aided: bool, pred_sigma_m: float | None = Non
     slips = [{"sat": r["key"][0], "k": round((r["t"] - t0) / dt), "k0": round((r["t_prev"] - t0) / dt)} for r in ge5]
     classes = slip_oracle.bound(truth, slips, pred_sigma_m=pred_sigma_m)
     table = {c: [0, 0, 0, 0] for c in slip_oracle.CLASSES}
+    # the phases the estimators use: C/N0 at or above [gnss] cn0_mask_dbhz at both epochs of the interval
+    from fgo_nav.config import load_config
+
+    mask = load_config(d / "config.toml").gnss.cn0_mask_dbhz
+    cn0 = truth.result.rover.cn0_dbhz[..., 0]
+    si = {s: i for i, s in enumerate(truth.result.rover.sats)}
+    used = [0, 0, 0, 0]
+    for r, c, s in zip(ge5, classes, slips):
+        exact = r["action"] == ARC_CONTINUE and r["slip"] == r["truth"]
+        if min(cn0[s["k0"], si[s["sat"]]], cn0[s["k"], si[s["sat"]]]) >= mask:
+            used[0] += 1
+            used[1] += c["repairable"]
+            used[2] += exact
+            used[3] += exact or (r["delayed"] is not None and r["delayed"] == r["truth"])
     for r, c in zip(ge5, classes):
         exact = r["action"] == ARC_CONTINUE and r["slip"] == r["truth"]
         row = table[c["cls"]]
@@ -61,9 +76,11 @@ def one(d: Path, delayed_s: float, aided: bool, pred_sigma_m: float | None = Non
         print(f"   {'all':18s} {tot[0]:5d} {tot[1]:7d} {tot[2]:6d} {tot[3]:9d}   oracle bound {100 * tot[1] / n:.1f} % "
               f"(with a 0.5 % wrong budget {100 * budget / n:.1f} %), exact {100 * tot[2] / n:.1f} % "
               f"(+delayed {100 * tot[3] / n:.1f} %), wrong {rep['ge5_repaired_wrong']}")
+        print(f"   {'used phases':18s} {used[0]:5d} {used[1]:7d} {used[2]:6d} {used[3]:9d}   (C/N0 >= {mask:g} dB-Hz at "
+              "both epochs: the phases the estimators use)")
     else:
         budget = 0.0
-    return {"n": n, "oracle": tot[1], "budget": budget, "exact": tot[2], "combined": tot[3]}
+    return {"n": n, "oracle": tot[1], "budget": budget, "exact": tot[2], "combined": tot[3], "used": used}
 
 
 def main(argv: list) -> None:
