@@ -486,6 +486,9 @@ class CycleSlipConfig:
             this long [s] and decide its integer from the window of steady intervals around it (the
             detector's per-epoch decisions are unchanged; the repairs are reported by the detector and
             ``fgo_nav.slip_report``, not yet used by the estimators).
+        float_tie_from_estimate (off by default): tie a precisely estimated float slip of an unsuspected
+            channel with its estimate's variance instead of ``float_sigma2_cyc2`` (real ucr float-rtk batch
+            p95 0.070 -> 0.051 m, but worse with an IMU; see ``fgo_nav.cycle_slip.CycleSlipParams``).
 
     Graph-level repair (the factor graph, not the detector; :mod:`fgo_nav.estimators.slip_fixing`; method
     ``csdr``, modes ``float-rtk``/``float-rtk-ins``):
@@ -537,6 +540,7 @@ class CycleSlipConfig:
     base_offset_min_el_deg: float = _fld(0.0, minimum=0.0, unit="deg")
     base_offset_min_cn0_dbhz: float = _fld(0.0, minimum=0.0, unit="dB-Hz")
     delayed_repair_s: float = _fld(0.0, minimum=0.0, unit="s")
+    float_tie_from_estimate: bool = _fld(False)
     graph_repair: bool = _fld(False)
     graph_repair_delay_s: float = _fld(5.0, positive=True, unit="s")
 

@@ -254,6 +254,17 @@ class CycleSlipParams:
             43/26/36 to 45/28/38 (of 51/33/40; direct signals 41->42 of 43 and 36->38 of 39), the urban canyon
             unchanged (its displacement estimate at rest, prediction-dominated, is too uncertain), no wrong
             integer anywhere. None: witnesses always required.
+        float_tie_from_estimate: a rover float slip of a case-a epoch (S confirmed) on a channel the reflection
+            screen does not suspect is tied with the variance of its own estimate (the covariance of the integer
+            tests, a-posteriori variance factor included) instead of ``float_sigma2_cyc2``; case b, suspected
+            channels, the base side and estimates less precise than ``float_sigma2_cyc2`` keep the paper's tie.
+            A precisely measured jump that is not an integer (real u-blox phases: 0.1-0.3 cycle steps at tracking
+            events) is still known to that precision, and the 30-cycle tie cuts the arc there. On the real ucr
+            drive without IMU (float-rtk batch) horizontal p50/p95 0.053/0.070 -> 0.037/0.051 m (lli-only
+            0.032/0.046 m), but with the synthesised IMU (float-rtk-ins) p95 0.055 -> 0.075 m and on the
+            simulated urban canyon (seed 4, float-rtk-ins) p68 1.23 -> 1.54 m: with the inertial prediction in
+            theta, or reflected phases in S that the screen misses, the float estimate carries errors its
+            covariance does not hold (7 such ties on that seed, 0.43 cycle median error). Off by default.
         base_offset_min_el_deg, base_offset_min_cn0_dbhz: the usual rover-base C/N0 difference of
             ``nlos_base_drop_db`` is the median over channels at or above this elevation [deg] and rover C/N0
             [dB-Hz] (the estimators' masks), when at least 4 are; else over all. None: no restriction. Below-mask channels in a canyon are mostly reflections: at the start of the
@@ -309,6 +320,7 @@ class CycleSlipParams:
     base_offset_min_el_deg: float | None = None
     base_offset_min_cn0_dbhz: float | None = None
     delayed_repair_s: float = 0.0
+    float_tie_from_estimate: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -555,6 +567,7 @@ class _Side:
     detected: np.ndarray
     repaired: np.ndarray
     lli: np.ndarray
+    precise: np.ndarray | None = None     # float ties with their estimate's variance (float_tie_from_estimate)
 
     @classmethod
     def new(cls, n: int) -> "_Side":
@@ -1120,6 +1133,9 @@ class CycleSlipDetector:
             self._record_variance("rover", sol[2][:n_s] * math.sqrt(vf_det), float(np.sum(1.0 - sol[3][:n_s])))
             q_fix = q_e * (self.variance_factor("rover") / vf_det)
             allow = ~no_fix[est]
+            # the float tie carries the measured jump a_e (not a_fix: the excess-path change stays in the phase)
+            q_tie = q_fix if p.float_tie_from_estimate else None
+            tie_ok = allow.copy()
             a_fix = a_e
             turning = self._track_heading(theta[:3], x_lin, k)
             if n_pass == 0 and steady.any():
@@ -1135,7 +1151,7 @@ class CycleSlipDetector:
             self.stats["case_a"] += 1
             side.action[L[in_s]] = _CONT
             side.var[L[in_s]] = p.tight_sigma2_cyc2
-            self._apply(side, L[est], a_e, q_e, fixed, z)
+            self._apply(side, L[est], a_e, q_e, fixed, z, q_tie, tie_ok)
             if not p.suspect_in_s:
                 # suspected reflections kept out of S: no jump within their precision -> slip-free
                 sd_e = np.sqrt(np.diag(q_e))
@@ -2112,7 +2128,9 @@ class CycleSlipDetector:
                 self._nonint[keys[j]] = t
         return fixed, z
 
-    def _apply(self, side: _Side, chans, a, q, fixed, z) -> None:
+    def _apply(self, side: _Side, chans, a, q, fixed, z, q_tie=None, tie_ok=None) -> None:
+        """Write the decisions of the estimated channels; ``q_tie``: the covariance whose diagonal is the float
+        tie variance of the channels ``tie_ok`` (``float_tie_from_estimate``; None: ``float_sigma2_cyc2``)."""
         p = self.params
         if p.integer_repair:
             self.stats["repair_attempted"] += int(a.size)
@@ -2130,6 +2148,11 @@ class CycleSlipDetector:
                 side.slip[ch] = a[j]
                 side.var[ch] = p.float_sigma2_cyc2
                 side.detected[ch] = True
+                if q_tie is not None and tie_ok[j] and q_tie[j, j] < p.float_sigma2_cyc2:
+                    side.var[ch] = max(float(q_tie[j, j]), p.tight_sigma2_cyc2)
+                    if side.precise is None:
+                        side.precise = np.zeros(side.action.size, bool)
+                    side.precise[ch] = True
             else:
                 side.action[ch] = _NEW
                 side.detected[ch] = True
@@ -2267,6 +2290,10 @@ class CycleSlipDetector:
             var[new] = math.inf
         if flo.any():
             f = p.float_sigma2_cyc2
+            if rover.precise is not None:
+                # a float tie with its estimate's variance (float_tie_from_estimate) keeps it; summed with a
+                # float tie of the base it is above f anyway
+                flo &= ~np.asarray(rover.precise, bool)[sel]
             v = var[flo]
             var[flo] = np.where(f > v, f, v)       # Python's max(var, f): var unless f is larger
         rep &= act == _CONT
