@@ -471,6 +471,8 @@ class CycleSlipConfig:
             below the elevation envelope of all channels, or below the base's C/N0 for the satellite is
             suspected of NLOS reception; its jumps are never integer-fixed [dB, dB/s] except inside a steady
             reflection:
+        prior_block_test: test the inertial prediction as one block in step 2 and drop it when it, not a phase,
+            is the outlier (true by default; false: the paper's snooping of phase rows only).
         nlos_steady_cn0_db (0: off), nlos_steady_witnesses: a jump of a channel suspected at both ends of a
             one-epoch interval whose C/N0 changed by at most this [dB] (inside one reflection) may be
             integer-fixed when the other such channels on its side of the street (at least this many; 3 while
@@ -534,6 +536,7 @@ class CycleSlipConfig:
     nlos_base_drop_db: float = _fld(8.0, minimum=0.0, unit="dB")
     cn0_ref_decay_dbps: float = _fld(0.02, minimum=0.0, unit="dB/s")
     suspect_in_s: bool = _fld(False)
+    prior_block_test: bool = _fld(True)
     nlos_steady_cn0_db: float = _fld(1.0, minimum=0.0, unit="dB")
     nlos_steady_witnesses: int = _fld(2, minimum=1)
     nlos_steady_still_m: float = _fld(0.05, minimum=0.0, unit="m")

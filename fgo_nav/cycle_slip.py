@@ -236,6 +236,17 @@ class CycleSlipParams:
             are left out of theta too when the others (with the prediction rows) determine it: on the simulated
             urban canyon (seeds 0-4, aided) the median error of the float slips of direct signals in case-b epochs
             fell from 1.33 to 0.86 cycles (37 channel-epochs; seed 0: a slip of -18 estimated -15.94, now -17.08).
+        prior_block_test: the inertial prediction's rows are one observation (one integrated inertial error):
+            when S with them fails step 2 and the phases of S alone pass it, and the prediction as a block is
+            the more significant outlier than any single phase row, the prediction is dropped instead of
+            snooping precise phases that disagree with it (which would tie theta to the wrong prediction and
+            leave correct, slip-free direct channels float). When S holds suspected reflections (the screen's
+            second pass), a wall step fits a free displacement as well as a wrong prediction does: the
+            prediction is dropped there only if an unsuspected phase conflicts with it and the phase-only S
+            keeps every unsuspected phase. On the simulated urban canyon (seed 3, float-rtk-ins batch) the
+            graph's prediction was off by 10-20 cm with a 3-cm covariance at 303 s and snooping removed E11,
+            the only direct phase: p95 after 90 s 4.45 -> 3.47 m (oracle decisions 3.52), other seeds within
+            2 cm; the truth-aided scoring unchanged. False: snoop phases only (the paper's step 2).
         nlos_steady_cn0_db: integer repair inside a steady reflection [dB]: a channel suspected at both ends of
             a one-epoch interval whose C/N0 changed by at most this much is inside one reflection, whose excess
             path is common to both ends; its jump may be integer-fixed when the other reflected channels show
@@ -314,6 +325,7 @@ class CycleSlipParams:
     nlos_base_drop_db: float | None = 8.0
     cn0_ref_decay_dbps: float = 0.02
     suspect_in_s: bool = False
+    prior_block_test: bool = True
     nlos_steady_cn0_db: float | None = 1.0
     nlos_steady_witnesses: int = 2
     nlos_steady_still_m: float | None = 0.05
@@ -1101,9 +1113,40 @@ class CycleSlipDetector:
                     extra = _flatnz(eligible & ~in_s)
                     extra = extra[np.argsort(stat1[extra], kind="stable")][: s_target - int(in_s.sum())]
                     in_s[extra] = True
+                block = p.prior_block_test and use_prior
+                in_s_keep = in_s.copy()
                 got, snooped = self._step2(in_s, use_prior, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L,
-                                           stat1)
-                if got is None and use_prior:
+                                           stat1, block_test=block)
+                prior_outlier = self._prior_outlier
+                if prior_outlier:
+                    # the prediction, not a phase, is the outlier: S without it. When S holds suspected
+                    # reflections (the second pass), a common excess-path change (a wall step) fits a free
+                    # displacement as well as a wrong prediction does; only the unsuspected phases (no excess
+                    # path, each passed its own Doppler test) tell them apart: the prediction is dropped there only
+                    # when one of them conflicts with it (S with the prediction leaves it out) and the phase-only S
+                    # keeps every one of them. When the phase-only S cannot be confirmed, the paper's snooping
+                    # with the prediction stands.
+                    prior_outlier = False
+                    sus = len(passes) == 2 and n_pass == 1
+                    in_p = in_s_keep.copy()
+                    got_p, sn_p = self._step2(in_p, True, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L, stat1)
+                    wit = _flatnz(eligible_all & ~no_fix & pass1)
+                    got_a = None
+                    if not sus or (wit.size > 0 and (got_p is None or not np.isin(wit, got_p[0]).all())):
+                        in_a = in_s0.copy()
+                        if in_a.sum() < p.min_s_size:
+                            extra = _flatnz(eligible & ~in_a)
+                            extra = extra[np.argsort(stat1[extra], kind="stable")][: p.min_s_size - int(in_a.sum())]
+                            in_a[extra] = True
+                        got_a, sn_a = self._step2(in_a, False, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L,
+                                                  stat1)
+                    if got_a is not None and (not sus or np.isin(wit, got_a[0]).all()):
+                        got, snooped, in_s = got_a, sn_a, in_a
+                        use_prior = False
+                        self.stats["prior_block_dropped"] = self.stats.get("prior_block_dropped", 0) + 1
+                        break
+                    got, snooped, in_s = got_p, sn_p, in_p
+                if got is None and use_prior and not prior_outlier:
                     got = self._prediction_anchored_s(prediction, y_phi, var_phi, e, eligible, lam_l,
                                                       self._solver(h, y_phi, w_phi, pri_a, pri_y, True))
                 if got is not None:
@@ -1945,8 +1988,13 @@ class CycleSlipDetector:
             return sol_, float(sol_[2] @ sol_[2]), dof_
         return solve
 
-    def _step2(self, in_s, use_prior, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L, stat1):
+    def _step2(self, in_s, use_prior, h, y_phi, var_phi, w_phi, pri_a, pri_y, lam_l, L, stat1,
+               block_test: bool = False):
         """Step 2: WLS on S, chi-square confirmation with data snooping, recovery and control.
+
+        ``block_test`` (``prior_block_test``): before snooping a phase row, test the prediction rows as one
+        block; when they are the outlier the search stops unconfirmed with ``self._prior_outlier`` set (the
+        caller then searches S without the prediction).
 
         Returns:
             ``((si, sol), snooped)``: the confirmed S (indices into the linked channels) and its solution,
@@ -1958,6 +2006,7 @@ class CycleSlipDetector:
         last = None
         snooped: list[int] = []
         solve = self._solver(h, y_phi, w_phi, pri_a, pri_y, use_prior)
+        self._prior_outlier = False
         for _ in range(p.max_exclusions + 1):
             si = _flatnz(in_s)
             a_rows = h[si] * w_phi[si, None]
@@ -1982,6 +2031,22 @@ class CycleSlipDetector:
                 confirmed = True
                 break
 
+            if block_test and use_prior:
+                # the prediction rows are ONE observation (one integrated inertial error): when the phases of S
+                # agree among themselves and reject it as a block more strongly than any single phase row is
+                # rejected, the prediction is the outlier, not the phases
+                got_p = solve(si, False)
+                if got_p is not None:
+                    _, chi_p, dof_p = got_p
+                    n_pri_ = pri_a.shape[0]
+                    d_blk = chi - chi_p
+                    w2max = float(np.max(v[: si.size] ** 2 / np.maximum(1.0 - lev[: si.size], 1e-9)))
+                    if (chi_p <= _chi2_thr(dof_p, p.pfa_step2) and d_blk > _chi2_thr(n_pri_, p.pfa_step1)
+                            and _st.chi2.sf(d_blk, n_pri_) < _st.chi2.sf(w2max, 1)):
+                        self._prior_outlier = True
+                        self.stats["prior_block_rejected"] = self.stats.get("prior_block_rejected", 0) + 1
+                        last = None
+                        break
             # after a removal at least 2 redundancies must remain: with 1, any single removal fits and a
             # second slip hides in the displacement
             if dof < 3:
