@@ -1144,6 +1144,7 @@ class CycleSlipDetector:
                         got, snooped, in_s = got_a, sn_a, in_a
                         use_prior = False
                         self.stats["prior_block_dropped"] = self.stats.get("prior_block_dropped", 0) + 1
+                        self.stats["s_without_prediction"] = self.stats.get("s_without_prediction", 0) + 1
                         break
                     got, snooped, in_s = got_p, sn_p, in_p
                 if got is None and use_prior and not prior_outlier:
