@@ -1769,15 +1769,14 @@ class CycleSlipDetector:
             return None
         sd = bound(w)
         if rest.size and sd_p.any():
-            # the single interval, and heavier prediction penalties (fewer, nearer intervals)
+            # the single interval, and a heavier prediction penalty (fewer, nearer intervals)
             w_one = np.zeros(n)
             w_one[kk] = 1.0
             cands = [w_one]
-            for m_ in (float(n),):
-                try:
-                    cands.append(solve(sk + np.diag(m_ * sd_p**2)))
-                except np.linalg.LinAlgError:
-                    pass
+            try:
+                cands.append(solve(sk + np.diag(float(n) * sd_p**2)))
+            except np.linalg.LinAlgError:
+                pass
             for w_c in cands:
                 sd_c = bound(w_c)
                 if sd_c < sd:

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from fgo_nav.cycle_slip import CycleSlipDetector, CycleSlipParams
-from fgo_nav.records import ARC_CONTINUE_FLOAT, LLI_SLIP, MotionPrediction
+from fgo_nav.records import ARC_CONTINUE_FLOAT
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_cycle_slip_steady import StraightSim, _side_factor  # noqa: E402
+from test_delayed_repair import _repairs_of, run_reflected_street  # noqa: E402
 
 CN0_REFL = 30.0
 
@@ -28,58 +28,11 @@ CN0_REFL = 30.0
 def _run(params: CycleSlipParams, *, seed: int, n_direct: int = 3, slip: float = 17.0, n_sats: int = 12,
          k_event: int = 16, n_epochs: int = 32, drift_cyc: float = 0.0, isolate: bool = False,
          cn0_step_db: float = 3.0):
-    """All channels but ``n_direct`` (on the side opposite the candidate's) reflected from epoch 3 on, each
-    with a constant non-integer excess path and the phase noise of 30 dB-Hz; one reflected channel slips at
-    ``k_event``; with ``drift_cyc`` its excess path grows by that much per epoch from ``k_event + 3`` on; with
-    ``isolate`` the candidate's C/N0 is ``cn0_step_db`` higher except at ``k_event - 1`` and ``k_event``, so
-    that the slip's interval is its only steady one (no window before or after)."""
-    sim = StraightSim(seed, n_sats=n_sats)
-    rng = np.random.default_rng(seed + 5)
-    det = CycleSlipDetector(params)
-    z, zi = np.zeros(n_sats), np.zeros(n_sats, int)
-    ep = sim.observe(z, z, zi, zi)
-    side, _f, sin_a = _side_factor(sim, ep)
-    s0 = 1.0 if np.sum(side > 0) >= np.sum(side < 0) else -1.0
-    other = np.flatnonzero(side != s0)
-    direct = other[np.argsort(-sin_a[other])][:n_direct]
-    refl = np.setdiff1d(np.arange(n_sats), direct)
-    same = refl[side[refl] == s0]
-    off = same[sin_a[same] >= 0.3]
-    cand = int(off[np.argmin(sin_a[off])])
-    excess = rng.uniform(20.0, 60.0, n_sats) + 0.37
-    extra_sd_m = 0.003 * np.sqrt(10.0 ** ((45.0 - CN0_REFL) / 10.0) - 1.0)
-    det.process(ep, None, sim.x)
-    out, t_slip = [], None
-    for k in range(1, n_epochs):
-        x0 = sim.x.copy()
-        sim.advance(1.0)
-        rs = np.zeros(n_sats)
-        lli = np.zeros(n_sats, int)
-        if k == k_event:
-            rs[cand] = slip
-            lli[cand] = LLI_SLIP
-        ep = sim.observe(rs, z, lli, zi)
-        if k == k_event:
-            t_slip = float(ep.t_gps_s)
-        if k >= 3:
-            ex = excess.copy()
-            cn0_c = CN0_REFL + (cn0_step_db if isolate and k not in (k_event - 1, k_event) else 0.0)
-            if drift_cyc and k >= k_event + 3:
-                ex[cand] += drift_cyc * (k - k_event - 2)
-            ep.phase_cyc = ep.phase_cyc.copy()
-            ep.phase_cyc[refl] += ex[refl] + rng.normal(0.0, extra_sd_m, refl.size) / sim.lam[refl]
-            ep.code_m = ep.code_m.copy()
-            ep.code_m[refl] += ex[refl] * sim.lam[refl]
-            ep.cn0_dbhz = ep.cn0_dbhz.copy()
-            ep.cn0_dbhz[refl] = CN0_REFL
-            ep.cn0_dbhz[cand] = cn0_c
-        pred = MotionPrediction(sim.x - x0 + rng.normal(0, 0.03, 3), np.eye(3) * 0.03**2)
-        out.append(det.process(ep, pred, sim.x + rng.normal(0, 1.0, 3)))
-    return det, out, sim.sats[cand], t_slip, k_event
-
-
-def _repairs_of(det, sat):
-    return [r for r in det.delayed_repairs if r["sat"] == sat]
+    """All channels but ``n_direct`` (on the side opposite the candidate's) reflected from epoch 3 on at 30 dB-Hz;
+    one reflected channel slips at ``k_event`` (:func:`test_delayed_repair.run_reflected_street`)."""
+    return run_reflected_street(params, seed=seed, slip=slip, n_sats=n_sats, cn0_refl=CN0_REFL, k_event=k_event,
+                                n_epochs=n_epochs, drift_cyc=drift_cyc, n_direct=n_direct, isolate=isolate,
+                                cn0_step_db=cn0_step_db)
 
 
 def test_extra_rows_fix_a_slip_the_prediction_share_kept_float():

@@ -31,6 +31,25 @@ def _run(params: CycleSlipParams, *, drift_cyc: float = 0.0, slip: float = 23.0,
     noise of that C/N0); one reflected channel slips at ``k_event``; with ``drift_cyc`` its excess
     path then grows by that much per epoch from ``k_event + 3`` on. Returns the detector, the decisions, the
     candidate and the slip time."""
+    return run_reflected_street(params, drift_cyc=drift_cyc, slip=slip, seed=seed, n_sats=n_sats, k_event=k_event,
+                                n_epochs=n_epochs, cn0_refl=CN0_REFL)
+
+
+def run_reflected_street(params: CycleSlipParams, *, seed: int, slip: float, n_sats: int, cn0_refl: float,
+                         k_event: int = 16, n_epochs: int = 32, drift_cyc: float = 0.0, n_direct: int | None = None,
+                         isolate: bool = False, cn0_step_db: float = 3.0):
+    """The reflected street of these tests (also used by test_cycle_slip_witness.py).
+
+    The channels on one side of the street are reflected from epoch 3 on (each with a constant non-integer excess
+    path, C/N0 ``cn0_refl`` and the phase noise of that C/N0); with ``n_direct``, all channels but the
+    ``n_direct`` most off-axis ones of the other side are. The slipping channel is the least off-axis one
+    (|sin(az - psi)| >= 0.3) of the first side; it slips by ``slip`` at ``k_event``; with ``drift_cyc`` its excess
+    path grows by that much per epoch from ``k_event + 3`` on; with ``isolate`` its C/N0 is ``cn0_step_db`` higher
+    except at ``k_event - 1`` and ``k_event`` (the slip's interval is its only steady one).
+
+    Returns:
+        ``(detector, decisions per epoch, slipping satellite, slip time, k_event)``.
+    """
     sim = StraightSim(seed, n_sats=n_sats)
     rng = np.random.default_rng(seed + 5)
     det = CycleSlipDetector(params)
@@ -38,14 +57,20 @@ def _run(params: CycleSlipParams, *, drift_cyc: float = 0.0, slip: float = 23.0,
     ep = sim.observe(z, z, zi, zi)
     side, _f, sin_a = _side_factor(sim, ep)
     s0 = 1.0 if np.sum(side > 0) >= np.sum(side < 0) else -1.0
-    refl = np.flatnonzero(side == s0)
+    if n_direct is None:
+        refl = np.flatnonzero(side == s0)
+    else:
+        other = np.flatnonzero(side != s0)
+        direct = other[np.argsort(-sin_a[other])][:n_direct]
+        refl = np.setdiff1d(np.arange(n_sats), direct)
+    same = refl[side[refl] == s0]
     # the slipping channel: off the street axis, but the least so (the most off-axis one has the largest
     # sensitivity to a wall shift, which the witnesses cannot pin to half a cycle at this C/N0)
-    off = refl[sin_a[refl] >= 0.3]
+    off = same[sin_a[same] >= 0.3]
     cand = int(off[np.argmin(sin_a[off])])
     excess = rng.uniform(20.0, 60.0, n_sats) + 0.37
     # the reflected phases' noise as the C/N0 model has it (3 mm at 45 dB-Hz in SlipSim)
-    extra_sd_m = 0.003 * np.sqrt(10.0 ** ((45.0 - CN0_REFL) / 10.0) - 1.0)
+    extra_sd_m = 0.003 * np.sqrt(10.0 ** ((45.0 - cn0_refl) / 10.0) - 1.0)
     det.process(ep, None, sim.x)
     out, t_slip = [], None
     for k in range(1, n_epochs):
@@ -68,7 +93,9 @@ def _run(params: CycleSlipParams, *, drift_cyc: float = 0.0, slip: float = 23.0,
             ep.code_m = ep.code_m.copy()
             ep.code_m[refl] += ex[refl] * sim.lam[refl]
             ep.cn0_dbhz = ep.cn0_dbhz.copy()
-            ep.cn0_dbhz[refl] = CN0_REFL
+            ep.cn0_dbhz[refl] = cn0_refl
+            if isolate and k not in (k_event - 1, k_event):
+                ep.cn0_dbhz[cand] = cn0_refl + cn0_step_db
         pred = MotionPrediction(sim.x - x0 + rng.normal(0, 0.03, 3), np.eye(3) * 0.03**2)
         out.append(det.process(ep, pred, sim.x + rng.normal(0, 1.0, 3)))
     return det, out, sim.sats[cand], t_slip, k_event
